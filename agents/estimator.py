@@ -1,0 +1,272 @@
+"""Online function approximation: path integrals (eq 7), the dead zone (eq 12), the adaptation law (eq 9)
+and its projection (eqs 10-11). Pure functions over numpy arrays.
+
+The dead zone needs |Lambda^-1/2 x| and the spectral norms |Lambda^1/2| and |Lambda^-1/2 Lambda_0|.
+With Lambda = L L^T (Cholesky), |Lambda^-1/2 x| = |L^-1 x|: one triangular solve. With
+Lambda_0 = lambda0 I the norms need only the extreme eigenvalues of Lambda, found by power and inverse
+iteration warm-started from the previous step (Lambda changes slowly), a few iterations per tick,
+never by a full eigensolve.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import blas, lapack
+
+from agents.basis import GaussianBasis
+from agents.geometry import CellMoments
+
+_EIG_RTOL = 1e-8
+# Lambda changes little per tick, so warm-started iterations track its extreme eigenvalues cheaply.
+# They cannot see a different eigenvector overtake the tracked one (its component may have decayed to
+# nothing), so the extremes and their vectors come from LAPACK (dsyevr) every _EXACT_EVERY updates, and
+# whenever trace(Lambda) has grown by _EXACT_GROWTH since the last exact solve (early in a tour).
+_POWER_ITER_PER_STEP = 8  # at most; usually one or two meet the tolerance
+_INVERSE_ITER_PER_STEP = 1  # each costs two triangular solves
+_EXACT_EVERY = 20
+_EXACT_GROWTH = 1.1
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    a_min: float
+    a_max: float
+    lambda0: float
+    gamma: float
+    zeta: float
+    gain: float  # k of eq 9
+    adaptation_gain: float  # Gamma = adaptation_gain * I
+    dead_zone: bool  # False: B_dz(x) = x, the standard algorithm
+    phi_eps_max: float
+    courant: float
+    max_substeps: int
+
+
+@dataclass(frozen=True, eq=False)
+class Information:
+    """Lambda_i (m, m), lambda_i (m,), beta_i (m,) of eq 7, with Lambda's Cholesky factor and extremes."""
+
+    Lambda: np.ndarray
+    lam: np.ndarray
+    beta: np.ndarray
+    chol: np.ndarray  # Fortran-ordered; its lower triangle L has Lambda = L L^T (the rest is scratch)
+    lam_max: float
+    lam_min: float
+    v_max: np.ndarray  # warm starts for the extreme eigenvectors
+    v_min: np.ndarray
+    beta_norm: float  # |Lambda^-1/2 beta|
+    since_exact: int = 0  # refreshes since the extremes were last solved exactly
+    trace_at_exact: float = 0.0
+
+
+def initial_information(m: int, lambda0: float) -> Information:
+    ones = np.full(m, 1.0 / math.sqrt(m))
+    Lambda = lambda0 * np.eye(m)
+    return Information(Lambda=Lambda, lam=np.zeros(m), beta=np.zeros(m),
+                       chol=cholesky(Lambda), lam_max=lambda0, lam_min=lambda0,
+                       v_max=ones, v_min=ones.copy(), beta_norm=0.0, trace_at_exact=lambda0 * m)
+
+
+def trapezoid_weights(points: np.ndarray) -> np.ndarray:
+    """Path weights (k,) of the trapezoid rule along the polyline through ``points`` (k, 2)."""
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    w = np.zeros(len(points))
+    w[:-1] += seg / 2
+    w[1:] += seg / 2
+    return w
+
+
+def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray,
+                    values: np.ndarray) -> Information:
+    """Integrate eq 7 along the polyline ``points`` (k, 2) with sensor readings ``values`` (k,).
+
+    The differential form |p_dot| ds: a path travelled twice counts twice, standing still adds nothing.
+    """
+    w = trapezoid_weights(points)
+    if not np.any(w > 0):
+        return info
+    K = basis.evaluate(points)  # (k, m)
+    Kw = K * w[:, None]
+    Lambda = info.Lambda + K.T @ Kw
+    lam = info.lam + Kw.T @ values
+    beta = info.beta + Kw.sum(axis=0)
+    return _refresh(info, Lambda, lam, beta)
+
+
+def cholesky(Lambda: np.ndarray) -> np.ndarray:
+    """LAPACK's dpotrf called directly (scipy.linalg's wrappers cost more than the solves here).
+
+    Lambda is symmetric, so its C-ordered buffer read as Fortran order is Lambda again: no copy.
+    """
+    chol, status = lapack.dpotrf(Lambda.T, lower=1, clean=0)
+    if status != 0:
+        raise np.linalg.LinAlgError(f"Lambda is not positive definite (dpotrf info {status})")
+    return chol
+
+
+def whitened_norm(chol: np.ndarray, x: np.ndarray) -> float:
+    """|Lambda^-1/2 x| = |L^-1 x|."""
+    z = blas.dtrsv(chol, x, lower=1)
+    return math.sqrt(float(z @ z))
+
+
+def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.ndarray) -> Information:
+    chol = cholesky(Lambda)
+    since, trace_at = info.since_exact + 1, info.trace_at_exact
+    trace = float(np.trace(Lambda))
+    if since >= _EXACT_EVERY or trace > _EXACT_GROWTH * trace_at:
+        (lam_min, lam_max), (v_min, v_max) = exact_extremes(Lambda)
+        since, trace_at = 0, trace
+    else:
+        lam_max, v_max = _power_max(Lambda, info.v_max)
+        lam_min, v_min = _inverse_min(chol, info.v_min)
+    beta_norm = whitened_norm(chol, beta)
+    return Information(Lambda=Lambda, lam=lam, beta=beta, chol=chol, lam_max=lam_max, lam_min=lam_min,
+                       v_max=v_max, v_min=v_min, beta_norm=beta_norm, since_exact=since, trace_at_exact=trace_at)
+
+
+def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
+    """Smallest and largest eigenvalue of symmetric A with their vectors (two dsyevr calls)."""
+    m = A.shape[0]
+    out = []
+    for index in (1, m):
+        w, z, _, _, status = lapack.dsyevr(A, compute_v=1, range="I", il=index, iu=index)
+        if status != 0:
+            raise np.linalg.LinAlgError(f"dsyevr failed (info {status})")
+        out.append((float(w[0]), z[:, 0].copy()))
+    return (out[0][0], out[1][0]), (out[0][1], out[1][1])
+
+
+def _power_max(A: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray]:
+    """Largest eigenvalue of a symmetric positive definite A by warm-started power iteration."""
+    w = A @ v
+    rq = float(v @ w)
+    for _ in range(_POWER_ITER_PER_STEP):
+        v = w / math.sqrt(float(w @ w))
+        w = A @ v
+        new = float(v @ w)
+        if abs(new - rq) <= _EIG_RTOL * new:
+            return new, v
+        rq = new
+    return rq, v
+
+
+def _inverse_min(chol: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray]:
+    """Smallest eigenvalue of L L^T by warm-started inverse iteration with the Cholesky factor."""
+    rq = math.inf
+    for _ in range(_INVERSE_ITER_PER_STEP):
+        w, _ = lapack.dpotrs(chol, v, lower=1)
+        ww = float(w @ w)
+        new = float(v @ w) / ww  # Rayleigh quotient of A at w, since A w = v
+        v = w / math.sqrt(ww)
+        if abs(new - rq) <= _EIG_RTOL * new:
+            return new, v
+        rq = new
+    return rq, v
+
+
+def dead_zone_threshold(info: Information, params: EstimatorParams) -> float:
+    """|Lambda^-1/2 beta| phi_eps_max + |Lambda^-1/2 Lambda_0| a_max, the offset inside C(x)."""
+    return info.beta_norm * params.phi_eps_max + params.lambda0 * params.a_max / math.sqrt(info.lam_min)
+
+
+def dead_zone(x: np.ndarray, info: Information, params: EstimatorParams) -> np.ndarray:
+    """B_dz(x) of eq 12 (verbatim), or x itself when the dead zone is off."""
+    if not params.dead_zone:
+        return x
+    scale = dead_zone_gain(x, info, params)
+    return x * scale if scale > 0.0 else np.zeros_like(x)
+
+
+
+def dead_zone_gain(x: np.ndarray, info: Information, params: EstimatorParams) -> float:
+    """C(x) / |x| when C(x) >= 0, else 0; exactly zero below the threshold."""
+    xn = math.sqrt(float(x @ x))
+    if xn == 0.0:
+        return 0.0
+    c = math.sqrt(info.lam_max) * (whitened_norm(info.chol, x) - dead_zone_threshold(info, params))
+    return c / xn if c >= 0.0 else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Neighbours:
+    """The neighbours entering eq 9: shared edge lengths l_ij (k,) and their parameters (k, m)."""
+
+    lengths: np.ndarray
+    params: np.ndarray
+
+    @classmethod
+    def of(cls, pairs: Sequence[tuple[float, np.ndarray]], m: int) -> Neighbours:
+        if not pairs:
+            return cls(np.zeros(0), np.zeros((0, m)))
+        return cls(np.array([length for length, _ in pairs]), np.array([a for _, a in pairs]))
+
+
+def consensus_term(a_hat: np.ndarray, neighbours: Neighbours) -> np.ndarray:
+    """sum_j l_ij (a_i - a_j)."""
+    return float(neighbours.lengths.sum()) * a_hat - neighbours.lengths @ neighbours.params
+
+
+def centroid_term(a_hat: np.ndarray, moments: CellMoments) -> np.ndarray:
+    """F_i a_i with F_i of eq 8, never formed: F a = (wx (wx.a) + wy (wy.a)) / M_hat."""
+    if moments.mass <= 0.0:
+        return np.zeros_like(a_hat)
+    return (moments.wx * float(moments.wx @ a_hat) + moments.wy * float(moments.wy @ a_hat)) / moments.mass
+
+
+def projection_mask(a_hat: np.ndarray, pre: np.ndarray, params: EstimatorParams) -> np.ndarray:
+    """I_proj of eq 10 as a bool vector: True where the pre-law would push a bound outward."""
+    return ((a_hat <= params.a_min) & (pre < 0.0)) | ((a_hat >= params.a_max) & (pre > 0.0))
+
+
+def pre_law(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours,
+            params: EstimatorParams) -> tuple[np.ndarray, float]:
+    """a_hat_pre_dot of eq 9, and the dead zone's gain C(x)/|x| (1 when the dead zone is off)."""
+    x = info.Lambda @ a_hat - info.lam
+    gain = dead_zone_gain(x, info, params) if params.dead_zone else 1.0
+    pre = (-params.gamma * gain) * x - params.zeta * consensus_term(a_hat, neighbours)
+    return pre - params.gain * centroid_term(a_hat, moments), gain
+
+
+def projected_rate(a_hat: np.ndarray, pre: np.ndarray, params: EstimatorParams) -> np.ndarray:
+    """eq 11 with diagonal Gamma: the pre-law with the outward components removed."""
+    return params.adaptation_gain * np.where(projection_mask(a_hat, pre, params), 0.0, pre)
+
+
+def stiffness(info: Information, moments: CellMoments, neighbours: Neighbours, params: EstimatorParams,
+              dead_zone_gain_now: float) -> float:
+    """A bound on the adaptation law's rate (1/s), used to choose the sub-step.
+
+    The dead-zone term's Jacobian is at most lambda_max(Lambda) along x and C(x)/|x| lambda_max across it.
+    """
+    dz = info.lam_max * max(1.0, dead_zone_gain_now)
+    consensus = float(neighbours.lengths.sum())
+    centroid = 0.0
+    if moments.mass > 0:
+        centroid = float(moments.wx @ moments.wx + moments.wy @ moments.wy) / moments.mass
+    return params.adaptation_gain * (params.gamma * dz + params.zeta * consensus + params.gain * centroid)
+
+
+def adapt(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours,
+          params: EstimatorParams, duration: float) -> tuple[np.ndarray, int]:
+    """Integrate eqs 9-11 over ``duration`` with explicit sub-steps; returns (a_hat, sub-steps used).
+
+    Lambda, lambda, the cell moments and the neighbours' parameters are held for the tick; each
+    sub-step ends with a clip to [a_min, a_max], the discrete form of the projection.
+    """
+    if duration <= 0.0:
+        return a_hat, 0
+    pre, gain = pre_law(a_hat, info, moments, neighbours, params)
+    rate = stiffness(info, moments, neighbours, params, gain)
+    steps = min(params.max_substeps, max(1, math.ceil(duration * rate / params.courant)))
+    h = duration / steps
+    a = a_hat
+    for step in range(steps):
+        if step:
+            pre, _ = pre_law(a, info, moments, neighbours, params)
+        a = np.clip(a + h * projected_rate(a, pre, params), params.a_min, params.a_max)
+    return a, steps

@@ -1,0 +1,202 @@
+"""The adaptation law: path integrals (eq 7), dead zone (eq 12), consensus (eq 9), projection (eqs 10-11)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents import estimator as est
+from agents.basis import make_basis
+from agents.geometry import CellMoments, make_region, voronoi_cell
+
+BASIS = make_basis((0, 1, 0, 1), 6, "auto")
+M = BASIS.m
+
+
+def params(**changes) -> est.EstimatorParams:
+    base = dict(a_min=1e-3, a_max=1.0, lambda0=1e-6, gamma=5.0, zeta=5.0, gain=3.0, adaptation_gain=1.0,
+                dead_zone=True, phi_eps_max=0.05, courant=0.5, max_substeps=64)
+    base.update(changes)
+    return est.EstimatorParams(**base)
+
+
+def toured_information(seed: int = 0, length: int = 60) -> est.Information:
+    rng = np.random.default_rng(seed)
+    pts = np.cumsum(rng.normal(0, 0.03, (length, 2)), axis=0) % 1.0
+    info = est.initial_information(M, 1e-6)
+    for k in range(1, length):
+        seg = pts[k - 1:k + 1]
+        info = est.accumulate_path(info, BASIS, seg, np.full(2, 0.5))
+    return info
+
+
+def no_moments() -> CellMoments:
+    return CellMoments(mass=0.0, centroid=np.zeros(2), wx=np.zeros(M), wy=np.zeros(M))
+
+
+# ----------------------------------------------------------------------------- eq 7
+
+
+def test_standing_still_adds_nothing_and_a_path_twice_counts_twice():
+    info = est.initial_information(M, 1e-6)
+    still = est.accumulate_path(info, BASIS, np.array([[0.3, 0.3], [0.3, 0.3]]), np.array([1.0, 1.0]))
+    assert still is info
+    seg = np.array([[0.2, 0.2], [0.3, 0.25]])
+    once = est.accumulate_path(info, BASIS, seg, np.array([0.4, 0.6]))
+    twice = est.accumulate_path(once, BASIS, seg[::-1], np.array([0.6, 0.4]))
+    assert np.allclose(twice.Lambda - info.Lambda, 2 * (once.Lambda - info.Lambda), rtol=1e-12)
+    assert np.allclose(twice.lam, 2 * once.lam, rtol=1e-12)
+    assert np.allclose(twice.beta, 2 * once.beta, rtol=1e-12)
+
+
+def test_a_representable_field_leaves_only_lambda0_a():
+    """With phi = K^T a exactly, Lambda a - lambda = Lambda_0 a: the quadrature is consistent."""
+    a = np.random.default_rng(1).uniform(0.1, 1, M)
+    pts = np.column_stack([np.linspace(0, 1, 50), 0.5 + 0.3 * np.sin(np.linspace(0, 6, 50))])
+    info = est.initial_information(M, 1e-6)
+    for k in range(1, 50):
+        seg = pts[k - 1:k + 1]
+        info = est.accumulate_path(info, BASIS, seg, BASIS.evaluate(seg) @ a)
+    assert np.allclose(info.Lambda @ a - info.lam, 1e-6 * a, atol=1e-12)
+
+
+def test_extreme_eigenvalues_are_exact_periodically_and_bracketed_in_between():
+    rng = np.random.default_rng(0)
+    pts = np.cumsum(rng.normal(0, 0.03, (4 * est._EXACT_EVERY + 1, 2)), axis=0) % 1.0
+    info = est.initial_information(M, 1e-6)
+    for k in range(1, len(pts)):
+        info = est.accumulate_path(info, BASIS, pts[k - 1:k + 1], np.full(2, 0.5))
+        eig = np.linalg.eigvalsh(info.Lambda)
+        rounding = 1e-12 * eig[-1]  # eigenvalues are accurate to eps |Lambda|, absolutely
+        if info.since_exact == 0:
+            assert abs(info.lam_max - eig[-1]) <= rounding
+            assert abs(info.lam_min - eig[0]) <= rounding
+        # in between, Rayleigh quotients: never above the top, never below the bottom
+        assert info.lam_max <= eig[-1] + rounding
+        assert eig[0] - rounding <= info.lam_min
+    chol = np.tril(info.chol)
+    assert np.allclose(chol @ chol.T, info.Lambda, atol=1e-12)
+    assert info.beta_norm == pytest.approx(float(np.linalg.norm(np.linalg.solve(chol, info.beta))), rel=1e-10)
+
+
+def test_cholesky_refuses_a_matrix_that_is_not_positive_definite():
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
+        est.cholesky(-np.eye(3))
+
+
+# ----------------------------------------------------------------------------- eq 12
+
+
+def test_dead_zone_is_exactly_zero_below_its_threshold_and_along_x_above_it():
+    info = toured_information()
+    p = params()
+    threshold = est.dead_zone_threshold(info, p)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        direction = rng.normal(size=M)
+        unit = direction / est.whitened_norm(info.chol, direction)  # |Lambda^-1/2 unit| = 1
+        below = est.dead_zone(unit * threshold * 0.999, info, p)
+        assert np.all(below == 0.0)
+        x = unit * threshold * 1.5
+        above = est.dead_zone(x, info, p)
+        c = math.sqrt(info.lam_max) * (1.5 * threshold - threshold)
+        assert np.allclose(above, x / np.linalg.norm(x) * c, rtol=1e-9)
+
+
+def test_dead_zone_off_is_the_identity():
+    x = np.arange(M, dtype=float)
+    assert est.dead_zone(x, toured_information(), params(dead_zone=False)) is x
+
+
+def test_dead_zone_term_never_opposes_the_parameter_error():
+    """The proof's key step: with phi = K^T a + phi_eps and |phi_eps| <= phi_eps_max, a_tilde^T B_dz >= 0."""
+    rng = np.random.default_rng(3)
+    a_true = rng.uniform(0.05, 0.9, M)
+    eps_max = 0.05
+    pts = np.cumsum(rng.normal(0, 0.04, (80, 2)), axis=0) % 1.0
+    info = est.initial_information(M, 1e-6)
+    for k in range(1, 80):
+        seg = pts[k - 1:k + 1]
+        phi = BASIS.evaluate(seg) @ a_true + rng.uniform(-eps_max, eps_max, 2)
+        info = est.accumulate_path(info, BASIS, seg, phi)
+    p = params(phi_eps_max=eps_max)
+    for _ in range(200):
+        a_hat = np.clip(a_true + rng.normal(0, 0.3, M), 1e-3, 1.0)
+        b = est.dead_zone(info.Lambda @ a_hat - info.lam, info, p)
+        assert float((a_hat - a_true) @ b) >= -1e-12
+
+
+# ----------------------------------------------------------------------------- eq 9 consensus
+
+
+def test_consensus_term_sums_to_zero_over_the_network():
+    region = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
+    rng = np.random.default_rng(4)
+    for n in (3, 8, 20):
+        pts = rng.uniform(0, 1, (n, 2))
+        a = rng.uniform(0, 1, (n, M))
+        total = np.zeros(M)
+        for i in range(n):
+            cell = voronoi_cell(region, pts[i], {j: pts[j] for j in range(n) if j != i})
+            pairs = [(length, a[j]) for j, length in cell.edge_lengths().items()]
+            total += est.consensus_term(a[i], est.Neighbours.of(pairs, M))
+        assert np.abs(total).max() < 1e-12
+
+
+# ----------------------------------------------------------------------------- eqs 10-11
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 10_000), duration=st.floats(1e-3, 2.0), zeta=st.floats(0, 50),
+       gamma=st.floats(0, 50))
+def test_projection_never_leaves_the_bounds(seed, duration, zeta, gamma):
+    rng = np.random.default_rng(seed)
+    info = toured_information(seed % 5, length=30)
+    info = est._refresh(info, info.Lambda, info.lam * rng.uniform(-50, 50), info.beta)  # hostile lambda
+    p = params(gamma=gamma, zeta=zeta, max_substeps=4)
+    a0 = rng.uniform(p.a_min, p.a_max, M)
+    nbrs = est.Neighbours.of([(rng.uniform(0, 1), rng.uniform(-5, 5, M)) for _ in range(3)], M)
+    moments = CellMoments(mass=rng.uniform(0.01, 1), centroid=np.zeros(2), wx=rng.normal(0, 1, M),
+                          wy=rng.normal(0, 1, M))
+    a, steps = est.adapt(a0, info, moments, nbrs, p, duration)
+    assert 1 <= steps <= 4
+    assert np.all(a >= p.a_min) and np.all(a <= p.a_max)
+
+
+def test_projection_mask_follows_eq_10():
+    p = params()
+    a = np.array([p.a_min, p.a_min, 0.5, p.a_max, p.a_max])
+    pre = np.array([-1.0, 1.0, -1.0, 1.0, -1.0])
+    assert est.projection_mask(a, pre, p).tolist() == [True, False, False, True, False]
+    assert est.projected_rate(a, pre, p).tolist() == [0.0, 1.0, -1.0, 0.0, -1.0]
+
+
+def test_adaptation_sub_steps_grow_with_the_stiffness():
+    info = toured_information()
+    a0 = np.full(M, 0.5)
+    _, soft = est.adapt(a0, info, no_moments(), est.Neighbours.of([], M), params(gamma=0.1, zeta=0), 0.05)
+    _, stiff = est.adapt(a0, info, no_moments(), est.Neighbours.of([], M), params(gamma=500, zeta=0), 0.05)
+    assert soft < stiff
+
+
+def test_standard_law_descends_to_the_least_squares_fit():
+    """Without dead zone, consensus or F, the law is gradient descent on the path's fit error."""
+    rng = np.random.default_rng(6)
+    a_true = rng.uniform(0.2, 0.8, M)
+    info = est.initial_information(M, 1e-6)
+    for _ in range(8):  # a lawnmower over Q so every direction is excited
+        for y in np.linspace(0, 1, 11):
+            xs = np.linspace(0, 1, 30)
+            pts = np.column_stack([xs, np.full(30, y)])
+            for k in range(1, 30):
+                seg = pts[k - 1:k + 1]
+                info = est.accumulate_path(info, BASIS, seg, BASIS.evaluate(seg) @ a_true)
+    a = np.full(M, 0.5)
+    p = params(dead_zone=False, zeta=0.0, gain=0.0, gamma=1.0)
+    for _ in range(400):
+        a, _ = est.adapt(a, info, no_moments(), est.Neighbours.of([], M), p, 0.5)
+    assert np.abs(a - a_true).max() < 1e-3

@@ -1,0 +1,84 @@
+"""The lockstep runner: determinism, Algorithm 1's guarantees, and the Lyapunov function in cover mode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import small_scenario
+
+from protocol.flooding import Mode
+from world.lockstep import run_lockstep, summary
+from world.truth import compute_truth
+
+
+def run(*overrides: str, **kwargs):
+    scenario = small_scenario(*overrides)
+    truth = compute_truth(scenario)
+    return scenario, truth, run_lockstep(scenario, truth, **kwargs)
+
+
+def test_the_same_seed_gives_bit_identical_runs():
+    _, _, a = run("run.seed=3")
+    _, _, b = run("run.seed=3")
+    assert np.array_equal(a.trajectory, b.trajectory)
+    assert [s.cost for s in a.samples] == [s.cost for s in b.samples]
+    assert all(np.array_equal(x.a_hat, y.a_hat) for x, y in zip(a.final_states, b.final_states))
+    _, _, c = run("run.seed=4")
+    assert not np.array_equal(a.trajectory[0], c.trajectory[0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
+    scenario, truth, result = run(f"run.seed={seed}")
+    assert result.converged
+    toured = {c for ids in result.tours().values() for c in ids}
+    assert toured == set(range(truth.geometry.basis.m))
+    final = summary(result, truth)
+    assert final["max_centroid_error"] < scenario.run.convergence.position_tol
+    assert final["consensus"] < scenario.run.convergence.consensus_tol
+    last_mode: dict[int, int] = {}
+    for event in result.events:
+        if event.msg.event == "mode":
+            mode = int(Mode[event.msg.data["mode"].upper()])
+            assert mode > last_mode.get(event.msg.robot, Mode.PARTITION)
+            last_mode[event.msg.robot] = mode
+    assert set(last_mode.values()) == {Mode.COVER}
+
+
+def test_every_robot_is_stopped_when_any_robot_plans_its_tour():
+    stopped_at_plan = []
+
+    def check(world, states):
+        planning = [i for i, s in enumerate(states) if s.phase == "wait" and s.tour_index == 0
+                    and abs(s.wait_until - world.t - s.flood.n * s.flood.period) < 1e-9]
+        if planning:
+            stopped_at_plan.append(all(s.phase in ("stopped", "wait") for s in states))
+
+    run("run.seed=1", on_tick=check)
+    assert stopped_at_plan and all(stopped_at_plan)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_lyapunov_function_does_not_increase_in_cover_mode(seed):
+    """eq 18 with H under K^T a, sampled every tick once all robots cover.
+
+    Measured: the largest step increase over seeds 0-3 is 2.4e-6 of V (seed 3 at dt = 0.05, an Euler
+    step of the positions); at dt = 0.025 none increases by more than 1e-12 of V.
+    """
+    scenario, _, result = run(f"run.seed={seed}", "run.stop_on_convergence=false", sample_interval=0.05)
+    v = np.array([s.lyapunov for s in result.samples])
+    cover = np.array([(s.modes[s.alive] == Mode.COVER).all() for s in result.samples])
+    both = np.flatnonzero(cover[:-1] & cover[1:])
+    assert len(both) > 100
+    increase = np.diff(v)[both]
+    assert increase.max() <= 1e-5 * v[both[0]]
+    assert v[both[-1] + 1] < v[both[0]]
+
+
+def test_baselines_skip_exploration():
+    _, _, standard = run("run.algorithm=standard")
+    _, _, clairvoyant = run("run.algorithm=clairvoyant")
+    for result in (standard, clairvoyant):
+        assert result.tours() == {}
+        assert all(s.phase == "cover" for s in result.final_states)
+    assert np.all(clairvoyant.final_states[0].a_hat == 1e-3)  # it never learns

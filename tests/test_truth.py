@@ -1,0 +1,80 @@
+"""Ground truth: the L-infinity LP (eq 5), k-means, the cost (eq 2) and bound (17)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import small_scenario
+
+from agents.core import make_geometry
+from world.fields import build_field
+from world.truth import (coverage_cost, sample_points, solve_linf_lp, theorem_bound, weighted_kmeans)
+
+
+@pytest.fixture(scope="module")
+def lp():
+    s = small_scenario()
+    g = make_geometry(s)
+    field = build_field(s.field, g.region)
+    a, eps = solve_linf_lp(g.basis, field, g.region, a_min=1e-3, a_max=1.0, resolution=30)
+    return g, field, a, eps
+
+
+def test_lp_optimum_is_feasible_and_its_objective_is_the_max_error(lp):
+    g, field, a, eps = lp
+    assert np.all(a >= 1e-3) and np.all(a <= 1.0)
+    pts = sample_points(g.region, 30)
+    err = g.basis.value(pts, a) - field(pts)
+    assert np.abs(err).max() == pytest.approx(eps, rel=1e-6)
+    assert -err.min() == pytest.approx(eps, rel=1e-3) and err.max() == pytest.approx(eps, rel=1e-3)  # equi-ripple
+
+
+def test_lp_optimum_is_no_worse_than_any_perturbed_solution(lp):
+    g, field, a, eps = lp
+    pts = sample_points(g.region, 30)
+    rng = np.random.default_rng(0)
+    for scale in (1e-4, 1e-3, 1e-2, 1e-1):
+        for _ in range(20):
+            b = np.clip(a + rng.normal(0, scale, a.size), 1e-3, 1.0)
+            assert np.abs(g.basis.value(pts, b) - field(pts)).max() >= eps - 1e-9
+
+
+def test_sample_points_include_the_boundary_of_q():
+    from agents.geometry import make_region
+    tri = make_region([(0, 0), (1, 0), (0, 1)])
+    pts = sample_points(tri, 10)
+    assert tri.contains(pts, tol=1e-9).all()
+    on_hypotenuse = np.abs(pts.sum(axis=1) - 1) < 1e-12
+    assert on_hypotenuse.sum() >= 10
+
+
+def test_coverage_cost_matches_brute_force():
+    rng = np.random.default_rng(1)
+    pts, w, robots = rng.uniform(0, 1, (500, 2)), rng.uniform(0, 1, 500), rng.uniform(0, 1, (6, 2))
+    d2 = ((pts[:, None, :] - robots[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    assert coverage_cost(robots, pts, w) == pytest.approx(0.5 * float(w @ d2), rel=1e-12)
+
+
+def test_weighted_kmeans_beats_random_placements_and_its_centres_are_centroids():
+    rng = np.random.default_rng(2)
+    g = np.linspace(0, 1, 60)
+    x, y = np.meshgrid(g, g)
+    pts = np.column_stack([x.ravel(), y.ravel()])
+    w = np.exp(-((pts - 0.2) ** 2).sum(axis=1) / 0.05)
+    centres, cost = weighted_kmeans(pts, w, 5, restarts=5)
+    assert cost == pytest.approx(coverage_cost(centres, pts, w))
+    assert all(cost <= coverage_cost(rng.uniform(0, 1, (5, 2)), pts, w) for _ in range(50))
+    labels = np.argmin(((pts[:, None] - centres[None]) ** 2).sum(axis=2), axis=1)
+    for k in range(5):
+        mine = labels == k
+        assert np.allclose(centres[k], (w[mine, None] * pts[mine]).sum(axis=0) / w[mine].sum(), atol=1e-9)
+
+
+def test_theorem_bound_formula():
+    value = theorem_bound(np.array([4.0, 9.0]), np.array([1.0, 4.0]), np.array([1.0, 2.0]), 2.0,
+                          phi_eps_max=0.1, lambda0=0.5, a_max=1.0)
+    expected = (2 * 2 * (0.1 + 0.5) + 2 * 3 * (0.2 + 0.25)) / 2.0
+    assert value == pytest.approx(expected)
+    assert theorem_bound(np.ones(2), np.ones(2), np.ones(2), 0.0, phi_eps_max=0.1, lambda0=1, a_max=1) == math.inf

@@ -1,0 +1,162 @@
+"""``rac``: the command line. Every subcommand reads a scenario (file and ``--set key=value``).
+
+Exit status: 0 done (and converged, for runs), 1 a run or process failed, 2 bad input (scenario,
+files, arguments), 3 a run reached its time limit without converging, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _pin_blas() -> None:
+    """One BLAS thread per process: many processes share two cores (see DESIGN's numerics facts)."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the built-in defaults)")
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. -s robots.count=25 (repeatable)")
+
+
+def _load(args: argparse.Namespace):
+    from protocol.config import load_scenario
+
+    return load_scenario(args.scenario, args.overrides)
+
+
+def _base_dir(args: argparse.Namespace) -> Path | None:
+    return Path(args.scenario).resolve().parent if args.scenario else None
+
+
+def _parse_seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            out.append(int(part))
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected seeds like 0-4 or 0,2,5, got {text!r}")
+    return out
+
+
+# ----------------------------------------------------------------------------- subcommands
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from protocol.config import scenario_to_toml
+
+    sys.stdout.write(scenario_to_toml(_load(args), with_docs=not args.bare))
+    return EXIT_OK
+
+
+def cmd_lockstep(args: argparse.Namespace) -> int:
+    from world.lockstep import run_lockstep, summary
+    from world.truth import compute_truth
+
+    scenario = _load(args)
+    truth = compute_truth(scenario, base_dir=_base_dir(args))
+    last = [-math.inf]
+
+    def progress(world, states) -> None:
+        if world.t - last[0] >= 5.0 - 1e-9:
+            last[0] = world.t
+            phases = " ".join(s.phase[:2] for s in states)
+            print(f"t={world.t:6.2f}s  {phases}", flush=True)
+
+    result = run_lockstep(scenario, truth, on_tick=progress)
+    print(json.dumps(summary(result, truth), indent=1))
+    return EXIT_OK if result.converged or not scenario.run.stop_on_convergence else EXIT_NOT_CONVERGED
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from world.experiments import claims, metrics_table, run_comparison, write_outputs
+
+    scenario = _load(args)
+    out = Path(args.out or f"logs/compare-{time.strftime('%Y%m%d-%H%M%S')}")
+    started = time.perf_counter()
+    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers)
+    paths = write_outputs(out, scenario, truth, outcomes)
+    print(metrics_table(truth, outcomes))
+    print()
+    found = claims(truth, outcomes)
+    for c in found:
+        print(f"[{'ok' if c.holds else 'NO'}] {c.text}: {c.value}")
+    print(f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote " +
+          ", ".join(str(p) for p in paths.values()))
+    return EXIT_OK if all(c.holds for c in found) else EXIT_FAILED
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from world.benchmarks import bench_core
+
+    scenario = _load(args)
+    if args.suite in ("core", "all"):
+        figures = bench_core(scenario)
+        width = max(len(k) for k in figures)
+        print("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)")
+        for k, v in figures.items():
+            print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rac", description="Robust adaptive coverage for robot networks.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("config", help="print the resolved scenario as documented TOML")
+    _scenario_args(p)
+    p.add_argument("--bare", action="store_true", help="without the comments")
+    p.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("lockstep", help="run a scenario in one process, in simulated time")
+    _scenario_args(p)
+    p.set_defaults(func=cmd_lockstep)
+
+    p = sub.add_parser("compare", help="the paper's comparison: robust, standard, clairvoyant over seeds")
+    _scenario_args(p)
+    p.add_argument("--seeds", type=_parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("suite", choices=("core", "all"), help="which benchmark")
+    _scenario_args(p)
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    _pin_blas()
+    from protocol.errors import ConfigError, FieldDataError, LogReadError
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ConfigError, FieldDataError, LogReadError) as exc:
+        print(f"rac: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("rac: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

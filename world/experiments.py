@@ -1,0 +1,191 @@
+"""The paper's comparison: robust, standard and clairvoyant on one scenario over several seeds.
+
+Runs go to a pool of spawned worker processes (one per core by default); the slow ground truth (LP,
+k-means) is computed once up front and read from the on-disk cache by the workers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import multiprocessing
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from protocol.config import Scenario, replace_in, scenario_to_dict, scenario_from_dict
+from world import figures
+from world.lockstep import run_lockstep, summary
+from world.topology import voronoi_graph
+from world.truth import Truth, compute_truth
+
+log = logging.getLogger(__name__)
+
+ALGORITHMS = ("robust", "standard", "clairvoyant")
+
+
+@dataclass
+class RunOutcome:
+    algorithm: str
+    seed: int
+    metrics: dict[str, float]
+    a_hat: np.ndarray  # (m,) robot 0's final parameters
+    trajectory: np.ndarray  # (ticks, n, 2)
+    toured: list[int]  # basis centres in some robot's tour
+    tour_counts: list[int]  # how many tours each centre is in
+
+
+def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
+    """One lockstep run (in a worker process)."""
+    scenario = replace_in(scenario_from_dict(table), **{"run.algorithm": algorithm, "run.seed": seed})
+    truth = compute_truth(scenario)
+    result = run_lockstep(scenario, truth)
+    m = truth.geometry.basis.m
+    counts = np.zeros(m, dtype=int)
+    for ids in result.tours().values():
+        for c in ids:
+            counts[c] += 1
+    metrics = summary(result, truth)
+    inside = truth.geometry.region.contains(truth.geometry.basis.centres, tol=1e-9)
+    metrics["centres_toured"] = float(np.count_nonzero(counts[inside] > 0)) if algorithm == "robust" else math.nan
+    metrics["centres_total"] = float(np.count_nonzero(inside))
+    return RunOutcome(algorithm=algorithm, seed=seed, metrics=metrics, a_hat=result.final_states[0].a_hat,
+                      trajectory=result.trajectory, toured=[int(i) for i in np.flatnonzero(counts)],
+                      tour_counts=counts.tolist())
+
+
+def run_comparison(scenario: Scenario, seeds: list[int], *, workers: int = 2,
+                   algorithms: tuple[str, ...] = ALGORITHMS) -> tuple[Truth, list[RunOutcome]]:
+    truth = compute_truth(scenario)  # fills the cache before the workers start
+    table = scenario_to_dict(scenario)
+    jobs = [(a, s) for a in algorithms for s in seeds]
+    if workers <= 1:
+        return truth, [run_one(table, a, s) for a, s in jobs]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_one, table, a, s) for a, s in jobs]
+        return truth, [f.result() for f in futures]
+
+
+# ----------------------------------------------------------------------------- the claims
+
+
+@dataclass
+class Claim:
+    text: str
+    value: str
+    holds: bool
+
+
+def _mean(values: list[float]) -> float:
+    return statistics.fmean(values) if values else math.nan
+
+
+def _sd(values: list[float]) -> float:
+    return statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def claims(truth: Truth, outcomes: list[RunOutcome]) -> list[Claim]:
+    """The paper's claims as figures, on the runs given (issue 2's thresholds)."""
+    by = {a: [o for o in outcomes if o.algorithm == a] for a in ALGORITHMS}
+    robust, standard = by["robust"], by["standard"]
+    out: list[Claim] = []
+    if robust:
+        toured = [o.metrics["centres_toured"] / o.metrics["centres_total"] for o in robust]
+        out.append(Claim("every basis centre lies in some robust robot's tour",
+                         f"{min(toured):.0%} of centres toured in the worst seed", min(toured) == 1.0))
+        ratio = [o.metrics["l2"] / truth.optimal.l2 for o in robust]
+        out.append(Claim("robust L2(phi_hat - phi) <= 2x the optimal reconstruction's",
+                         f"{_mean(ratio):.2f}x on average, {max(ratio):.2f}x worst (goal 1.5x)", max(ratio) <= 2.0))
+        pe = max(o.metrics["max_centroid_error"] for o in robust)
+        cs = max(o.metrics["consensus"] for o in robust)
+        out.append(Claim("final robust max |p_i - C_hat_i| <= 0.01 and consensus spread <= 0.01",
+                         f"{pe:.4f} and {cs:.4f} worst", pe <= 0.01 and cs <= 0.01))
+        cost = [o.metrics["cost_ratio"] for o in robust]
+        clair = [o.metrics["cost_ratio"] for o in by["clairvoyant"]]
+        out.append(Claim("robust final true cost / k-means optimum <= 1.06 on average",
+                         f"{_mean(cost):.3f} +- {_sd(cost):.3f} (clairvoyant {_mean(clair):.3f})", _mean(cost) <= 1.06))
+    if robust and standard:
+        ratio = _mean([o.metrics["l2"] for o in standard]) / _mean([o.metrics["l2"] for o in robust])
+        out.append(Claim("the standard algorithm stays local: its L2 >= 4x the robust one's",
+                         f"{ratio:.1f}x", ratio >= 4.0))
+    return out
+
+
+def metrics_table(truth: Truth, outcomes: list[RunOutcome]) -> str:
+    """Markdown: mean +- sd over seeds per algorithm."""
+    rows = [("cost / k-means optimum", "cost_ratio", 3), ("L2(phi_hat - phi)", "l2", 4),
+            ("L2 / optimal reconstruction's", "l2_over_optimal", 2), ("Linf(phi_hat - phi)", "linf", 3),
+            ("max abs(p_i - C_hat_i)", "max_centroid_error", 4), ("consensus spread", "consensus", 4),
+            ("max abs(a_hat_i - a)", "max_param_error", 3), ("bound (17)", "bound", 2),
+            ("converged at (s)", "end_time", 1), ("centres toured", "centres_toured", 0)]
+    present = [a for a in ALGORITHMS if any(o.algorithm == a for o in outcomes)]
+    seeds = sorted({o.seed for o in outcomes})
+    lines = [f"| seeds {seeds[0]}-{seeds[-1]} | " + " | ".join(present) + " |",
+             "|---|" + "---|" * len(present)]
+    for label, key, digits in rows:
+        cells = []
+        for a in present:
+            vals = [o.metrics[key] for o in outcomes if o.algorithm == a and math.isfinite(o.metrics[key])]
+            cells.append("-" if not vals else f"{_mean(vals):.{digits}f} +- {_sd(vals):.{digits}f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"Optimal reconstruction (LP, eq 5): phi_eps_max = {truth.optimal.phi_eps_max:.4f}, "
+                 f"L2 = {truth.optimal.l2:.4f}. Weighted k-means optimum (50 restarts): H = {truth.kmeans_cost:.6f}.")
+    return "\n".join(lines)
+
+
+def _jsonable(obj: object) -> object:
+    """NaN and infinities become null, so the file is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict[str, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    g = truth.geometry
+    first = {a: next((o for o in outcomes if o.algorithm == a), None) for a in ALGORITHMS}
+    panels = [("(a) true phi", truth.phi_grid), ("(b) optimal reconstruction", truth.model_grid)]
+    for label, a in (("(c) robust", "robust"), ("(d) standard", "standard")):
+        o = first[a]
+        if o is not None:
+            panels.append((f"{label}, seed {o.seed}", g.basis.on_grid(o.a_hat, g.grid.gx, g.grid.gy)))
+    paths = {"fig3": figures.field_panels(out_dir / "fig3_weighting_functions.png", panels, g.region)}
+    traj_panels = []
+    for label, a in (("(a) robust", "robust"), ("(b) standard", "standard")):
+        o = first[a]
+        if o is not None:
+            _, cells = voronoi_graph(g.region, o.trajectory[-1])
+            traj_panels.append((f"{label}, seed {o.seed}", o.trajectory, cells))
+    if traj_panels:
+        paths["fig4"] = figures.trajectory_panels(out_dir / "fig4_trajectories.png", traj_panels, g.region,
+                                                  centres=g.basis.centres)
+    table = metrics_table(truth, outcomes)
+    found = claims(truth, outcomes)
+    md = [f"# Paper comparison: {scenario.run.name}", "", table, "", "## Claims", ""]
+    md += [f"- [{'x' if c.holds else ' '}] {c.text}: {c.value}" for c in found]
+    (out_dir / "metrics.md").write_text("\n".join(md) + "\n")
+    keys = sorted({k for o in outcomes for k in o.metrics})
+    with (out_dir / "metrics.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["algorithm", "seed", *keys])
+        for o in outcomes:
+            writer.writerow([o.algorithm, o.seed, *(o.metrics[k] for k in keys)])
+    (out_dir / "metrics.json").write_text(json.dumps(_jsonable({
+        "scenario": scenario_to_dict(scenario),
+        "optimal": {"phi_eps_max": truth.optimal.phi_eps_max, "eps_lp": truth.optimal.eps_lp,
+                    "l2": truth.optimal.l2, "kmeans_cost": truth.kmeans_cost},
+        "runs": [{"algorithm": o.algorithm, "seed": o.seed, "metrics": o.metrics} for o in outcomes],
+        "claims": [c.__dict__ for c in found]}), indent=1, allow_nan=False))
+    paths.update(table=out_dir / "metrics.md", csv=out_dir / "metrics.csv", json=out_dir / "metrics.json")
+    return paths

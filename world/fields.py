@@ -1,0 +1,224 @@
+"""Weighting functions phi over Q: modelled (lamps, Gaussian mixture) and measured (raster, samples).
+
+Every field is normalised the same way, phi = floor + (1 - floor) * max(v, 0) / max v, so its peak is
+1 and it stays strictly positive, as the paper requires.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator, RegularGridInterpolator
+
+from agents.geometry import Region
+from protocol.config import FieldConfig
+from protocol.errors import FieldDataError
+
+_NORMALISE_RESOLUTION = 400
+
+
+@dataclass(frozen=True, eq=False)
+class Field:
+    """phi: (k, 2) points -> (k,) values, normalised to peak 1 with a positive floor."""
+
+    description: str
+    raw: Callable[[np.ndarray], np.ndarray]
+    floor: float
+    peak: float  # max of ``raw`` over Q
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        v = np.maximum(self.raw(np.atleast_2d(points)), 0.0)
+        return self.floor + (1.0 - self.floor) * v / self.peak
+
+    def on_grid(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """phi on the tensor grid (len(ys), len(xs))."""
+        gx, gy = np.meshgrid(xs, ys)
+        return self(np.column_stack([gx.ravel(), gy.ravel()])).reshape(gx.shape)
+
+
+def lamp_irradiance(points: np.ndarray, lamps: np.ndarray, powers: np.ndarray, height: float) -> np.ndarray:
+    """Sum over lamps of P h / (d^2 + h^2)^1.5: inverse-square falloff times the incidence cosine."""
+    d2 = ((points[:, None, :] - lamps[None, :, :]) ** 2).sum(axis=2)
+    return (powers[None, :] * height / (d2 + height**2) ** 1.5).sum(axis=1)
+
+
+def gaussian_mixture(points: np.ndarray, means: np.ndarray, sigmas: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    d2 = ((points[:, None, :] - means[None, :, :]) ** 2).sum(axis=2)
+    return (weights[None, :] * np.exp(-d2 / (2 * sigmas[None, :] ** 2))).sum(axis=1)
+
+
+def build_field(config: FieldConfig, region: Region, *, base_dir: Path | None = None) -> Field:
+    """The scenario's field. Relative file paths resolve against ``base_dir`` (the scenario's folder)."""
+    if config.kind == "lamps":
+        lamps = np.array([lamp.position for lamp in config.lamps], dtype=float)
+        powers = np.array([lamp.power for lamp in config.lamps], dtype=float)
+        raw = lambda q: lamp_irradiance(q, lamps, powers, config.lamp_height)  # noqa: E731
+        extra = lamps
+        text = f"{len(lamps)} lamps at height {config.lamp_height}"
+    elif config.kind == "mixture":
+        means = np.array([c.mean for c in config.components], dtype=float)
+        sigmas = np.array([c.sigma for c in config.components], dtype=float)
+        weights = np.array([c.weight for c in config.components], dtype=float)
+        raw = lambda q: gaussian_mixture(q, means, sigmas, weights)  # noqa: E731
+        extra = means
+        text = f"mixture of {len(means)} Gaussians"
+    else:
+        path = Path(config.path)
+        if base_dir is not None and not path.is_absolute():
+            path = base_dir / path
+        raw = _raster(config, path, region) if config.kind == "raster" else _samples(config, path, region)
+        extra = np.zeros((0, 2))
+        text = f"{config.kind} from {path.name}"
+    peak = _peak(raw, region, extra)
+    if not np.isfinite(peak) or peak <= 0:
+        raise FieldDataError(f"field: expected some positive values over Q, got a maximum of {peak}")
+    return Field(description=text, raw=raw, floor=config.floor, peak=peak)
+
+
+def _peak(raw: Callable[[np.ndarray], np.ndarray], region: Region, extra: np.ndarray) -> float:
+    xmin, xmax, ymin, ymax = region.bounds
+    xs = np.linspace(xmin, xmax, _NORMALISE_RESOLUTION)
+    ys = np.linspace(ymin, ymax, _NORMALISE_RESOLUTION)
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    if len(extra):
+        pts = np.vstack([pts, extra])
+    pts = pts[region.contains(pts)]
+    return float(np.max(raw(pts)))
+
+
+def _to_data(points: np.ndarray, region: Region, extent: tuple[float, float, float, float]) -> np.ndarray:
+    """Map points of Q's bounding box linearly onto the data's extent."""
+    xmin, xmax, ymin, ymax = region.bounds
+    ex0, ex1, ey0, ey1 = extent
+    u = (points[:, 0] - xmin) / (xmax - xmin)
+    v = (points[:, 1] - ymin) / (ymax - ymin)
+    return np.column_stack([ex0 + u * (ex1 - ex0), ey0 + v * (ey1 - ey0)])
+
+
+def _check_values(values: np.ndarray, where: str) -> np.ndarray:
+    if values.size == 0:
+        raise FieldDataError(f"{where}: expected values, got none")
+    if not np.all(np.isfinite(values)):
+        bad = int(np.sum(~np.isfinite(values)))
+        raise FieldDataError(f"{where}: expected finite values, got {bad} NaN or infinite")
+    return values
+
+
+def load_raster(config: FieldConfig, path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A grid (rows = y ascending, columns = x ascending) and, from an .npz, its coordinates if named."""
+    if not path.is_file():
+        raise FieldDataError(f"field.path: expected an existing file, got {str(path)!r}")
+    suffix = path.suffix.lower()
+    xs = ys = None
+    try:
+        if suffix == ".npy":
+            grid = np.load(path, allow_pickle=False)
+        elif suffix == ".npz":
+            with np.load(path, allow_pickle=False) as data:
+                if config.npz_key not in data:
+                    raise FieldDataError(f"field.npz_key: expected one of {', '.join(sorted(data))}, "
+                                         f"got {config.npz_key!r}")
+                grid = data[config.npz_key]
+                for key, name in ((config.npz_x_key, "npz_x_key"), (config.npz_y_key, "npz_y_key")):
+                    if key and key not in data:
+                        raise FieldDataError(f"field.{name}: expected one of {', '.join(sorted(data))}, got {key!r}")
+                xs = np.asarray(data[config.npz_x_key], dtype=float) if config.npz_x_key else None
+                ys = np.asarray(data[config.npz_y_key], dtype=float) if config.npz_y_key else None
+        elif suffix in (".csv", ".txt"):
+            grid = np.loadtxt(path, delimiter=",", ndmin=2)
+        else:
+            raise FieldDataError(f"field.path: expected a .csv, .npy or .npz grid, got {path.name!r}")
+    except FieldDataError:
+        raise
+    except (ValueError, OSError, EOFError) as exc:
+        raise FieldDataError(f"field.path: could not read {path.name} as a numeric grid ({exc})") from None
+    grid = np.asarray(grid, dtype=float)
+    if grid.ndim != 2 or min(grid.shape) < 2:
+        raise FieldDataError(f"field.path: expected a 2-D grid of at least 2 x 2, got shape {grid.shape}")
+    _check_values(grid, f"field.path {path.name}")
+    for coords, size, axis in ((xs, grid.shape[1], "x"), (ys, grid.shape[0], "y")):
+        if coords is not None and (coords.shape != (size,) or np.any(np.diff(coords) <= 0)):
+            raise FieldDataError(f"field.npz_{axis}_key: expected {size} increasing coordinates, "
+                                 f"got shape {coords.shape}")
+    return grid, xs, ys
+
+
+def _raster(config: FieldConfig, path: Path, region: Region) -> Callable[[np.ndarray], np.ndarray]:
+    grid, xs, ys = load_raster(config, path)
+    if config.extent:
+        ex = config.extent
+    elif xs is not None and ys is not None:
+        ex = (float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1]))
+    else:
+        ex = region.bounds
+    xs = np.linspace(ex[0], ex[1], grid.shape[1]) if xs is None else xs
+    ys = np.linspace(ex[2], ex[3], grid.shape[0]) if ys is None else ys
+    interp = RegularGridInterpolator((ys, xs), grid, method="linear", bounds_error=False, fill_value=None)
+    extent = (ex[0], ex[1], ex[2], ex[3])
+    return lambda q: interp(_to_data(q, region, extent)[:, ::-1])
+
+
+def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
+    """(k, 3) x, y, value rows of a sample CSV with a header, after the ``select`` filters."""
+    if not path.is_file():
+        raise FieldDataError(f"field.path: expected an existing file, got {str(path)!r}")
+    filters = [item.split("=", 1) for item in config.select]
+    rows = []
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            reader = csv.DictReader(handle)
+            header = reader.fieldnames or []
+            for name in [*config.columns, *(f[0] for f in filters)]:
+                if name not in header:
+                    raise FieldDataError(f"field.columns: expected a column {name!r} in {path.name}, "
+                                         f"got columns {', '.join(header) or 'none'}")
+            for line, row in enumerate(reader, start=2):
+                if not all(_matches(row[col], want) for col, want in filters):
+                    continue
+                try:
+                    rows.append([float(row[c]) for c in config.columns])
+                except (TypeError, ValueError):
+                    raise FieldDataError(f"{path.name} line {line}: expected numbers in "
+                                         f"{', '.join(config.columns)}, got {[row[c] for c in config.columns]}") from None
+    except UnicodeDecodeError as exc:
+        raise FieldDataError(f"field.path: {path.name} is not UTF-8 text ({exc.reason})") from None
+    data = np.array(rows, dtype=float).reshape(-1, 3)
+    if len(data) < 3:
+        raise FieldDataError(f"field.select: expected at least 3 sample rows in {path.name}, got {len(data)}")
+    return _check_values(data, f"field.path {path.name}")
+
+
+def _matches(cell: str, want: str) -> bool:
+    if cell == want:
+        return True
+    try:
+        return float(cell) == float(want)
+    except ValueError:
+        return False
+
+
+def _samples(config: FieldConfig, path: Path, region: Region) -> Callable[[np.ndarray], np.ndarray]:
+    data = load_samples(config, path)
+    xy, v = data[:, :2], data[:, 2]
+    ex = config.extent or (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()),
+                           float(xy[:, 1].max()))
+    if ex[0] >= ex[1] or ex[2] >= ex[3]:
+        raise FieldDataError(f"field.path: samples in {path.name} span no area (extent {ex})")
+    linear = LinearNDInterpolator(xy, v)
+    nearest = NearestNDInterpolator(xy, v)
+    extent = (ex[0], ex[1], ex[2], ex[3])
+
+    def evaluate(q: np.ndarray) -> np.ndarray:
+        d = _to_data(q, region, extent)
+        out = linear(d)
+        missing = ~np.isfinite(out)
+        if np.any(missing):
+            out[missing] = nearest(d[missing])
+        return out
+
+    return evaluate

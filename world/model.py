@@ -1,0 +1,246 @@
+"""The world as a sans-IO model: integrator dynamics (eq 1), the sensor, the topology and ground truth.
+
+It holds the true positions and the latest command of each robot. Each tick it integrates the held
+commands, reads the sensor along each robot's segment, recomputes the Voronoi graph and hands out one
+observation per live robot. Both the lockstep runner and the world process drive this same class.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.core import PHASE_MODE
+from agents.estimator import trapezoid_weights
+from protocol.config import Scenario
+from protocol.messages import CommandMsg, Observation, RobotStateMsg
+from world.topology import voronoi_graph
+from world.truth import Truth, coverage_cost, reconstruction_errors, theorem_bound
+
+ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
+
+
+def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
+    """Start positions (n, 2): the configured list, or uniform in Q from the run's seed."""
+    region = truth.geometry.region
+    if scenario.robots.initial == "positions":
+        pts = np.array(scenario.robots.positions, dtype=float)
+        for i, p in enumerate(pts):
+            if not region.contains(p[None, :])[0]:
+                from protocol.errors import ConfigError
+                raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", list(p))
+        return pts
+    rng = np.random.default_rng([scenario.run.seed, 1])
+    xmin, xmax, ymin, ymax = region.bounds
+    out: list[np.ndarray] = []
+    while len(out) < scenario.robots.count:
+        p = rng.uniform([xmin, ymin], [xmax, ymax])
+        if region.contains(p[None, :], tol=0.0)[0]:
+            out.append(p)
+    return np.array(out)
+
+
+@dataclass
+class Sample:
+    """One ground-truth sample of the run (arrays are per robot, NaN where unknown)."""
+
+    t: float
+    tick: int
+    positions: np.ndarray  # (n, 2)
+    cost: float  # H under the true phi
+    cost_model: float  # H under K^T a, the one the Lyapunov function is exact for
+    lyapunov: float  # eq 18 with H under K^T a
+    centroid_error: np.ndarray  # (n,) |p_i - C_hat_i|
+    consensus: float  # max |a_i - a_j|
+    param_error: np.ndarray  # (n,) |a_hat_i - a|
+    bound: float  # right side of (17)
+    min_eig_sum: float  # min eig(sum Lambda_j)
+    errors: dict[str, np.ndarray]  # (n,) each: linf, l2, linf_opt, l2_opt
+    modes: np.ndarray  # (n,) int, -1 unknown
+    alive: np.ndarray  # (n,) bool
+
+    def as_dict(self) -> dict:
+        return {"t": self.t, "tick": self.tick, "positions": self.positions.tolist(), "cost": self.cost,
+                "cost_model": self.cost_model, "lyapunov": _finite_or_none(self.lyapunov),
+                "centroid_error": _list(self.centroid_error), "consensus": _finite_or_none(self.consensus),
+                "param_error": _list(self.param_error), "bound": _finite_or_none(self.bound),
+                "min_eig_sum": self.min_eig_sum, "errors": {k: _list(v) for k, v in self.errors.items()},
+                "modes": self.modes.tolist(), "alive": self.alive.tolist()}
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _list(a: np.ndarray) -> list:
+    return [float(v) if math.isfinite(v) else None for v in a]
+
+
+class WorldModel:
+    def __init__(self, scenario: Scenario, truth: Truth, positions: np.ndarray | None = None) -> None:
+        self.scenario = scenario
+        self.truth = truth
+        self.region = truth.geometry.region
+        self.basis = truth.geometry.basis
+        n = scenario.robots.count
+        self.n = n
+        self.dt = scenario.run.dt
+        self.positions = initial_positions(scenario, truth) if positions is None else np.array(positions, float)
+        self.velocities = np.zeros((n, 2))
+        self.command_time = np.full(n, -math.inf)
+        self.alive = np.ones(n, dtype=bool)
+        self.tick = 0
+        self.samples = [self._read_sensor(np.array([self.positions[i]]), i) for i in range(n)]
+        self.obs_seq = np.zeros(n, dtype=int)
+        self.latest: dict[int, RobotStateMsg] = {}
+        self.lambda_sum = n * scenario.estimator.lambda0 * np.eye(self.basis.m)
+        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+        self.converged_since: float | None = None
+        self.zeroed_commands = 0
+
+    @property
+    def t(self) -> float:
+        return self.tick * self.dt
+
+    # -- inputs
+
+    def on_command(self, msg: CommandMsg, *, now: float | None = None) -> None:
+        """Hold this velocity from now on; ``now`` is the world time it arrived (default: this tick)."""
+        if not self.alive[msg.robot]:
+            return
+        self.velocities[msg.robot] = msg.velocity
+        self.command_time[msg.robot] = self.t if now is None else now
+
+    def on_state(self, msg: RobotStateMsg) -> None:
+        if self.alive[msg.robot]:
+            previous = self.latest.get(msg.robot)
+            if previous is None or msg.seq > previous.seq:
+                self.latest[msg.robot] = msg
+
+    def drop_robot(self, robot: int) -> None:
+        """A robot's process died: it stops, leaves the topology, and the others carry on."""
+        self.alive[robot] = False
+        self.velocities[robot] = 0.0
+        self.latest.pop(robot, None)
+        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+
+    # -- the tick
+
+    def advance(self) -> None:
+        """Integrate eq 1 over one tick with the held commands, then read sensors and the topology."""
+        timeout = self.scenario.network.command_timeout
+        stale = (self.t - self.command_time) > timeout + 1e-9
+        stale &= np.any(self.velocities != 0.0, axis=1)
+        self.zeroed_commands += int(np.count_nonzero(stale & self.alive))
+        self.velocities[stale] = 0.0
+        old = self.positions.copy()
+        new = old + self.velocities * self.dt
+        k = self.scenario.sensor.samples_per_tick
+        fractions = np.arange(1, k + 1) / k
+        for i in range(self.n):
+            if not self.alive[i]:
+                new[i] = old[i]
+                continue
+            new[i] = self.region.clamp(new[i])
+            seg = old[i][None, :] + fractions[:, None] * (new[i] - old[i])[None, :]
+            self._accumulate(np.vstack([old[i][None, :], seg]))
+            self.samples[i] = self._read_sensor(seg, i)
+        self.positions = new
+        self.tick += 1
+        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+
+    def _read_sensor(self, points: np.ndarray, robot: int) -> np.ndarray:
+        values = self.truth.field(points)
+        noise = self.scenario.sensor.noise_std
+        if noise > 0:
+            rng = np.random.default_rng([self.scenario.run.seed, 2, self.tick, robot])
+            values = values + noise * rng.standard_normal(len(values))
+        return np.column_stack([points, values])
+
+    def _accumulate(self, path: np.ndarray) -> None:
+        """The world's own copy of sum_j Lambda_j, integrated the way the robots do (for bound 17)."""
+        w = trapezoid_weights(path)
+        if np.any(w > 0):
+            K = self.basis.evaluate(path)
+            self.lambda_sum += K.T @ (K * w[:, None])
+
+    def observations(self) -> list[Observation]:
+        out = []
+        for i in np.flatnonzero(self.alive):
+            out.append(Observation(robot=int(i), seq=int(self.obs_seq[i]), stamp=self.t, tick=self.tick,
+                                   position=self.positions[i].copy(), samples=self.samples[i],
+                                   neighbours=self.neighbours[i]))
+            self.obs_seq[i] += 1
+        return out
+
+    # -- ground truth
+
+    def converged(self) -> bool:
+        """Every live robot in cover, near its estimated centroid, parameters in consensus, for ``hold``."""
+        c = self.scenario.run.convergence
+        ids = [i for i in np.flatnonzero(self.alive)]
+        ok = len(ids) > 0 and all(i in self.latest for i in ids)
+        if ok:
+            states = [self.latest[i] for i in ids]
+            ok = all(s.phase == "cover" for s in states)
+            ok = ok and max(float(np.linalg.norm(s.position - s.centroid)) for s in states) < c.position_tol
+            ok = ok and _spread([s.a_hat for s in states]) < c.consensus_tol
+        if not ok:
+            self.converged_since = None
+            return False
+        if self.converged_since is None:
+            self.converged_since = self.t
+        return self.t - self.converged_since >= c.hold - 1e-9
+
+    def sample(self, *, with_errors: bool = True) -> Sample:
+        truth, n = self.truth, self.n
+        ids = np.flatnonzero(self.alive)
+        pos = self.positions[ids]
+        cost = coverage_cost(pos, truth.points, truth.weights) if len(ids) else math.nan
+        cost_model = coverage_cost(pos, truth.points, truth.model_weights) if len(ids) else math.nan
+        nan = np.full(n, math.nan)
+        centroid_error, param_error = nan.copy(), nan.copy()
+        modes = np.full(n, -1)
+        errors = {k: nan.copy() for k in ERROR_KEYS}
+        a_opt = truth.optimal.a
+        states = {i: self.latest[i] for i in ids if i in self.latest}
+        for i, s in states.items():
+            centroid_error[i] = float(np.linalg.norm(s.position - s.centroid))
+            param_error[i] = float(np.linalg.norm(s.a_hat - a_opt))
+            modes[i] = PHASE_MODE[s.phase]
+            if with_errors:
+                for k, v in reconstruction_errors(truth, s.a_hat).items():
+                    errors[k][i] = v
+        gain = self.scenario.estimator.adaptation_gain
+        lyapunov = math.nan
+        if len(states) == len(ids) and len(ids):
+            lyapunov = cost_model + 0.5 * sum(float(np.sum((s.a_hat - a_opt) ** 2)) for s in states.values()) / gain
+        min_eig = float(np.linalg.eigvalsh(self.lambda_sum)[0])
+        bound = math.nan
+        if states:
+            e = self.scenario.estimator
+            arr = lambda name: np.array([getattr(s, name) for s in states.values()])  # noqa: E731
+            bound = theorem_bound(arr("lam_max"), arr("lam_min"), arr("beta_norm"), min_eig,
+                                  phi_eps_max=self.phi_eps_max, lambda0=e.lambda0, a_max=e.a_max)
+        return Sample(t=self.t, tick=self.tick, positions=self.positions.copy(), cost=cost, cost_model=cost_model,
+                      lyapunov=lyapunov, centroid_error=centroid_error,
+                      consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
+                      param_error=param_error, bound=bound, min_eig_sum=min_eig, errors=errors, modes=modes,
+                      alive=self.alive.copy())
+
+    @property
+    def phi_eps_max(self) -> float:
+        configured = self.scenario.estimator.phi_eps_max
+        return self.truth.optimal.phi_eps_max if configured == "auto" else float(configured)
+
+
+def _spread(vectors: list[np.ndarray]) -> float:
+    """max_ij |a_i - a_j|."""
+    if len(vectors) < 2:
+        return 0.0
+    a = np.array(vectors)
+    sq = (a**2).sum(axis=1)
+    d2 = sq[:, None] + sq[None, :] - 2 * a @ a.T
+    return float(np.sqrt(max(0.0, d2.max())))

@@ -1,0 +1,286 @@
+"""Ground truth and theory: the cost (eq 2), the L-infinity-optimal parameters (eqs 5-6) by linear
+programming, the near-global optimum by weighted k-means, reconstruction errors and bound (17).
+
+The LP and k-means are slow (seconds) and depend only on the field, the basis and the grids, so
+their results are cached on disk, keyed by a hash of exactly those inputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
+from scipy.spatial import cKDTree
+
+from agents.basis import GaussianBasis
+from agents.core import Geometry, make_geometry
+from agents.geometry import Region
+from protocol.config import Scenario
+from world.fields import Field, build_field
+
+log = logging.getLogger(__name__)
+
+_LP_TRUNCATE = 1e-12  # basis entries below this fraction of the peak are dropped from the LP matrix
+_CACHE_VERSION = b"rac-truth-v1"
+
+
+def cache_dir(configured: str = "") -> Path:
+    if configured:
+        return Path(configured)
+    env = os.environ.get("RAC_CACHE_DIR")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rac"
+
+
+def grid_points(region: Region, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Midpoints of a resolution x resolution grid over Q's box: xs, ys, inside-Q mask, cell area."""
+    xmin, xmax, ymin, ymax = region.bounds
+    dx, dy = (xmax - xmin) / resolution, (ymax - ymin) / resolution
+    xs = xmin + dx * (np.arange(resolution) + 0.5)
+    ys = ymin + dy * (np.arange(resolution) + 0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    inside = region.contains(np.column_stack([gx.ravel(), gy.ravel()]), tol=1e-12).reshape(gx.shape)
+    return xs, ys, inside, dx * dy
+
+
+def sample_points(region: Region, resolution: int) -> np.ndarray:
+    """Grid nodes of Q's box (boundary included) that lie in Q, plus points along Q's edges: (P, 2).
+
+    The L-infinity error peaks on the boundary, near the lamps' corner: a grid of cell midpoints
+    misses it, and the LP's bound would then be exceeded between its points.
+    """
+    xmin, xmax, ymin, ymax = region.bounds
+    gx, gy = np.meshgrid(np.linspace(xmin, xmax, resolution + 1), np.linspace(ymin, ymax, resolution + 1))
+    nodes = np.column_stack([gx.ravel(), gy.ravel()])
+    nodes = nodes[region.contains(nodes, tol=1e-12)]
+    step = min(xmax - xmin, ymax - ymin) / resolution
+    edges = []
+    v = region.vertices
+    for k in range(len(v)):
+        a, b = v[k], v[(k + 1) % len(v)]
+        count = max(1, math.ceil(np.linalg.norm(b - a) / step))
+        t = np.arange(count)[:, None] / count
+        edges.append(a + t * (b - a))
+    pts = np.vstack([nodes, *edges])
+    return np.unique(np.round(pts, 12), axis=0)
+
+
+def basis_on_grid(basis: GaussianBasis, a: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    return basis.on_grid(a, basis.factor_x(xs), basis.factor_y(ys))
+
+
+# ----------------------------------------------------------------------------- the LP of eq 5
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    a: np.ndarray  # (m,) the L-infinity-optimal parameters
+    eps_lp: float  # max |K^T a - phi| on the LP's points (the LP's objective)
+    eps_verified: float  # max |K^T a - phi| on the finer verification points
+    l2: float  # L2 norm of K^T a - phi over Q (midpoint rule on the verification grid)
+    linf: float  # = eps_verified
+
+    @property
+    def phi_eps_max(self) -> float:
+        """The bound the robots are given: the larger of the LP's value and the verified one."""
+        return max(self.eps_lp, self.eps_verified)
+
+
+def solve_linf_lp(basis: GaussianBasis, field: Field, region: Region, *, a_min: float, a_max: float,
+                  resolution: int) -> tuple[np.ndarray, float]:
+    """min_a max_q |K(q)^T a - phi(q)| over the grid, a in [a_min, a_max]^m, with HiGHS."""
+    pts = sample_points(region, resolution)
+    K = basis.evaluate(pts)
+    K[K < _LP_TRUNCATE * basis.scale] = 0.0
+    Ks = sp.csr_matrix(K)
+    phi = field(pts)
+    ones = sp.csr_matrix(np.ones((len(pts), 1)))
+    # variables [a (m), t]; K a - t <= phi and -K a - t <= -phi
+    A = sp.vstack([sp.hstack([Ks, -ones]), sp.hstack([-Ks, -ones])], format="csr")
+    b = np.concatenate([phi, -phi])
+    c = np.zeros(basis.m + 1)
+    c[-1] = 1.0
+    bounds = [(a_min, a_max)] * basis.m + [(0.0, None)]
+    res = linprog(c, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+    if res.status != 0:
+        raise RuntimeError(f"the L-infinity LP failed: {res.message}")
+    a = np.clip(res.x[:-1], a_min, a_max)
+    eps = float(np.max(np.abs(Ks @ a - phi)))
+    return a, eps
+
+
+def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reconstruction:
+    e, t = scenario.estimator, scenario.truth
+    region, basis = geometry.region, geometry.basis
+    lp_pts = sample_points(region, t.lp_resolution)
+    key = _hash(b"lp", basis.cx, basis.cy, np.array([basis.sigma, e.a_min, e.a_max, t.lp_resolution]),
+                region.vertices, lp_pts, field(lp_pts))
+    path = cache_dir(t.cache_dir) / f"lp-{key}.npz"
+    cached = _load_cache(path)
+    if cached is not None:
+        a, eps_lp = cached["a"], float(cached["eps"])
+    else:
+        log.info("solving the L-infinity LP on a %d^2 grid (cached afterwards in %s)", t.lp_resolution, path.parent)
+        a, eps_lp = solve_linf_lp(basis, field, region, a_min=e.a_min, a_max=e.a_max, resolution=t.lp_resolution)
+        _save_cache(path, a=a, eps=np.array(eps_lp))
+    check = sample_points(region, t.verify_resolution)
+    linf = float(np.max(np.abs(basis.value(check, a) - field(check))))
+    xs, ys, inside, area = grid_points(region, t.verify_resolution)
+    err = (basis_on_grid(basis, a, xs, ys) - field.on_grid(xs, ys))[inside]
+    l2 = float(np.sqrt(np.sum(err**2) * area))
+    return Reconstruction(a=a, eps_lp=eps_lp, eps_verified=linf, l2=l2, linf=linf)
+
+
+# ----------------------------------------------------------------------------- cost and k-means
+
+
+def coverage_cost(positions: np.ndarray, points: np.ndarray, weights: np.ndarray) -> float:
+    """H(P) of eq 2 by the midpoint rule: sum_q 1/2 |q - p_nearest|^2 phi(q) dA (weights = phi dA)."""
+    d, _ = cKDTree(positions).query(points)
+    return float(0.5 * np.sum(weights * d**2))
+
+
+def weighted_kmeans(points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0,
+                    max_iter: int = 300) -> tuple[np.ndarray, float]:
+    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost)."""
+    rng = np.random.default_rng(seed)
+    best_cost, best = math.inf, points[:k]
+    p = weights / weights.sum()
+    for _ in range(restarts):
+        centres = _kmeans_pp(points, p, k, rng)
+        labels = None
+        for _ in range(max_iter):
+            _, new = cKDTree(centres).query(points)
+            if labels is not None and np.array_equal(new, labels):
+                break
+            labels = new
+            mass = np.bincount(labels, weights=weights, minlength=k)
+            for axis in range(2):
+                moment = np.bincount(labels, weights=weights * points[:, axis], minlength=k)
+                centres[:, axis] = np.where(mass > 0, moment / np.maximum(mass, 1e-300), centres[:, axis])
+        cost = coverage_cost(centres, points, weights)
+        if cost < best_cost:
+            best_cost, best = cost, centres.copy()
+    return best, best_cost
+
+
+def _kmeans_pp(points: np.ndarray, p: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    centres = [points[rng.choice(len(points), p=p)]]
+    d2 = ((points - centres[0]) ** 2).sum(axis=1)
+    for _ in range(1, k):
+        w = p * d2
+        total = w.sum()
+        idx = rng.choice(len(points), p=w / total) if total > 0 else rng.integers(len(points))
+        centres.append(points[idx])
+        d2 = np.minimum(d2, ((points - points[idx]) ** 2).sum(axis=1))
+    return np.array(centres, dtype=float)
+
+
+# ----------------------------------------------------------------------------- everything a run needs
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    """What the world knows and the robots do not, on the integration grid."""
+
+    field: Field
+    geometry: Geometry
+    phi_grid: np.ndarray  # (Ny, Nx) true phi
+    model_grid: np.ndarray  # (Ny, Nx) K^T a with the optimal a
+    points: np.ndarray  # (P, 2) grid points inside Q
+    inside: np.ndarray  # (Ny, Nx)
+    weights: np.ndarray  # (P,) phi dA at ``points``
+    model_weights: np.ndarray  # (P,) K^T a dA
+    optimal: Reconstruction
+    kmeans_centres: np.ndarray
+    kmeans_cost: float
+
+    @property
+    def cell_area(self) -> float:
+        return self.geometry.grid.cell_area
+
+
+def compute_truth(scenario: Scenario, *, base_dir: Path | None = None, geometry: Geometry | None = None,
+                  with_kmeans: bool = True) -> Truth:
+    geometry = geometry or make_geometry(scenario)
+    field = build_field(scenario.field, geometry.region, base_dir=base_dir)
+    grid = geometry.grid
+    phi_grid = field.on_grid(grid.xs, grid.ys)
+    optimal = reconstruction(scenario, field, geometry)
+    model_grid = basis_on_grid(geometry.basis, optimal.a, grid.xs, grid.ys)
+    inside = grid.inside
+    points = grid.points[inside.ravel()]
+    weights = phi_grid[inside] * grid.cell_area
+    centres, kcost = np.zeros((0, 2)), math.nan
+    if with_kmeans:
+        centres, kcost = cached_kmeans(scenario, points, weights)
+    return Truth(field=field, geometry=geometry, phi_grid=phi_grid, model_grid=model_grid, points=points,
+                 inside=inside, weights=weights, model_weights=model_grid[inside] * grid.cell_area,
+                 optimal=optimal, kmeans_centres=centres, kmeans_cost=kcost)
+
+
+def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
+    n, restarts = scenario.robots.count, scenario.truth.kmeans_restarts
+    key = _hash(b"kmeans", points, weights, np.array([n, restarts]))
+    path = cache_dir(scenario.truth.cache_dir) / f"kmeans-{key}.npz"
+    cached = _load_cache(path)
+    if cached is not None:
+        return cached["centres"], float(cached["cost"])
+    log.info("weighted k-means, %d restarts (cached afterwards)", restarts)
+    centres, cost = weighted_kmeans(points, weights, n, restarts=restarts)
+    _save_cache(path, centres=centres, cost=np.array(cost))
+    return centres, cost
+
+
+def _hash(*parts: bytes | np.ndarray) -> str:
+    h = hashlib.sha256(_CACHE_VERSION)
+    for part in parts:
+        h.update(part if isinstance(part, bytes) else np.ascontiguousarray(part, dtype=float).tobytes())
+    return h.hexdigest()[:20]
+
+
+def _load_cache(path: Path) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data}
+    except (OSError, ValueError, EOFError):
+        return None  # missing or damaged: recompute
+
+
+def _save_cache(path: Path, **arrays: np.ndarray) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.warning("could not cache %s: %s", path, exc)
+
+
+# ----------------------------------------------------------------------------- per-sample metrics
+
+
+def reconstruction_errors(truth: Truth, a_hat: np.ndarray) -> dict[str, float]:
+    """L-infinity and L2 of phi_hat - phi and of phi_hat - K^T a over Q, on the integration grid."""
+    g = truth.geometry.grid
+    phi_hat = truth.geometry.basis.on_grid(a_hat, g.gx, g.gy)[truth.inside]
+    e_true = phi_hat - truth.phi_grid[truth.inside]
+    e_opt = phi_hat - truth.model_grid[truth.inside]
+    area = g.cell_area
+    return {"linf": float(np.max(np.abs(e_true))), "l2": float(np.sqrt(np.sum(e_true**2) * area)),
+            "linf_opt": float(np.max(np.abs(e_opt))), "l2_opt": float(np.sqrt(np.sum(e_opt**2) * area))}
+
+
+def theorem_bound(lam_max: np.ndarray, lam_min: np.ndarray, beta_norm: np.ndarray, min_eig_sum: float, *,
+                  phi_eps_max: float, lambda0: float, a_max: float) -> float:
+    """Right side of (17) from each robot's |Lambda^1/2|^2, lambda_min and |Lambda^-1/2 beta| (n,)."""
+    numer = np.sum(2.0 * np.sqrt(lam_max) * (beta_norm * phi_eps_max + lambda0 * a_max / np.sqrt(lam_min)))
+    return float(numer / min_eig_sum) if min_eig_sum > 0 else math.inf
