@@ -62,6 +62,7 @@ class RobotParams:
     v_max: float
     eps_partition: float
     tdma_period: float
+    tdma_offset: float
     dt: float  # nominal control period, used to arrive exactly at tour waypoints
     tour_centres: np.ndarray  # (c, 2) the basis centres inside Q, the ones a tour can visit
     known_field: np.ndarray | None = None  # clairvoyant only: true phi on the integration grid
@@ -84,7 +85,7 @@ def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry:
             dead_zone=(algorithm == "robust" and e.dead_zone == "verbatim"), phi_eps_max=phi_eps_max,
             courant=e.substep_courant, max_substeps=e.max_substeps),
         gain=scenario.control.gain, v_max=scenario.control.v_max, eps_partition=scenario.control.eps_partition,
-        tdma_period=scenario.control.tdma_period, dt=scenario.run.dt, tour_centres=centres,
+        tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt, tour_centres=centres,
         known_field=known_field)
 
 
@@ -117,7 +118,8 @@ def initial_state(params: RobotParams) -> RobotState:
     start_phase = "partition" if params.algorithm == "robust" else "cover"
     return RobotState(a_hat=np.full(m, params.estimator.a_min),
                       info=est.initial_information(m, params.estimator.lambda0),
-                      flood=initial_flood(params.robot, params.n, params.tdma_period, PHASE_MODE[start_phase]),
+                      flood=initial_flood(params.robot, params.n, params.tdma_period, PHASE_MODE[start_phase],
+                                          offset=params.tdma_offset),
                       phase=start_phase)
 
 
@@ -289,6 +291,12 @@ def on_timer(params: RobotParams, state: RobotState, now: float) -> tuple[RobotS
     seq, seqs = _next_seq(state, FloodMsg.KIND)
     msg = FloodMsg(robot=params.robot, seq=seq, stamp=now, modes=state.flood.modes)
     return replace(state, flood=mark_broadcast(state.flood, now), seq=seqs), [msg]
+
+
+def event(params: RobotParams, state: RobotState, name: str, data: dict, now: float) -> tuple[RobotState, EventMsg]:
+    """An event for the log (e.g. a rejected message), numbered in the robot's event sequence."""
+    seq, seqs = _next_seq(state, EventMsg.KIND)
+    return replace(state, seq=seqs), EventMsg(robot=params.robot, seq=seq, stamp=now, event=name, data=data)
 
 
 def next_deadline(params: RobotParams, state: RobotState, now: float) -> float:

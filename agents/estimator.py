@@ -24,11 +24,13 @@ _EIG_RTOL = 1e-8
 # Lambda changes little per tick, so warm-started iterations track its extreme eigenvalues cheaply.
 # They cannot see a different eigenvector overtake the tracked one (its component may have decayed to
 # nothing), so the extremes and their vectors come from LAPACK (dsyevr) every _EXACT_EVERY updates, and
-# whenever trace(Lambda) has grown by _EXACT_GROWTH since the last exact solve (early in a tour).
+# whenever trace(Lambda) has grown by _EXACT_GROWTH since the last exact solve (early in a tour), but
+# at most every _EXACT_SPACING updates.
 _POWER_ITER_PER_STEP = 8  # at most; usually one or two meet the tolerance
 _INVERSE_ITER_PER_STEP = 1  # each costs two triangular solves
 _EXACT_EVERY = 20
 _EXACT_GROWTH = 1.1
+_EXACT_SPACING = 5  # growth triggers an exact solve at most this often (at first the trace doubles per tick)
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,7 @@ def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.nd
     chol = cholesky(Lambda)
     since, trace_at = info.since_exact + 1, info.trace_at_exact
     trace = float(np.trace(Lambda))
-    if since >= _EXACT_EVERY or trace > _EXACT_GROWTH * trace_at:
+    if since >= _EXACT_EVERY or (since >= _EXACT_SPACING and trace > _EXACT_GROWTH * trace_at):
         (lam_min, lam_max), (v_min, v_max) = exact_extremes(Lambda)
         since, trace_at = 0, trace
     else:

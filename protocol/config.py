@@ -132,6 +132,8 @@ class ControlConfig:
     v_max: float = param(0.2, "speed limit in partition and tour driving (cover is unsaturated)", gt=0)
     eps_partition: float = param(0.01, "partition ends within this distance of the centres' mean", gt=0)
     tdma_period: float = param(0.5, "Algorithm 2 period T, split into n slots", gt=0)
+    tdma_offset: float = param(0.5, "where in its slot a robot broadcasts (fraction of the slot); the rest "
+                                    "is guard time against clock skew", ge=0, lt=1)
 
 
 @dataclass(frozen=True)

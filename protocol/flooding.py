@@ -2,7 +2,8 @@
 
 Robot i keeps a tuple of mode estimates, merges every tuple it hears by element-wise max
 (partition < explore < cover), and broadcasts its tuple once per period T, in its own slot
-``[k T + i T / n, k T + (i + 1) T / n)`` measured by its own clock.
+``[k T + i T / n, k T + (i + 1) T / n)`` measured by its own clock, at ``offset`` (a fraction of the
+slot, default its middle) into it: the rest of the slot is guard time against clock skew.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class FloodState:
     period: float
     modes: tuple[int, ...]
     last_period: int = -1  # the period index of our latest broadcast
+    offset: float = 0.5  # where in our slot we broadcast, as a fraction of the slot
 
     @property
     def slot_length(self) -> float:
@@ -38,8 +40,9 @@ class FloodState:
         return min(self.modes) >= mode
 
 
-def initial_flood(robot: int, n: int, period: float, mode: Mode = Mode.PARTITION) -> FloodState:
-    return FloodState(robot=robot, n=n, period=period, modes=(int(mode),) * n)
+def initial_flood(robot: int, n: int, period: float, mode: Mode = Mode.PARTITION, *,
+                  offset: float = 0.5) -> FloodState:
+    return FloodState(robot=robot, n=n, period=period, modes=(int(mode),) * n, offset=offset)
 
 
 def merge(state: FloodState, heard: tuple[int, ...]) -> FloodState:
@@ -64,6 +67,10 @@ def slot_start(state: FloodState, period_index: int) -> float:
     return period_index * state.period + state.robot * state.slot_length
 
 
+def broadcast_time(state: FloodState, period_index: int) -> float:
+    return slot_start(state, period_index) + state.offset * state.slot_length
+
+
 def current_period(state: FloodState, now: float) -> int:
     return math.floor(now / state.period + _EPS)
 
@@ -78,9 +85,14 @@ def in_own_slot(state: FloodState, now: float) -> bool:
     return current_slot(state, now) == state.robot
 
 
+def _past_offset(state: FloodState, now: float) -> bool:
+    start = slot_start(state, current_period(state, now))
+    return now >= start + state.offset * state.slot_length - _EPS * state.period
+
+
 def broadcast_due(state: FloodState, now: float) -> bool:
-    """True inside our slot of a period in which we have not yet broadcast."""
-    return in_own_slot(state, now) and current_period(state, now) > state.last_period
+    """True in our slot, from its broadcast point on, of a period in which we have not yet broadcast."""
+    return in_own_slot(state, now) and _past_offset(state, now) and current_period(state, now) > state.last_period
 
 
 def mark_broadcast(state: FloodState, now: float) -> FloodState:
@@ -94,4 +106,4 @@ def next_broadcast_time(state: FloodState, now: float) -> float:
     k = current_period(state, now)
     if k <= state.last_period or current_slot(state, now) > state.robot:
         k = max(k, state.last_period) + 1  # our slot of this period is used or over
-    return max(now, slot_start(state, k))
+    return max(now, broadcast_time(state, k))

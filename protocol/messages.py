@@ -7,6 +7,8 @@ violation raises :class:`WireError` with a message saying what was wrong.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import math
 from dataclasses import dataclass, field
@@ -79,6 +81,23 @@ class _Reader:
             raise WireError(f"{self.kind}.{key}: expected a list of {length} numbers, got {got}")
         return np.array([_finite(x, f"{self.kind}.{key}[{i}]") for i, x in enumerate(v)], dtype=float)
 
+    def f64(self, key: str, length: int) -> np.ndarray:
+        """A float64 vector sent as base64 of its little-endian bytes (exact, and 10x cheaper than a list)."""
+        v = self._get(key)
+        if not isinstance(v, str):
+            raise WireError(f"{self.kind}.{key}: expected a base64 string of {length} float64, got {type(v).__name__}")
+        try:
+            raw = base64.b64decode(v, validate=True)
+        except (binascii.Error, ValueError):
+            raise WireError(f"{self.kind}.{key}: not valid base64") from None
+        if len(raw) != 8 * length:
+            raise WireError(f"{self.kind}.{key}: expected {length} float64 ({8 * length} bytes), got {len(raw)} bytes")
+        out = np.frombuffer(raw, dtype="<f8").astype(float)
+        if not np.all(np.isfinite(out)):
+            raise WireError(f"{self.kind}.{key}: expected finite numbers, got {int(np.sum(~np.isfinite(out)))} "
+                            "NaN or infinite")
+        return out
+
     def ids(self, key: str, n: int) -> tuple[int, ...]:
         v = self._get(key)
         if not isinstance(v, list) or len(v) > n:
@@ -98,6 +117,10 @@ def _finite(x: Any, where: str) -> float:
     if not math.isfinite(x):
         raise WireError(f"{where}: expected a finite number, got {x}")
     return x
+
+
+def encode_f64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, dtype="<f8").tobytes()).decode("ascii")
 
 
 def _load(kind: str, payload: bytes, limits: Limits) -> _Reader:
@@ -152,7 +175,7 @@ class RobotStateMsg:
     stamp: float  # the robot's own clock
     tick: int  # the observation this state answers
     position: np.ndarray  # (2,)
-    a_hat: np.ndarray  # (m,)
+    a_hat: np.ndarray  # (m,), on the wire as base64 of little-endian float64
     mode: int
     phase: str
     used: tuple[int, ...]  # neighbours whose states entered this step
@@ -164,7 +187,7 @@ class RobotStateMsg:
 
     def encode(self) -> bytes:
         return _dumps({"robot": self.robot, "seq": self.seq, "stamp": self.stamp, "tick": self.tick,
-                       "position": self.position.tolist(), "a_hat": self.a_hat.tolist(),
+                       "position": self.position.tolist(), "a_hat": encode_f64(self.a_hat),
                        "mode": self.mode, "phase": self.phase, "used": list(self.used),
                        "centroid": self.centroid.tolist(), "lam_max": self.lam_max,
                        "lam_min": self.lam_min, "beta_norm": self.beta_norm, "mass": self.mass})
@@ -173,7 +196,7 @@ class RobotStateMsg:
     def decode(cls, payload: bytes, limits: Limits) -> RobotStateMsg:
         r = _load(cls.KIND, payload, limits)
         return cls(robot=r.int("robot", 0, limits.n - 1), seq=r.int("seq", 0), stamp=r.float("stamp"),
-                   tick=r.int("tick", 0), position=r.vector("position", 2), a_hat=r.vector("a_hat", limits.m),
+                   tick=r.int("tick", 0), position=r.vector("position", 2), a_hat=r.f64("a_hat", limits.m),
                    mode=r.int("mode", 0, 2), phase=r.str("phase", PHASES), used=r.ids("used", limits.n),
                    centroid=r.vector("centroid", 2), lam_max=r.float("lam_max"), lam_min=r.float("lam_min"),
                    beta_norm=r.float("beta_norm"), mass=r.float("mass"))

@@ -24,17 +24,18 @@ def test_merge_is_elementwise_max_and_modes_only_move_forward():
 
 @settings(max_examples=500, deadline=None)
 @given(n=st.integers(1, 80), robot_frac=st.floats(0, 0.999), period=st.sampled_from([0.05, 0.3, 0.4, 0.5, 1 / 3, 2.0]),
+       offset=st.sampled_from([0.0, 0.25, 0.5, 0.9]),
        last=st.integers(-1, 40), now=st.floats(0, 30))
-def test_next_broadcast_time_is_due_and_never_in_the_past(n, robot_frac, period, last, now):
-    s = replace(initial_flood(int(robot_frac * n), n, period), last_period=last)
+def test_next_broadcast_time_is_due_and_never_in_the_past(n, robot_frac, period, offset, last, now):
+    s = replace(initial_flood(int(robot_frac * n), n, period, offset=offset), last_period=last)
     t = next_broadcast_time(s, now)
     assert t >= now
     assert broadcast_due(s, t)
     assert current_slot(s, t) == s.robot
 
 
-def test_one_broadcast_per_period_in_own_slot():
-    s = initial_flood(2, 5, 0.5)  # slots of 0.1 s: robot 2 owns [0.2, 0.3) of each period
+def test_one_broadcast_per_period_in_own_slot_from_its_offset_on():
+    s = initial_flood(2, 5, 0.5, offset=0.4)  # slots of 0.1 s: robot 2 owns [0.2, 0.3), sends from 0.24
     times = []
     for k in range(1000):
         now = k * 0.001 * 3
@@ -43,7 +44,7 @@ def test_one_broadcast_per_period_in_own_slot():
             s = mark_broadcast(s, now)
     assert len(times) == 6  # periods 0..5 within 3 s
     for t in times:
-        assert 0.2 - 1e-9 <= t % 0.5 < 0.3
+        assert 0.24 - 1e-9 <= t % 0.5 < 0.3
 
 
 def flood_until_all_explore(adj: list[set[int]], switch_times: np.ndarray, period: float) -> np.ndarray:
@@ -54,8 +55,8 @@ def flood_until_all_explore(adj: list[set[int]], switch_times: np.ndarray, perio
     slot = period / n
     t = 0.0
     step = 0
-    while np.isinf(done).any() and t < 1000:
-        t = step * slot
+    while np.isinf(done).any() and t < 100 * n * period:
+        t = (step + states[0].offset) * slot  # each robot's broadcast point, mid-slot
         i = step % n
         step += 1
         for j in range(n):  # robots whose switch time has passed raise their own entry
@@ -113,12 +114,14 @@ def test_all_explore_is_reached_within_the_diameter_bound(n, seed):
 
 def test_flood_against_the_slot_order_takes_a_period_per_hop():
     """A path 0-1-...-5 whose last robot switches last: each hop waits for the next robot's slot, which in
-    this numbering comes one period later, so robot 0 learns at 4 + 1/6 periods (diameter 5)."""
+    this numbering comes one period later, so robot 0 learns at 4 + 1/6 periods (diameter 5), plus half a
+    slot: robots broadcast mid-slot."""
     n = 6
     adj = [{j for j in (i - 1, i + 1) if 0 <= j < n} for i in range(n)]
     switch = np.zeros(n)
     switch[n - 1] = 0.01
     done = flood_until_all_explore(adj, switch, 1.0)
-    assert done[0] == pytest.approx(4 + 1 / 6)
-    assert done[n - 1] == pytest.approx(4 / 6)  # the others' entries reach it with robot 4's first broadcast
+    half = 0.5 / 6
+    assert done[0] == pytest.approx(4 + 1 / 6 + half)
+    assert done[n - 1] == pytest.approx(4 / 6 + half)  # the others' entries reach it with robot 4's first broadcast
     assert done.max() - switch.max() <= graph_diameter(adj) * 1.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protocol.errors import WireError
-from protocol.messages import CommandMsg, EventMsg, FloodMsg, Limits, Observation, RobotStateMsg
+from protocol.messages import CommandMsg, EventMsg, FloodMsg, Limits, Observation, RobotStateMsg, encode_f64
 
 LIMITS = Limits(n=5, m=4)
 
@@ -54,8 +54,11 @@ def patched(**changes) -> bytes:
     (patched(seq=1.5), "state.seq: expected an integer, got float"),
     (patched(stamp="now"), "state.stamp: expected a number, got str"),
     (patched(position=[0.1]), "state.position: expected a list of 2 numbers, got a list of 1"),
-    (patched(a_hat=[0.1, 0.2, 0.3, "x"]), "state.a_hat[3]: expected a number, got str"),
-    (patched(a_hat=[0.1] * 5), "state.a_hat: expected a list of 4 numbers, got a list of 5"),
+    (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "state.a_hat: expected a base64 string of 4 float64, got list"),
+    (patched(a_hat="not base64!"), "state.a_hat: not valid base64"),
+    (patched(a_hat=encode_f64(np.zeros(5))), "state.a_hat: expected 4 float64 (32 bytes), got 40 bytes"),
+    (patched(a_hat=encode_f64(np.array([0.1, np.nan, 0.2, np.inf]))),
+     "state.a_hat: expected finite numbers, got 2 NaN or infinite"),
     (patched(mode=3), "state.mode: expected an integer in [0, 2], got 3"),
     (patched(phase="dancing"), "state.phase: expected one of partition, stopped, wait, tour, cover"),
     (patched(used=[1, 7]), "state.used[1]: expected a robot id in [0, 5), got 7"),
@@ -77,9 +80,9 @@ def test_deep_nesting_is_rejected():
         RobotStateMsg.decode(deep, limits)
 
 
-def test_nan_in_an_array_is_rejected():
-    payload = state().encode().replace(b'"a_hat":[0.0', b'"a_hat":[NaN')
-    with pytest.raises(WireError, match=r"state.a_hat\[0\]: expected a finite number"):
+def test_nan_in_a_list_is_rejected():
+    payload = state().encode().replace(b'"position":[0.1', b'"position":[NaN')
+    with pytest.raises(WireError, match=r"state.position\[0\]: expected a finite number"):
         RobotStateMsg.decode(payload, LIMITS)
 
 

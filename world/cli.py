@@ -15,13 +15,9 @@ import sys
 import time
 from pathlib import Path
 
+from protocol.lifecycle import configure_logging, pin_blas
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-
-
-def _pin_blas() -> None:
-    """One BLAS thread per process: many processes share two cores (see DESIGN's numerics facts)."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -61,6 +57,22 @@ def cmd_config(args: argparse.Namespace) -> int:
 
     sys.stdout.write(scenario_to_toml(_load(args), with_docs=not args.bare))
     return EXIT_OK
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from world.launcher import Launcher, print_report
+
+    scenario = _load(args)
+    launcher = Launcher(scenario, logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
+    report = launcher.run()
+    print_report(report)
+    return report.exit_code
+
+
+def _exec_module(module: str, argv: list[str]) -> int:
+    """Become ``python -m module argv``: the process's own entry point, with nothing of ours around it."""
+    os.execv(sys.executable, [sys.executable, "-m", module, *argv])
+    return EXIT_FAILED  # not reached
 
 
 def cmd_lockstep(args: argparse.Namespace) -> int:
@@ -123,6 +135,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bare", action="store_true", help="without the comments")
     p.set_defaults(func=cmd_config)
 
+    p = sub.add_parser("run", help="the main job: one process per robot, a world, a recorder, a router")
+    _scenario_args(p)
+    p.add_argument("--logs", default="logs", help="where the MCAP log and process logs go (default logs/)")
+    p.add_argument("--run-id", help="run id (default: time and a random suffix)")
+    p.set_defaults(func=cmd_run)
+
+    for name, module, text in (("robot", "agents", "one robot process (python -m agents)"),
+                               ("world", "world.process", "the world process of a run"),
+                               ("recorder", "world.recorder", "the recorder of a run"),
+                               ("router", "world.router", "a loopback Zenoh router")):
+        p = sub.add_parser(name, help=text, add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=lambda a, m=module: _exec_module(m, a.rest))
+
     p = sub.add_parser("lockstep", help="run a scenario in one process, in simulated time")
     _scenario_args(p)
     p.set_defaults(func=cmd_lockstep)
@@ -142,12 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _pin_blas()
+    pin_blas()
     from protocol.errors import ConfigError, FieldDataError, LogReadError
 
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging("rac", verbose=args.verbose)
     try:
         return args.func(args)
     except (ConfigError, FieldDataError, LogReadError) as exc:

@@ -17,7 +17,7 @@ from agents.estimator import trapezoid_weights
 from protocol.config import Scenario
 from protocol.messages import CommandMsg, Observation, RobotStateMsg
 from world.topology import voronoi_graph
-from world.truth import Truth, coverage_cost, reconstruction_errors, theorem_bound
+from world.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
 
@@ -198,8 +198,8 @@ class WorldModel:
         truth, n = self.truth, self.n
         ids = np.flatnonzero(self.alive)
         pos = self.positions[ids]
-        cost = coverage_cost(pos, truth.points, truth.weights) if len(ids) else math.nan
-        cost_model = coverage_cost(pos, truth.points, truth.model_weights) if len(ids) else math.nan
+        cost, cost_model = (coverage_costs(pos, truth.points, truth.weights, truth.model_weights) if len(ids)
+                            else (math.nan, math.nan))
         nan = np.full(n, math.nan)
         centroid_error, param_error = nan.copy(), nan.copy()
         modes = np.full(n, -1)

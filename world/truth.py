@@ -144,8 +144,14 @@ def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reco
 
 def coverage_cost(positions: np.ndarray, points: np.ndarray, weights: np.ndarray) -> float:
     """H(P) of eq 2 by the midpoint rule: sum_q 1/2 |q - p_nearest|^2 phi(q) dA (weights = phi dA)."""
+    return coverage_costs(positions, points, weights)[0]
+
+
+def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarray) -> list[float]:
+    """H(P) under several densities at once (one nearest-robot search)."""
     d, _ = cKDTree(positions).query(points)
-    return float(0.5 * np.sum(weights * d**2))
+    d2 = 0.5 * d**2
+    return [float(w @ d2) for w in weights]
 
 
 def weighted_kmeans(points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0,

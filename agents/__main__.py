@@ -1,0 +1,83 @@
+"""A robot process: ``python -m agents --connect tcp/127.0.0.1:PORT --run-id ID --robot I``.
+
+It asks the world for the resolved scenario (or reads ``--scenario``), then runs the asyncio agent
+around the same sans-IO core the lockstep runner uses.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from protocol.lifecycle import pin_blas
+
+pin_blas()  # before numpy is imported
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import logging  # noqa: E402
+import tomllib  # noqa: E402
+
+log = logging.getLogger("agents")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agents", description="One robot of a run.")
+    p.add_argument("--connect", required=True, help="router endpoint (tcp/127.0.0.1:PORT or unixsock-stream/PATH)")
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--robot", type=int, required=True, help="this robot's id, 0 .. n-1")
+    p.add_argument("--scenario", help="resolved scenario TOML (default: ask the world)")
+    p.add_argument("--scenario-timeout", type=float, default=60.0)
+    p.add_argument("--parent-pid", type=int, help="stop when this process (the launcher) dies")
+    args = p.parse_args(argv)
+
+    from protocol.lifecycle import configure_logging
+
+    configure_logging(f"robot{args.robot}")
+    from agents.core import make_params
+    from agents.runtime import RobotAgent
+    from protocol.config import load_scenario, scenario_from_dict
+    from protocol.errors import ConfigError
+    from protocol.keys import Keys
+    from protocol.transport import fetch_when_served
+    from protocol.zenoh_transport import ZenohTransport, check_endpoint
+
+    try:
+        check_endpoint(args.connect, what="--connect")
+        keys = Keys(args.run_id)
+    except (ConfigError, ValueError) as exc:
+        print(f"robot: error: {exc}", file=sys.stderr)
+        return 2
+    transport = ZenohTransport(args.connect)
+    try:
+        if args.scenario:
+            scenario = load_scenario(args.scenario)
+        else:
+            reply = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
+            if reply is None:
+                print(f"robot {args.robot}: error: no scenario on {keys.scenario} within {args.scenario_timeout} s",
+                      file=sys.stderr)
+                return 1
+            scenario = scenario_from_dict(tomllib.loads(reply.decode()))
+        if not 0 <= args.robot < scenario.robots.count:
+            raise ConfigError("--robot", f"an id in [0, {scenario.robots.count})", args.robot)
+        eps = scenario.estimator.phi_eps_max
+        if not isinstance(eps, float):
+            raise ConfigError("estimator.phi_eps_max", "a number (the world resolves 'auto')", eps)
+        if scenario.run.algorithm == "clairvoyant":
+            raise ConfigError("run.algorithm", "robust or standard (a clairvoyant robot would need the truth)",
+                              scenario.run.algorithm)
+        params = make_params(scenario, args.robot, eps)
+        agent = RobotAgent(params, transport, keys, parent_pid=args.parent_pid)
+        asyncio.run(agent.run())
+    except ConfigError as exc:
+        print(f"robot {args.robot}: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    from protocol.lifecycle import run_main
+
+    sys.exit(run_main(main, "robot"))

@@ -1,0 +1,201 @@
+"""The Zenoh transport, and the only place Zenoh configurations are made.
+
+Loopback only, always: every configuration disables multicast and gossip scouting and listens or
+connects only on 127.0.0.1 or a unix socket; anything else is refused. The topology is one router-mode
+process with every robot, the world and the recorder as clients (measured: a full peer mesh loses
+messages at 50 robots).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import socket
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from protocol.errors import ConfigError
+from protocol.transport import (Answer, Deliver, Envelope, Handle, TokenChange, Transport, pack_header,
+                                unpack_header, wall_ns)
+
+log = logging.getLogger(__name__)
+
+_LOOPBACK = re.compile(r"^(tcp|tls|quic|udp)/127\.0\.0\.1:\d{1,5}$|^unixsock-stream/\S+$")
+LEASE_MS = 1000  # a hung process is seen gone in about a second
+
+
+def check_endpoint(endpoint: str, *, what: str = "endpoint") -> str:
+    if not _LOOPBACK.match(endpoint):
+        raise ConfigError(what, "tcp/127.0.0.1:PORT or unixsock-stream/PATH (loopback only)", endpoint)
+    return endpoint
+
+
+def free_loopback_endpoint() -> str:
+    """A currently free TCP port on 127.0.0.1 (the OS picks it, so parallel test runs do not collide)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _base(mode: str) -> dict[str, Any]:
+    return {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
+        "adminspace": {"enabled": False},
+        "transport": {"link": {"tx": {"lease": LEASE_MS}}},
+    }
+
+
+def router_config(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.Config:
+    """A router that listens on one loopback endpoint. ``extra`` adds sections such as TLS or
+    access_control (see the README); endpoints in it are checked like ``listen``."""
+    conf = _base("router")
+    conf["listen"] = {"endpoints": [check_endpoint(listen, what="router listen")]}
+    conf["connect"] = {"endpoints": []}
+    if extra:
+        for key in ("listen", "connect", "mode", "scouting"):
+            if key in extra:
+                raise ConfigError(f"router config {key}", "not set in the extra config (rac sets it)", extra[key])
+        conf.update(extra)
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def client_config(connect: str) -> zenoh.Config:
+    conf = _base("client")
+    conf["connect"] = {"endpoints": [check_endpoint(connect, what="connect")]}
+    conf["listen"] = {"endpoints": []}  # never the default, which binds every interface
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def load_extra_config(path: str | Path) -> dict[str, Any]:
+    """Extra router configuration (TLS, access control) from a JSON file."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(str(path), "a readable JSON router configuration", str(exc)) from None
+    if not isinstance(data, dict):
+        raise ConfigError(str(path), "a JSON object", type(data).__name__)
+    return data
+
+
+_log_ready = False
+
+
+def init_logging() -> None:
+    global _log_ready
+    if not _log_ready:
+        zenoh.init_log_from_env_or("error")
+        _log_ready = True
+
+
+class _ZenohHandle(Handle):
+    def __init__(self, entity: Any, on_close: Callable[[], None] | None = None) -> None:
+        self._entity = entity
+        self._on_close = on_close
+
+    def close(self) -> None:
+        if self._entity is not None:
+            try:
+                self._entity.undeclare()
+            except zenoh.ZError as exc:  # the session may already be closed
+                log.debug("undeclare: %s", exc)
+            self._entity = None
+            if self._on_close:
+                self._on_close()
+
+
+class ZenohTransport(Transport):
+    """A client session. Close it in ``finally``: an unclosed session can hang interpreter exit.
+
+    Publications block rather than drop under congestion (Zenoh's default drops silently when the box is
+    saturated): a slow recorder then slows the run instead of losing traffic; ticks the world could not keep
+    are counted."""
+
+    def __init__(self, connect: str, *, congestion_block: bool = True) -> None:
+        init_logging()
+        self.session = zenoh.open(client_config(connect))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._congestion = zenoh.CongestionControl.BLOCK if congestion_block else zenoh.CongestionControl.DROP
+        self._closed = False
+
+    def advertise(self, key: str) -> None:
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(key, congestion_control=self._congestion)
+
+    def publish(self, key: str, payload: bytes, *, seq: int, stamp_ns: int) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            self.advertise(key)
+            pub = self._publishers[key]
+        pub.put(payload, attachment=pack_header(seq, stamp_ns))
+
+    def subscribe(self, key_expr: str, deliver: Deliver) -> Handle:
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            attachment = sample.attachment
+            seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
+            deliver(Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
+                             received_ns=wall_ns()))
+
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
+        return _ZenohHandle(sub)
+
+    def declare_token(self, key: str) -> Handle:
+        return _ZenohHandle(self.session.liveliness().declare_token(key))
+
+    def watch_tokens(self, key_expr: str, on_change: TokenChange) -> Handle:
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=False), history=True)
+        return _ZenohHandle(sub)
+
+    def serve(self, key: str, answer: Answer) -> Handle:
+        def on_query(query: zenoh.Query) -> None:
+            reply = answer()
+            if reply is not None:
+                payload, seq, stamp = reply
+                query.reply(key, payload, attachment=pack_header(seq, stamp))
+
+        return _ZenohHandle(self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False)))
+
+    def query(self, key: str, timeout: float) -> bytes | None:
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+    def fetch(self, key: str, deliver: Deliver, *, timeout: float = 1.0) -> None:
+        def on_reply(reply: zenoh.Reply) -> None:
+            sample = reply.ok
+            if sample is None:
+                return
+            attachment = sample.attachment
+            seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
+            deliver(Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
+                             received_ns=wall_ns()))
+
+        self.session.get(key, zenoh.handlers.Callback(on_reply, indirect=False), timeout=timeout)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._publishers.clear()
+        self.session.close()
+
+
+def open_router(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.Session:
+    init_logging()
+    return zenoh.open(router_config(listen, extra=extra))

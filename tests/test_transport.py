@@ -1,0 +1,170 @@
+"""One conformance suite, run against every transport: in-memory and Zenoh (a real router on loopback)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+from procs import Spawned, router
+
+from protocol.errors import ConfigError
+from protocol.keys import Keys, key_matches
+from protocol.transport import MemoryHub, MemoryTransport, pack_header, unpack_header
+from protocol.zenoh_transport import ZenohTransport, check_endpoint, client_config, router_config
+
+
+@pytest.fixture(scope="module")
+def zenoh_endpoint(tmp_path_factory):
+    spawned = Spawned()
+    try:
+        with router(spawned, tmp_path_factory.mktemp("router")) as endpoint:
+            yield endpoint
+    finally:
+        spawned.reap()
+
+
+@pytest.fixture(params=["memory", "zenoh"])
+def pair(request):
+    """Two transports on one medium."""
+    if request.param == "memory":
+        hub = MemoryHub()
+        a, b = MemoryTransport(hub), MemoryTransport(hub)
+    else:
+        endpoint = request.getfixturevalue("zenoh_endpoint")
+        a, b = ZenohTransport(endpoint), ZenohTransport(endpoint)
+    try:
+        yield a, b
+    finally:
+        a.close()
+        b.close()
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.items: list = []
+        self.cond = threading.Condition()
+
+    def __call__(self, item) -> None:
+        with self.cond:
+            self.items.append(item)
+            self.cond.notify_all()
+
+    def wait(self, count: int, timeout: float = 10.0) -> list:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while len(self.items) < count:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"got {len(self.items)} of {count}: {self.items}")
+                self.cond.wait(remaining)
+            return list(self.items)
+
+
+def settle(a, b, key: str) -> None:
+    """Wait until a subscription of b's is known to a: publish probes until one arrives."""
+    seen = Collector()
+    handle = b.subscribe(key + "/probe", seen)
+    for k in range(200):
+        a.publish(key + "/probe", b"{}", seq=k, stamp_ns=1)
+        try:
+            seen.wait(1, timeout=0.05)
+            break
+        except TimeoutError:
+            continue
+    handle.close()
+
+
+def test_publish_subscribe_with_wildcards_and_headers(pair):
+    a, b = pair
+    got = Collector()
+    handle = b.subscribe("rac/r1/robot/*/state", got)
+    settle(a, b, "rac/r1/robot/x")
+    a.publish("rac/r1/robot/3/state", b'{"a": 1}', seq=7, stamp_ns=123)
+    a.publish("rac/r1/robot/3/cmd", b"{}", seq=0, stamp_ns=1)  # not matched
+    a.publish("rac/r2/robot/3/state", b"{}", seq=0, stamp_ns=1)  # another run
+    env = got.wait(1)[0]
+    assert (env.key, env.payload, env.seq, env.stamp_ns) == ("rac/r1/robot/3/state", b'{"a": 1}', 7, 123)
+    assert env.received_ns > 1_700_000_000_000_000_000
+    handle.close()
+
+
+def test_tokens_are_reported_with_history_and_when_they_go(pair):
+    a, b = pair
+    token = a.declare_token("rac/r1/alive/robot/0")
+    changes = Collector()
+    watch = b.watch_tokens("rac/r1/alive/**", lambda k, up: changes((k, up)))
+    assert changes.wait(1)[0] == ("rac/r1/alive/robot/0", True)
+    token.close()
+    assert changes.wait(2)[1] == ("rac/r1/alive/robot/0", False)
+    watch.close()
+
+
+def test_serve_query_and_fetch(pair):
+    a, b = pair
+    handle = a.serve("rac/r1/scenario", lambda: (b"hello", 4, 99))
+    token = a.declare_token("rac/r1/alive/world")  # kept: a dropped Zenoh token is undeclared
+    from protocol.transport import fetch_when_served
+    assert fetch_when_served(b, "rac/r1/scenario", "rac/r1/alive/world", 10.0) == b"hello"
+    got = Collector()
+    b.fetch("rac/r1/scenario", got)
+    env = got.wait(1)[0]
+    assert (env.payload, env.seq, env.stamp_ns) == (b"hello", 4, 99)
+    handle.close()
+    token.close()
+
+
+def test_closing_undeclares_everything(pair):
+    a, b = pair
+    got = Collector()
+    handle = b.subscribe("rac/r1/x", got)
+    settle(a, b, "rac/r1")
+    handle.close()
+    handle.close()  # idempotent
+    a.publish("rac/r1/x", b"{}", seq=0, stamp_ns=1)
+    with pytest.raises(TimeoutError):
+        got.wait(1, timeout=0.3)
+
+
+def test_header_codec_rejects_malformed_headers():
+    assert unpack_header(pack_header(5, 6)) == (5, 6)
+    assert unpack_header(None) == (None, None)
+    assert unpack_header(b"short") == (None, None)
+
+
+def test_key_matching_follows_zenoh_wildcards():
+    assert key_matches("rac/a/**", "rac/a/robot/1/state")
+    assert key_matches("rac/a/robot/*/state", "rac/a/robot/1/state")
+    assert not key_matches("rac/a/robot/*/state", "rac/a/robot/1/2/state")
+    assert not key_matches("rac/a/**", "rac/b/x")
+    keys = Keys("run-1")
+    assert keys.parse_robot("rac/run-1/robot/12/flood") == (12, "flood")
+    assert keys.parse_robot("rac/run-1/robot/x/flood") is None
+    assert keys.parse_robot("rac/run-2/robot/1/flood") is None
+    with pytest.raises(ValueError, match="run id"):
+        Keys("a/b")
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "tcp/[::]:7447",
+                                      "tcp/localhost:7447", "udp/10.0.0.1:1", ""])
+def test_only_loopback_endpoints_are_accepted(endpoint):
+    with pytest.raises(ConfigError, match="loopback only"):
+        check_endpoint(endpoint)
+    with pytest.raises(ConfigError):
+        client_config(endpoint)
+    with pytest.raises(ConfigError):
+        router_config(endpoint)
+
+
+def test_configs_disable_scouting_and_never_listen_by_default():
+    conf = client_config("tcp/127.0.0.1:7447")
+    get = lambda c, key: json.loads(c.get_json(key))  # noqa: E731
+    assert get(conf, "scouting/multicast/enabled") is False
+    assert get(conf, "scouting/gossip/enabled") is False
+    assert get(conf, "listen/endpoints") == []
+    r = router_config("unixsock-stream//tmp/rac.sock")
+    assert get(r, "listen/endpoints") == ["unixsock-stream//tmp/rac.sock"]
+    assert get(r, "scouting/multicast/enabled") is False
+    with pytest.raises(ConfigError, match="rac sets it"):
+        router_config("tcp/127.0.0.1:7447", extra={"listen": {"endpoints": ["tcp/0.0.0.0:1"]}})

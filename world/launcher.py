@@ -1,0 +1,361 @@
+"""``rac run``: a Zenoh router, the world, the recorder and one process per robot, for one run.
+
+The launcher starts every process, lets the world hold the liveliness barrier and start the clock,
+shows progress from the world's ground-truth messages, and ends every process it started, by pid,
+when the run ends, when a process fails, or on Ctrl-C / SIGTERM: first with a stop message, then
+SIGTERM, then SIGKILL. Children run in their own sessions (a terminal's Ctrl-C reaches only the
+launcher, which shuts them down in order, recorder last) and stop by themselves if the launcher dies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from protocol.config import Scenario, replace_in, scenario_to_toml
+from protocol.keys import Keys
+from protocol.transport import AsyncInbox, Envelope
+from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
+from world.process import resolve
+from world.truth import compute_truth
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILED, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 1, 3, 130
+MODE_LETTERS = "PEC"
+
+
+def new_run_id() -> str:
+    return f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = "1"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+def wait_for_port(endpoint: str, timeout: float) -> bool:
+    """Until the router accepts TCP connections (a readiness check, not a fixed sleep)."""
+    if not endpoint.startswith("tcp/"):
+        path = endpoint.split("/", 1)[1]
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if os.path.exists(path):
+                return True
+            time.sleep(0.02)
+        return False
+    host, port = endpoint[4:].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.02)
+    return False
+
+
+@dataclass
+class RunReport:
+    run_id: str
+    outcome: str = "not started"
+    exit_code: int = EXIT_FAILED
+    log_path: Path | None = None
+    world: dict = field(default_factory=dict)
+    recorder: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    children: dict[str, int] = field(default_factory=dict)  # name -> exit status
+
+
+class Launcher:
+    def __init__(self, scenario: Scenario, *, logs_dir: Path = Path("logs"), base_dir: Path | None = None,
+                 run_id: str | None = None, progress: Callable[[str], None] | None = print,
+                 extra_robot_args: dict[int, list[str]] | None = None) -> None:
+        if scenario.run.algorithm == "clairvoyant":
+            from protocol.errors import ConfigError
+            raise ConfigError("run.algorithm", "robust or standard for multi-process runs "
+                              "(the clairvoyant baseline runs with rac compare)", "clairvoyant")
+        self.scenario = scenario
+        self.logs_dir = logs_dir
+        self.base_dir = base_dir
+        self.run_id = run_id or new_run_id()
+        self.keys = Keys(self.run_id)
+        self.progress = progress or (lambda _line: None)
+        self.children: list[Child] = []
+        self.extra_robot_args = extra_robot_args or {}
+        self.report = RunReport(run_id=self.run_id)
+        self.run_dir = logs_dir / f"{self.run_id}.d"
+        self.mcap_path = logs_dir / f"{self.run_id}.mcap"
+
+    # -- processes
+
+    def spawn(self, name: str, args: list[str]) -> Child:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        path = self.run_dir / f"{name}.log"
+        handle = path.open("wb")
+        try:
+            proc = subprocess.Popen([sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True)
+        finally:
+            handle.close()
+        child = Child(name=name, proc=proc, log_path=path)
+        self.children.append(child)
+        pids = {c.name: c.pid for c in self.children}
+        (self.run_dir / "processes.json").write_text(json.dumps({"launcher": os.getpid(), **pids}))
+        return child
+
+    def stop_children(self, names: list[str] | None = None, *, grace: float = 8.0) -> None:
+        """Wait for children to exit on their own, then SIGTERM, then SIGKILL; by pid, always reaped."""
+        targets = [c for c in self.children if names is None or c.name in names]
+        deadline = time.monotonic() + grace
+        for c in targets:
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            living = [c for c in targets if c.alive()]
+            if not living:
+                break
+            for c in living:
+                if grace > 0:
+                    log.warning("%s (pid %d) did not stop; sending %s", c.name, c.pid, sig.name)
+                try:
+                    os.kill(c.pid, sig)
+                except ProcessLookupError:
+                    pass
+            for c in living:
+                try:
+                    c.proc.wait(timeout=wait)
+                except subprocess.TimeoutExpired:
+                    pass
+        for c in targets:
+            self.report.children[c.name] = c.proc.poll()
+
+    def kill_all(self) -> None:
+        for c in self.children:
+            if c.alive():
+                try:
+                    os.kill(c.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            try:
+                c.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+
+    # -- the run
+
+    def prepare(self) -> Path:
+        """Resolve the scenario (LP and k-means from the cache, computed on first use) into logs/<id>.toml."""
+        truth = compute_truth(self.scenario, base_dir=self.base_dir)
+        self.truth = truth
+        resolved = resolve(self.scenario, truth)
+        if resolved.field.path and self.base_dir is not None and not Path(resolved.field.path).is_absolute():
+            resolved = replace_in(resolved, **{"field.path": str((self.base_dir / resolved.field.path).resolve())})
+        self.resolved = resolved
+        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        path = self.logs_dir / f"{self.run_id}.toml"
+        path.write_text(scenario_to_toml(resolved))
+        return path
+
+    def run(self) -> RunReport:
+        started = time.monotonic()
+        interrupted = False
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+        def on_signal(signum, _frame):
+            raise KeyboardInterrupt
+
+        main_thread = threading.current_thread() is threading.main_thread()
+        if main_thread:
+            signal.signal(signal.SIGTERM, on_signal)
+        transport: ZenohTransport | None = None
+        try:
+            scenario_file = self.prepare()
+            endpoint = self.scenario.network.connect
+            if endpoint:
+                check_endpoint(endpoint, what="network.connect")
+            else:
+                endpoint = free_loopback_endpoint()
+                self.spawn("router", ["-m", "world.router", "--listen", endpoint])
+                if not wait_for_port(endpoint, 20.0):
+                    raise RuntimeError(f"the router did not come up on {endpoint}")
+            transport = ZenohTransport(endpoint)
+            common = ["--connect", endpoint, "--run-id", self.run_id, "--parent-pid", str(os.getpid())]
+            self.spawn("world", ["-m", "world.process", *common, "--scenario", str(scenario_file)])
+            self.spawn("recorder", ["-m", "world.recorder", *common, "--out", str(self.mcap_path)])
+            for i in range(self.scenario.robots.count):
+                self.spawn(f"robot{i}", ["-m", "agents", *common, "--robot", str(i),
+                                         *self.extra_robot_args.get(i, [])])
+            self.progress(f"run {self.run_id}: {self.scenario.robots.count} robots on {endpoint}; "
+                          f"logs in {self.run_dir}/, traffic to {self.mcap_path}")
+            asyncio.run(self._monitor(transport))
+        except KeyboardInterrupt:
+            interrupted = True
+            self.report.outcome = "interrupted"
+            self.progress("interrupted: stopping every process")
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGINT, previous[signal.SIGINT])
+            try:
+                if transport is not None:
+                    transport.publish(self.keys.control("stop"), json.dumps({"reason": self.report.outcome}).encode(),
+                                      seq=0, stamp_ns=time.time_ns())
+                order = [c.name for c in self.children if c.name.startswith("robot")]
+                self.stop_children([*order, "world"])
+                self.stop_children(["recorder"], grace=15.0)
+                self.stop_children(["router"], grace=0.0)  # a router stops on SIGTERM
+            except KeyboardInterrupt:  # a second Ctrl-C: no more waiting
+                self.kill_all()
+                interrupted = True
+            finally:
+                if transport is not None:
+                    transport.close()
+                if main_thread:
+                    signal.signal(signal.SIGTERM, previous[signal.SIGTERM])
+        self.report.wall_s = time.monotonic() - started
+        self.report.recorder = self._last_json("recorder")
+        self.report.log_path = self.mcap_path if self.mcap_path.exists() else None
+        if interrupted:
+            self.report.exit_code = EXIT_INTERRUPTED
+        elif self.report.outcome == "converged":
+            self.report.exit_code = EXIT_OK
+        elif self.report.outcome == "time limit":
+            self.report.exit_code = EXIT_NOT_CONVERGED
+        else:
+            self.report.exit_code = EXIT_FAILED
+        return self.report
+
+    def _last_json(self, name: str) -> dict:
+        for c in self.children:
+            if c.name == name:
+                for line in reversed(c.tail(50).splitlines()):
+                    if line.startswith("{"):
+                        try:
+                            return json.loads(line)
+                        except ValueError:
+                            return {}
+        return {}
+
+    async def _monitor(self, transport: ZenohTransport) -> None:
+        inbox = AsyncInbox()
+        handles = [transport.subscribe(self.keys.world("status"), inbox.deliver),
+                   transport.subscribe(self.keys.world("truth"), inbox.deliver),
+                   transport.subscribe(self.keys.world("log"), inbox.deliver)]
+        s = self.scenario
+        limit = s.network.startup_timeout + s.run.duration / s.network.speedup + 60.0
+        last_print = 0.0
+        latest: dict | None = None
+        try:
+            async with asyncio.timeout(limit):
+                while True:
+                    try:
+                        async with asyncio.timeout(0.5):
+                            env = await inbox.get()
+                    except TimeoutError:
+                        env = None
+                    if env is None:  # quiet for half a second: has a process we depend on died?
+                        failed = [c for c in self.children
+                                  if not c.alive() and c.name in ("world", "recorder", "router")]
+                        if failed:
+                            c = failed[0]
+                            self.report.outcome = f"{c.name} exited with status {c.proc.returncode}"
+                            self.progress(f"{c.name} (pid {c.pid}) exited early; its log ends:\n{c.tail()}")
+                            return
+                        continue
+                    if not isinstance(env, Envelope):
+                        continue
+                    try:
+                        obj = json.loads(env.payload)
+                    except ValueError:
+                        continue
+                    if env.key == self.keys.world("truth"):
+                        latest = obj
+                        if time.monotonic() - last_print >= 1.0:
+                            last_print = time.monotonic()
+                            self.progress(self._line(obj))
+                    elif env.key == self.keys.world("log"):
+                        if obj.get("level", 0) >= 3:
+                            self.progress(f"world: {obj.get('message')}")
+                    elif obj.get("status") == "running":
+                        self.progress("all processes connected; the clock has started")
+                    elif obj.get("status") in ("done", "failed"):
+                        self.report.outcome = obj.get("reason", obj["status"])
+                        self.report.world = obj.get("summary", {})
+                        if latest is not None:
+                            self.progress(self._line(latest))
+                        return
+        except TimeoutError:
+            self.report.outcome = f"no end after {limit:.0f} s wall"
+        finally:
+            for h in handles:
+                h.close()
+
+    def _line(self, truth: dict) -> str:
+        modes = truth.get("modes", [])
+        counts = " ".join(f"{MODE_LETTERS[m]}:{sum(1 for x in modes if x == m)}" for m in range(3))
+        kcost = getattr(self, "truth", None) and self.truth.kmeans_cost
+        cost = truth.get("cost")
+        ratio = f" ({cost / kcost:.3f}x k-means)" if cost and kcost and math.isfinite(kcost) else ""
+        l2 = [e for e in truth.get("errors", {}).get("l2", []) if e is not None]
+        l2_text = f"  L2 {sum(l2) / len(l2):.4f}" if l2 else ""
+        spread = truth.get("consensus")
+        spread_text = f"  spread {spread:.4f}" if spread is not None else ""
+        alive = sum(1 for a in truth.get("alive", []) if a)
+        return (f"t={truth.get('t', 0):6.2f}s  {counts}  alive {alive}  H={cost:.4e}{ratio}{l2_text}{spread_text}"
+                f"  missed ticks {truth.get('missed_ticks', 0)}")
+
+
+def print_report(report: RunReport, out=sys.stdout) -> None:
+    w = report.world
+    print(f"\nrun {report.run_id}: {report.outcome} after {w.get('t', float('nan')):.2f} simulated s, "
+          f"{report.wall_s:.1f} s wall", file=out)
+    for key, label in (("cost_ratio", "cost / k-means optimum"), ("l2", "L2(phi_hat - phi)"),
+                       ("max_centroid_error", "max |p_i - C_hat_i|"), ("consensus", "consensus spread"),
+                       ("missed_ticks", "world ticks missed"), ("alive", "robots alive at the end")):
+        if w.get(key) is not None:
+            value = w[key]
+            print(f"  {label:<24} {value:.4f}" if isinstance(value, float) else f"  {label:<24} {value}", file=out)
+    r = report.recorder
+    if r:
+        print(f"  {'recorded':<24} {r.get('messages')} messages, {r.get('total_gaps')} sequence gaps, "
+              f"{r.get('rejected')} rejected", file=out)
+    if report.log_path is not None:
+        print(f"  log: {report.log_path}", file=out)

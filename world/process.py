@@ -1,0 +1,346 @@
+"""The world process: it steps the dynamics at a fixed tick, tells each robot what it observes, and
+publishes the ground truth, while the robots run in their own processes.
+
+It serves the resolved scenario, waits on a liveliness barrier until every robot and the recorder are
+connected, publishes the start time, and then ticks: it applies each robot's latest command (zeroed
+after ``network.command_timeout``), reads the sensors, recomputes the Voronoi graph, sends one
+observation per live robot, and notices a robot's process dying from its liveliness token. It reports
+ticks it could not keep to time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import os
+import sys
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+
+from protocol import foxglove
+from protocol.clock import RunClock
+from protocol.config import Scenario, load_scenario, replace_in, scenario_to_toml
+from protocol.errors import WireError
+from protocol.keys import Keys
+from protocol.lifecycle import configure_logging, on_stop_signals, parent_gone, pin_blas
+from protocol.messages import CommandMsg, Limits, RobotStateMsg
+from protocol.transport import AsyncInbox, Envelope, Transport, wall_ns
+from world.model import Sample, WorldModel
+from world.truth import Truth, compute_truth
+
+log = logging.getLogger(__name__)
+
+START_MARGIN_S = 0.5  # wall seconds between the start message and t = 0
+TRAIL_POINTS = 120
+_STOP = object()
+
+
+def resolve(scenario: Scenario, truth: Truth) -> Scenario:
+    """The scenario as the robots get it: phi_eps_max is a number (the robots know the bound)."""
+    if scenario.estimator.phi_eps_max == "auto":
+        return replace_in(scenario, **{"estimator.phi_eps_max": truth.optimal.phi_eps_max})
+    return scenario
+
+
+class WorldProcess:
+    def __init__(self, scenario: Scenario, truth: Truth, transport: Transport, keys: Keys, *,
+                 expect_recorder: bool = True, parent_pid: int | None = None) -> None:
+        self.scenario = resolve(scenario, truth)
+        self.truth = truth
+        self.transport = transport
+        self.keys = keys
+        self.expect_recorder = expect_recorder
+        self.parent_pid = parent_pid
+        self.model = WorldModel(self.scenario, truth)
+        self.n = self.scenario.robots.count
+        self.limits = Limits(n=self.n, m=truth.geometry.basis.m)
+        self.clock: RunClock | None = None
+        self.seq: Counter = Counter()
+        self.counts: Counter = Counter()
+        self.alive_tokens: set[tuple[str, int | None]] = set()
+        self.missed_ticks = 0
+        self.worst_lateness = 0.0
+        self.trails = [deque(maxlen=TRAIL_POINTS) for _ in range(self.n)]
+        self.last_sample: Sample | None = None
+        self.outcome = "running"
+
+    # -- publishing
+
+    def _stamp(self, t: float) -> int:
+        assert self.clock is not None
+        return self.clock.start_unix_ns + int(round(t * 1e9))
+
+    def publish(self, key: str, obj: dict | bytes, *, stamp_ns: int | None = None) -> None:
+        payload = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
+        seq = self.seq[key]
+        self.seq[key] += 1
+        self.transport.publish(key, payload, seq=seq, stamp_ns=stamp_ns if stamp_ns is not None else wall_ns())
+
+    def status(self, status: str, **extra) -> None:
+        self.publish(self.keys.world("status"), {"status": status, "t": self.model.t, **extra})
+
+    def log_line(self, level: str, message: str) -> None:
+        getattr(log, level if level != "fatal" else "critical")(message)
+        self.publish(self.keys.world("log"), foxglove.log_line(wall_ns(), level, message, name="world"))
+
+    # -- the run
+
+    async def run(self) -> dict:
+        inbox = AsyncInbox()
+        on_stop_signals(lambda: inbox.deliver(_STOP))
+        toml = scenario_to_toml(self.scenario, with_docs=False).encode()
+        handles = [
+            self.transport.serve(self.keys.scenario, lambda: (toml, 0, wall_ns())),
+            self.transport.subscribe(self.keys.robots("cmd"), inbox.deliver),
+            self.transport.subscribe(self.keys.robots("state"), inbox.deliver),
+            self.transport.subscribe(self.keys.control("stop"), inbox.deliver),
+            self.transport.watch_tokens(self.keys.alive_all, lambda k, up: inbox.deliver(("token", k, up))),
+            self.transport.declare_token(self.keys.alive("world")),
+        ]
+        watcher = None
+        if self.parent_pid is not None:
+            watcher = asyncio.create_task(parent_gone(self.parent_pid))
+            watcher.add_done_callback(lambda _: inbox.deliver(_STOP))
+        try:
+            if not await self._barrier(inbox):
+                self.outcome = "startup timeout"
+                self.status("failed", reason=self.outcome)
+                return self.summary()
+            start_ns = wall_ns() + int(START_MARGIN_S * 1e9)
+            self.clock = RunClock(start_ns, self.scenario.network.speedup)
+            self.publish(self.keys.control("start"), {"start_unix_ns": start_ns,
+                                                      "speedup": self.scenario.network.speedup,
+                                                      "run_id": self.keys.run_id})
+            self.status("running", start_unix_ns=start_ns)
+            for i in range(self.n):
+                self.transport.advertise(self.keys.observation(i))
+            await self._ticks(inbox)
+            self.status("done", reason=self.outcome, summary=self.summary())
+            self.publish(self.keys.control("stop"), {"reason": self.outcome})
+            return self.summary()
+        finally:
+            if watcher is not None:
+                watcher.cancel()
+            for h in reversed(handles):
+                h.close()
+
+    def _is_stop(self, item: object) -> bool:
+        return item is _STOP or (isinstance(item, Envelope) and item.key == self.keys.control("stop"))
+
+    def _expected(self) -> set[tuple[str, int | None]]:
+        want = {("robot", i) for i in range(self.n)}
+        if self.expect_recorder:
+            want.add(("recorder", None))
+        return want
+
+    async def _barrier(self, inbox: AsyncInbox) -> bool:
+        """Wait until every robot and the recorder hold their liveliness tokens."""
+        timeout = self.scenario.network.startup_timeout
+        self.status("waiting", expect=self.n)
+        try:
+            async with asyncio.timeout(timeout):
+                while not self._expected() <= self.alive_tokens:
+                    item = await inbox.get()
+                    if self._is_stop(item):
+                        self.outcome = "stopped"
+                        return False
+                    self._handle(item)
+        except TimeoutError:
+            missing = sorted(self._expected() - self.alive_tokens, key=str)
+            self.log_line("error", f"startup: after {timeout} s still waiting for {missing}")
+            return False
+        return True
+
+    async def _ticks(self, inbox: AsyncInbox) -> None:
+        assert self.clock is not None
+        s = self.scenario
+        dt = s.run.dt
+        total = int(round(s.run.duration / dt))
+        sample_every = max(1, int(round(s.truth.metrics_interval / dt)))
+        viz_every = max(1, int(round(s.network.viz_interval / dt)))
+        tick = 0
+        while True:
+            # tick 0's observations go out at once, ahead of t = 0: the start state is known, and the
+            # robots' first commands then arrive in time for tick 1, however slow their first step
+            if tick > 0 and not await self._wait(inbox, self.clock.wall_delay(tick * dt)):
+                self.outcome = "stopped"
+                return
+            late = self.clock.true_now() - tick * dt
+            self.worst_lateness = max(self.worst_lateness, late)
+            if late > dt / 2:
+                self.missed_ticks += 1
+                if self.missed_ticks in (1, 10, 100) or self.missed_ticks % 1000 == 0:
+                    self.log_line("warning", f"tick {tick} started {late * 1e3:.0f} ms (simulated) late; "
+                                             f"{self.missed_ticks} ticks missed so far")
+            converged = s.run.stop_on_convergence and self.model.converged()
+            if tick > 0 and not converged:
+                self.model.advance()
+            for i in np.flatnonzero(self.model.alive):
+                self.trails[i].append(self.model.positions[i].copy())
+            t = self.model.t
+            if not converged:
+                for obs in self.model.observations():
+                    self.publish(self.keys.observation(obs.robot), obs.encode(), stamp_ns=self._stamp(t))
+            done = converged or self.model.tick >= total or not self.model.alive.any()
+            if self.model.tick % sample_every == 0 or done:
+                self.last_sample = self.model.sample()
+                self.publish(self.keys.world("truth"), {**self.last_sample.as_dict(), "converged": converged,
+                                                        "missed_ticks": self.missed_ticks},
+                             stamp_ns=self._stamp(t))
+            if self.model.tick % viz_every == 0 or done:
+                self._viz(t)
+            if done:
+                self.outcome = ("converged" if converged else "time limit" if self.model.tick >= total
+                                else "no robots left")
+                return
+            tick += 1
+
+    async def _wait(self, inbox: AsyncInbox, delay: float) -> bool:
+        """Handle messages until ``delay`` wall seconds have passed; False on a stop."""
+        try:
+            async with asyncio.timeout(delay):
+                while True:
+                    item = await inbox.get()
+                    if self._is_stop(item):
+                        return False
+                    self._handle(item)
+        except TimeoutError:
+            return True
+
+    # -- inputs
+
+    def _handle(self, item: object) -> None:
+        if isinstance(item, tuple) and item[0] == "token":
+            self._on_token(item[1], item[2])
+            return
+        assert isinstance(item, Envelope)
+        parsed = self.keys.parse_robot(item.key)
+        if parsed is None or parsed[0] >= self.n:
+            self._reject(item.key, "unknown robot id")
+            return
+        robot, kind = parsed
+        try:
+            msg = (CommandMsg if kind == "cmd" else RobotStateMsg).decode(item.payload, self.limits)
+        except WireError as exc:
+            self._reject(item.key, str(exc))
+            return
+        if msg.robot != robot:
+            self._reject(item.key, f"claims to be robot {msg.robot}")
+            return
+        if isinstance(msg, CommandMsg):
+            self.model.on_command(msg, now=self.model.t)
+        else:
+            self.model.on_state(msg)
+        self.counts[kind] += 1
+
+    def _on_token(self, key: str, up: bool) -> None:
+        parsed = self.keys.parse_alive(key) if key else None
+        if parsed is None:
+            return
+        if up:
+            self.alive_tokens.add(parsed)
+            return
+        self.alive_tokens.discard(parsed)
+        role, i = parsed
+        if role == "robot" and i is not None and i < self.n and self.model.alive[i] and self.clock is not None:
+            self.model.drop_robot(i)
+            self.log_line("warning", f"robot {i}'s process is gone (liveliness); it leaves the topology "
+                                     f"at t = {self.model.t:.2f} s")
+
+    def _reject(self, key: str, reason: str) -> None:
+        short = reason.split(":")[0]
+        self.counts[f"rejected:{short}"] += 1
+        n = self.counts[f"rejected:{short}"]
+        if n == 1 or n % 100 == 0:
+            self.log_line("warning", f"rejected a message on {key}: {reason} ({n} so far)")
+
+    # -- Foxglove
+
+    def _viz(self, t: float) -> None:
+        stamp = self._stamp(t)
+        m = self.model
+        modes = [(-1 if i not in m.latest else {"partition": 0, "stopped": 1, "wait": 1, "tour": 1,
+                                                 "cover": 2}[m.latest[i].phase]) for i in range(self.n)]
+        cells = [c.vertices for c in m.cells]
+        self.publish(self.keys.viz("scene"), foxglove.scene_update(
+            stamp, m.positions, modes, cells, [np.array(tr) for tr in self.trails], m.alive.tolist(),
+            m.region.vertices), stamp_ns=stamp)
+        g = self.truth.geometry.grid
+        step = max(1, g.xs.size // 100)
+        origin = (g.xs[0] - g.dx / 2, g.ys[0] - g.dy / 2)
+        cell = (g.dx * step, g.dy * step)
+        if m.tick % max(1, int(round(10.0 / self.scenario.run.dt))) == 0:
+            self.publish(self.keys.viz("phi"), foxglove.grid(stamp, self.truth.phi_grid[::step, ::step],
+                                                             origin=origin, cell_size=cell), stamp_ns=stamp)
+        first = next((i for i in range(self.n) if i in m.latest), None)
+        if first is not None:
+            phi_hat = g.basis.on_grid(m.latest[first].a_hat, g.gx[::step], g.gy[::step])
+            self.publish(self.keys.viz("phi_hat"), foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell,
+                                                                 name=f"phi_hat_{first}"), stamp_ns=stamp)
+
+    def summary(self) -> dict:
+        s = self.last_sample
+        out = {"outcome": self.outcome, "t": self.model.t, "ticks": self.model.tick,
+               "missed_ticks": self.missed_ticks, "worst_lateness_s": self.worst_lateness,
+               "zeroed_commands": self.model.zeroed_commands, "received": dict(self.counts),
+               "alive": int(self.model.alive.sum())}
+        if s is not None:
+            alive = s.alive
+            l2 = s.errors["l2"][alive]
+            out.update(cost=s.cost, cost_ratio=s.cost / self.truth.kmeans_cost if self.truth.kmeans_cost > 0
+                       else None, l2=float(np.nanmean(l2)) if np.isfinite(l2).any() else None,
+                       consensus=s.consensus if math.isfinite(s.consensus) else None,
+                       max_centroid_error=float(np.nanmax(s.centroid_error[alive]))
+                       if np.isfinite(s.centroid_error[alive]).any() else None)
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from world.cli import EXIT_FAILED, EXIT_NOT_CONVERGED, EXIT_OK, EXIT_USAGE
+
+    pin_blas()
+    p = argparse.ArgumentParser(prog="rac world", description="The world process of a run.")
+    p.add_argument("--connect", required=True, help="router endpoint (tcp/127.0.0.1:PORT)")
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--scenario", help="scenario TOML (default: the defaults)")
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[])
+    p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
+    p.add_argument("--parent-pid", type=int)
+    args = p.parse_args(argv)
+    configure_logging("world")
+    from protocol.errors import ConfigError, FieldDataError
+    from protocol.zenoh_transport import ZenohTransport, check_endpoint
+
+    try:
+        check_endpoint(args.connect, what="--connect")
+        keys = Keys(args.run_id)
+        scenario = load_scenario(args.scenario, args.overrides)
+        base = Path(args.scenario).resolve().parent if args.scenario else None
+        truth = compute_truth(scenario, base_dir=base)
+    except (ConfigError, FieldDataError, ValueError) as exc:
+        print(f"rac world: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    transport = ZenohTransport(args.connect)
+    try:
+        world = WorldProcess(scenario, truth, transport, keys, expect_recorder=not args.no_recorder,
+                             parent_pid=args.parent_pid)
+        summary = asyncio.run(world.run())
+    finally:
+        transport.close()
+    print(json.dumps(summary))
+    if summary["outcome"] == "converged":
+        return EXIT_OK
+    if summary["outcome"] == "time limit":
+        return EXIT_NOT_CONVERGED
+    return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    from protocol.lifecycle import run_main
+
+    sys.exit(run_main(main, "world"))

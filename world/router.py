@@ -1,0 +1,46 @@
+"""The Zenoh router of a run: ``python -m world.router --listen tcp/127.0.0.1:PORT``.
+
+Every robot, the world and the recorder connect to it as clients. It listens on loopback only; to
+join robots on other hosts, forward this port (for example over SSH), and put TLS and access control
+into ``--extra`` (see the README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from protocol.lifecycle import configure_logging
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="rac router", description="A loopback Zenoh router for runs.")
+    p.add_argument("--listen", required=True, help="tcp/127.0.0.1:PORT or unixsock-stream/PATH")
+    p.add_argument("--extra", help="JSON file with extra router configuration (tls, access_control)")
+    args = p.parse_args(argv)
+    configure_logging("router")
+    from protocol.errors import ConfigError
+    from protocol.zenoh_transport import load_extra_config, open_router
+
+    try:
+        extra = load_extra_config(args.extra) if args.extra else None
+        session = open_router(args.listen, extra=extra)
+    except ConfigError as exc:
+        print(f"rac router: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"router listening on {args.listen}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
