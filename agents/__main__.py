@@ -67,7 +67,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("run.algorithm", "robust or standard (a clairvoyant robot would need the truth)",
                               scenario.run.algorithm)
         params = make_params(scenario, args.robot, eps)
-        agent = RobotAgent(params, transport, keys, parent_pid=args.parent_pid)
+        from protocol.clock import clock_models
+        from protocol.faults import FaultModel
+
+        clock = clock_models(scenario.clocks, scenario.robots.count, scenario.run.seed)[args.robot]
+        agent = RobotAgent(params, transport, keys, clock_model=clock, parent_pid=args.parent_pid,
+                           faults=FaultModel(scenario.faults, scenario.run.seed))
         asyncio.run(agent.run())
     except ConfigError as exc:
         print(f"robot {args.robot}: error: {exc}", file=sys.stderr)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from agents import core
 from protocol.clock import ClockModel, RunClock
 from protocol.errors import WireError
+from protocol.faults import CollisionWindow, FaultModel
 from protocol.keys import Keys
 from protocol.lifecycle import on_stop_signals, parent_gone
 from protocol.messages import FloodMsg, Limits, Observation, RobotStateMsg
@@ -50,7 +51,7 @@ def parse_start(payload: bytes) -> StartSignal:
 class RobotAgent:
     def __init__(self, params: core.RobotParams, transport: Transport, keys: Keys, *,
                  clock_model: ClockModel = ClockModel(), wall: Callable[[], int] = wall_ns,
-                 parent_pid: int | None = None) -> None:
+                 parent_pid: int | None = None, faults: FaultModel | None = None) -> None:
         self.params = params
         self.transport = transport
         self.keys = keys
@@ -66,6 +67,10 @@ class RobotAgent:
         self._inbox: AsyncInbox | None = None
         self._started = asyncio.Event()
         self._last_state: tuple[bytes, int, int] | None = None  # served to new neighbours (Zenoh thread)
+        self.faults = faults if faults is not None and faults.active else None
+        self.radio = CollisionWindow(faults.faults.airtime) if self.faults and faults.faults.airtime > 0 else None
+        self.decisions: list[list] = []  # fault decisions not yet published
+        self._fault_seq = 0
 
     # -- clocks
 
@@ -87,6 +92,7 @@ class RobotAgent:
         handles = [self.transport.subscribe(self.keys.observation(i), inbox.deliver),
                    self.transport.subscribe(self.keys.control("*"), inbox.deliver)]
         on_stop_signals(lambda: inbox.deliver(_STOP))
+        self.transport.fetch(self.keys.control("start"), inbox.deliver)  # if the run has begun (a restart)
         for kind in KIND_KEY.values():
             self.transport.advertise(self.keys.robot(i, kind))
         handles.append(self.transport.serve(self.keys.robot(i, "state"), lambda: self._last_state))
@@ -97,12 +103,15 @@ class RobotAgent:
                 tg.create_task(self._timer_loop())
                 if self.parent_pid is not None:
                     tg.create_task(self._watch_parent())
+                if self.faults is not None:
+                    tg.create_task(self._publish_decisions())
         except* _Stopped:
             pass
         finally:
             for subs in self.subscriptions.values():
                 for h in subs:
                     h.close()
+            self._flush_decisions()  # the last batch
             for h in reversed(handles):
                 h.close()
             log.info("robot %d stopped: %s", i, dict(self.counts))
@@ -122,6 +131,9 @@ class RobotAgent:
             item = await inbox.get()
             if item is _STOP:
                 raise _Stopped()
+            if isinstance(item, tuple):  # a message the fault layer held back, now due
+                self._hand_over(item[1])
+                continue
             assert isinstance(item, Envelope)
             self._handle(item)
 
@@ -177,8 +189,62 @@ class RobotAgent:
         if msg.robot != sender:
             self._reject(env.key, f"claims to be robot {msg.robot}")
             return
+        if self.faults is not None and self.faults.applies_to(kind):
+            self._through_faults(kind, msg)
+            return
+        self._hand_over(msg)
+
+    def _hand_over(self, msg: RobotStateMsg | FloodMsg) -> None:
+        if msg.robot not in self.subscriptions:  # it stopped being a neighbour while held back
+            self.counts["dropped:no longer a neighbour"] += 1
+            return
         self.state, verdict = core.on_message(self.params, self.state, msg)
-        self.counts[f"{kind}:{verdict}"] += 1
+        self.counts[f"{msg.KIND}:{verdict}"] += 1
+
+    # -- faults at the receiver
+
+    def _through_faults(self, kind: str, msg: RobotStateMsg | FloodMsg) -> None:
+        assert self.faults is not None and self.clock is not None and self._inbox is not None
+        t = self.clock.true_now()
+        decision = self.faults.decide(kind, msg.robot, self.params.robot, msg.seq, t)
+        self.decisions.append([t, kind, msg.robot, msg.seq, decision.reason, list(decision.delays)])
+        loop = asyncio.get_running_loop()
+        for delay in decision.delays:
+            if self.radio is not None and kind == "flood":
+                loop.call_later(delay / self.clock.speedup, self._on_air, msg)
+            elif delay > 0:
+                loop.call_later(delay / self.clock.speedup, self._inbox.deliver, ("late", msg))
+            else:
+                self._hand_over(msg)
+
+    def _on_air(self, msg: FloodMsg) -> None:
+        """A broadcast reaches our radio: hold it for the airtime, then deliver it unless another collided."""
+        assert self.radio is not None and self.clock is not None
+        self.radio.offer(msg.robot, msg.seq, self.clock.true_now(), msg)
+        asyncio.get_running_loop().call_later(self.radio.airtime / self.clock.speedup, self._release_radio)
+
+    def _release_radio(self) -> None:
+        assert self.radio is not None and self.clock is not None
+        for sender, seq, msg, lost in self.radio.release(self.clock.true_now() + 1e-9):
+            if lost:
+                self.decisions.append([self.clock.true_now(), "flood", sender, seq, "collision", []])
+            else:
+                self._hand_over(msg)
+
+    async def _publish_decisions(self) -> None:
+        while True:
+            await asyncio.sleep(0.5)
+            self._flush_decisions()
+
+    def _flush_decisions(self) -> None:
+        """Every fault decision goes to the log, in batches on faults/<receiver>."""
+        if not self.decisions or self.clock is None:
+            return
+        batch, self.decisions = self.decisions, []
+        payload = json.dumps({"receiver": self.params.robot, "decisions": batch}).encode()
+        self.transport.publish(f"{self.keys.prefix}/faults/{self.params.robot}", payload, seq=self._fault_seq,
+                               stamp_ns=self.stamp_ns(self.local_now()))
+        self._fault_seq += 1
 
     def _on_start(self, env: Envelope) -> None:
         if self.clock is not None:

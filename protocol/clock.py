@@ -7,9 +7,14 @@ runner drives it with simulated true time; processes drive it with wall time sin
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.config import ClocksConfig
 
 
 @dataclass(frozen=True)
@@ -17,17 +22,29 @@ class ClockModel:
     offset: float = 0.0
     drift_ppm: float = 0.0
     steps: tuple[tuple[float, float], ...] = ()  # (true time, jump) pairs, in true-time order
+    jitter: float = 0.0  # standard deviation of a reading's noise, a deterministic function of the time
+    seed: int = 0
 
     @property
     def rate(self) -> float:
         return 1.0 + self.drift_ppm * 1e-6
 
-    def local(self, t: float) -> float:
+    def base(self, t: float) -> float:
         jumps = sum(jump for at, jump in self.steps if t >= at)
         return self.rate * t + self.offset + jumps
 
+    def local(self, t: float) -> float:
+        """The clock's reading at true time t."""
+        if self.jitter == 0.0:
+            return self.base(t)
+        from protocol.faults import unit
+
+        k = int(round(t * 1e6))  # one noise value per microsecond of true time
+        u1, u2 = unit(self.seed, "jitter", k), unit(self.seed, "jitter2", k)
+        return self.base(t) + self.jitter * math.sqrt(-2.0 * math.log1p(-u1)) * math.cos(2 * math.pi * u2)
+
     def true_at(self, local: float) -> float:
-        """The earliest true time at which the local clock reads ``local`` or more."""
+        """The earliest true time at which the clock (without its reading noise) reads ``local`` or more."""
         start = 0.0
         jumps = 0.0
         for at, jump in self.steps:
@@ -41,6 +58,19 @@ class ClockModel:
 
 
 PERFECT = ClockModel()
+
+
+def clock_models(clocks: ClocksConfig, n: int, seed: int) -> list[ClockModel]:
+    """Each robot's clock: offsets and drifts drawn from the seed, unless listed explicitly."""
+    rng = np.random.default_rng([seed, 3])
+    offsets = list(clocks.offsets) or rng.uniform(0.0, clocks.offset_max, n).tolist()
+    drifts = list(clocks.drifts_ppm) or rng.uniform(-clocks.drift_ppm_max, clocks.drift_ppm_max, n).tolist()
+    out = []
+    for i in range(n):
+        steps = tuple(sorted((st.at, st.jump) for st in clocks.steps if st.robot == i))
+        out.append(ClockModel(offset=float(offsets[i]), drift_ppm=float(drifts[i]), steps=steps,
+                              jitter=clocks.jitter, seed=seed * 1000 + i))
+    return out
 
 
 class RunClock:

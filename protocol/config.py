@@ -167,6 +167,60 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class ClockStepConfig:
+    robot: int = param(0, "whose clock jumps", ge=0)
+    at: float = param(0.0, "true time of the jump (s)", ge=0)
+    jump: float = param(0.0, "seconds added to the clock (negative: it goes back)")
+
+
+@dataclass(frozen=True)
+class ClocksConfig:
+    offset_max: float = param(0.0, "each robot's clock offset is drawn uniformly in [0, offset_max] s", ge=0)
+    drift_ppm_max: float = param(0.0, "each robot's drift is drawn uniformly in [-d, d] ppm", ge=0)
+    jitter: float = param(0.0, "standard deviation of each clock reading's noise (s)", ge=0)
+    offsets: tuple[float, ...] = param((), "explicit offsets per robot (s), instead of drawn ones")
+    drifts_ppm: tuple[float, ...] = param((), "explicit drifts per robot (ppm), instead of drawn ones")
+    steps: tuple[ClockStepConfig, ...] = param((), "scheduled clock jumps")
+
+
+@dataclass(frozen=True)
+class PartitionConfig:
+    kind: Literal["isolate", "cut-vertex", "bisection"] = param(
+        "isolate", "isolate one robot; isolate a cut vertex of the start graph; or cut the team in two halves by x")
+    robot: int = param(0, "the robot isolated (kind = isolate)", ge=0)
+    start: float = param(0.0, "true time the partition begins (s)", ge=0)
+    end: float = param(0.0, "true time it heals (s)", ge=0)
+    members: tuple[int, ...] = param((), "the robots cut off from the others; filled in by the world from "
+                                         "the start graph when empty")
+
+
+@dataclass(frozen=True)
+class ProcessFaultConfig:
+    kind: Literal["pause", "crash"] = param("crash", "pause (SIGSTOP, then SIGCONT) or crash (SIGKILL) a robot")
+    robot: int = param(0, "which robot", ge=0)
+    at: float = param(0.0, "true time (s)", ge=0)
+    duration: float = param(0.0, "pause: how long; crash: restart with fresh state after this long (0 = never)",
+                            ge=0)
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    scope: Literal["flood", "robots"] = param(
+        "flood", "which traffic the network faults hit: flood (Algorithm 2 only) or robots (states too)")
+    loss: Literal["none", "bernoulli", "gilbert"] = param("none", "packet loss model at the receiver")
+    loss_rate: float = param(0.0, "mean loss probability", ge=0, le=1)
+    burst_length: float = param(1.0, "gilbert: mean length of a loss burst, in messages", ge=1)
+    delay: Literal["none", "constant", "uniform", "exponential"] = param("none", "delay model")
+    delay_mean: float = param(0.0, "mean delay (s)", ge=0)
+    delay_jitter: float = param(0.0, "uniform: half-width of the delay's spread (s)", ge=0)
+    duplicate_rate: float = param(0.0, "probability a message is delivered twice", ge=0, le=1)
+    airtime: float = param(0.0, "TDMA collisions: two neighbours' broadcasts reaching a robot within this "
+                                "many seconds of each other are both lost (0 = off)", ge=0)
+    partitions: tuple[PartitionConfig, ...] = param((), "network partitions on a schedule")
+    processes: tuple[ProcessFaultConfig, ...] = param((), "robot process pauses and crashes")
+
+
+@dataclass(frozen=True)
 class Scenario:
     run: RunConfig = param(RunConfig, "the run")
     region: RegionConfig = param(RegionConfig, "the environment")
@@ -179,6 +233,8 @@ class Scenario:
     integration: IntegrationConfig = param(IntegrationConfig, "numerical integration")
     truth: TruthConfig = param(TruthConfig, "ground truth and theory")
     network: NetworkConfig = param(NetworkConfig, "the multi-process runtime")
+    clocks: ClocksConfig = param(ClocksConfig, "each robot's clock (offset, drift, jitter, steps)")
+    faults: FaultsConfig = param(FaultsConfig, "fault injection at the receivers, and process faults")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -322,6 +378,20 @@ def validate_relations(s: Scenario) -> None:
     for i, item in enumerate(s.field.select):
         if "=" not in item or not item.split("=", 1)[0]:
             raise ConfigError(f"field.select[{i}]", "'column=value'", item)
+    n = s.robots.count
+    for name, values in (("clocks.offsets", s.clocks.offsets), ("clocks.drifts_ppm", s.clocks.drifts_ppm)):
+        if values and len(values) != n:
+            raise ConfigError(name, f"empty or {n} values (robots.count)", len(values))
+    for key, items in (("clocks.steps", s.clocks.steps), ("faults.partitions", s.faults.partitions),
+                       ("faults.processes", s.faults.processes)):
+        for i, item in enumerate(items):
+            if getattr(item, "robot", 0) >= n:
+                raise ConfigError(f"{key}[{i}].robot", f"a robot id below robots.count = {n}", item.robot)
+    for i, part in enumerate(s.faults.partitions):
+        if part.end <= part.start:
+            raise ConfigError(f"faults.partitions[{i}].end", f"a time after its start ({part.start})", part.end)
+    if s.faults.loss != "none" and s.faults.loss_rate >= 1.0 and s.faults.loss == "gilbert":
+        raise ConfigError("faults.loss_rate", "below 1 for the gilbert model", s.faults.loss_rate)
     if s.run.dt > s.run.duration:
         raise ConfigError("run.dt", f"a tick no longer than run.duration = {s.run.duration}", s.run.dt)
 

@@ -52,7 +52,10 @@ SCHEMAS: dict[str, dict] = {
                       ["t", "tick", "cost"]),
     "rac.Status": _obj({"status": _STR, "t": _NUM}, ["status"]),
     "rac.Control": {"type": "object"},
-    "rac.Fault": _obj({"kind": _STR, "sender": _INT, "receiver": _INT}, ["kind"]),
+    "rac.FaultDecisions": _obj({"receiver": _INT, "decisions": {
+        "type": "array", "description": "[true time, kind, sender, seq, decision, delays] per message",
+        "items": {"type": "array"}}}),
+    "rac.ProcessFault": _obj({"kind": _STR, "robot": _INT, "t": _NUM}),
     "rac.Rejected": _obj({"key": _STR, "reason": _STR, "payload_base64": _STR}),
     "rac.Unknown": {"type": "object"},
     "foxglove.SceneUpdate": _obj({"deletions": {"type": "array"}, "entities": {"type": "array"}}),
@@ -79,7 +82,7 @@ def schema_for(topic: str) -> str:
     if parts[0] == "control":
         return "rac.Control"
     if parts[0] == "faults":
-        return "rac.Fault"
+        return "rac.ProcessFault" if parts[-1] == "processes" else "rac.FaultDecisions"
     return "rac.Unknown"
 
 
@@ -97,6 +100,7 @@ class SequenceTracker:
     gaps: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     duplicates: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     reordered: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    restarts: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # a sender's numbering began again
 
     def see(self, topic: str, seq: int) -> None:
         last = self.last.get(topic)
@@ -111,6 +115,9 @@ class SequenceTracker:
             self.last[topic] = seq
         elif seq == last:
             self.duplicates[topic] += 1
+        elif seq == 0:  # a restarted process numbers from zero again
+            self.restarts[topic] += 1
+            self.last[topic] = 0
         else:
             self.reordered[topic] += 1
             self.gaps[topic] = max(0, self.gaps[topic] - 1)  # it was counted missing; it came late
@@ -119,7 +126,8 @@ class SequenceTracker:
         return {"gaps": {k: v for k, v in self.gaps.items() if v}, "total_gaps": sum(self.gaps.values()),
                 "before_join": dict(self.before_join),
                 "duplicates": {k: v for k, v in self.duplicates.items() if v},
-                "reordered": {k: v for k, v in self.reordered.items() if v}}
+                "reordered": {k: v for k, v in self.reordered.items() if v},
+                "restarts": {k: v for k, v in self.restarts.items() if v}}
 
 
 class RunLogWriter:

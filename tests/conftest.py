@@ -43,3 +43,26 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is not present on this machine")
     return SHARED_DATA
+
+
+REAL_RUN = [*SMALL, "run.duration=30.0"]
+
+
+@pytest.fixture(scope="session")
+def real_run(tmp_path_factory):
+    """One small real run (router, world, recorder, 4 robot processes), shared by every test that reads a
+    log: (launcher exit status, logs folder, pids of its processes, path of the MCAP file, launcher output)."""
+    from procs import Spawned, pids_of
+
+    tmp = tmp_path_factory.mktemp("real-run")
+    spawned = Spawned()
+    args = ["-m", "world.cli", "run", "--logs", str(tmp), "--run-id", "clean"]
+    for override in REAL_RUN:
+        args += ["-s", override]
+    try:
+        proc = spawned.start(args, log=tmp / "launcher.log")
+        code = proc.wait(timeout=300)
+        pids = pids_of(tmp / "clean.d")
+    finally:
+        spawned.reap()
+    return code, tmp, pids, tmp / "clean.mcap", (tmp / "launcher.log").read_text()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMALL
+from conftest import REAL_RUN
 from mcap.reader import make_reader
 from procs import Spawned, Watcher, alive, pids_of, router
 
@@ -23,7 +23,7 @@ from protocol.config import load_scenario
 from world.lockstep import run_lockstep, summary
 from world.truth import compute_truth
 
-RUN = [*SMALL, "run.duration=30.0"]
+RUN = REAL_RUN
 
 
 def rac_run(spawned: Spawned, tmp: Path, run_id: str, *extra: str, endpoint: str | None = None) -> subprocess.Popen:
@@ -46,17 +46,10 @@ def read(path: Path):
 
 
 @pytest.fixture(scope="module")
-def clean_run(tmp_path_factory):
-    """One small real run of 4 robot processes, read back."""
-    tmp = tmp_path_factory.mktemp("run")
-    spawned = Spawned()
-    try:
-        proc = rac_run(spawned, tmp, "clean")
-        code = proc.wait(timeout=240)
-        pids = pids_of(tmp / "clean.d")
-    finally:
-        spawned.reap()
-    return code, tmp, pids, read(tmp / "clean.mcap"), (tmp / "clean.launcher.log").read_text()
+def clean_run(real_run):
+    """The session's small real run of 4 robot processes, read back."""
+    code, tmp, pids, path, out = real_run
+    return code, tmp, pids, read(path), out
 
 
 def test_the_run_converges_and_no_process_outlives_it(clean_run):

@@ -9,10 +9,11 @@ from __future__ import annotations
 import os
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
-from protocol.config import Scenario
+from protocol.config import Scenario, replace_in
 from world.lockstep import run_lockstep
 from world.truth import compute_truth
 
@@ -60,3 +61,41 @@ def bench_core(scenario: Scenario) -> dict[str, float]:
         "simulated_s": result.end_time,
         "simulated_over_wall": result.end_time / wall,
     }
+
+
+DEFAULT_SPEEDUPS = {10: 1.0, 25: 0.5, 50: 0.25}
+
+
+def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), *, logs_dir: Path,
+                    speedups: dict[int, float] | None = None) -> list[dict]:
+    """The default scenario as real processes at several team sizes: wall time, CPU and memory per robot
+    process, message rate, recorder completeness and missed world ticks."""
+    from world.launcher import Launcher
+
+    speedups = speedups or DEFAULT_SPEEDUPS
+    out = []
+    for n in counts:
+        speedup = speedups.get(n, max(0.1, 10 / n))
+        s = replace_in(scenario, **{"robots.count": n, "network.speedup": speedup})
+        report = Launcher(s, logs_dir=logs_dir, progress=None).run()
+        w, r = report.world, report.recorder
+        robots = [u for name, u in report.usage.items() if name.startswith("robot")]
+        run_wall = w.get("t", 0.0) / speedup
+        row = {
+            "robots": n, "speedup": speedup, "outcome": report.outcome, "simulated_s": w.get("t"),
+            "wall_s": report.wall_s,
+            "cpu_per_robot_s": statistics.fmean(u.cpu_s for u in robots) if robots else None,
+            "cpu_per_robot_pct": (100 * statistics.fmean(u.cpu_s for u in robots) / report.wall_s
+                                  if robots and report.wall_s else None),
+            "rss_per_robot_mb": statistics.fmean(u.rss_mb for u in robots) if robots else None,
+            "peak_rss_per_robot_mb": max(u.peak_rss_mb for u in robots) if robots else None,
+            "world_cpu_s": report.usage["world"].cpu_s if "world" in report.usage else None,
+            "recorder_cpu_s": report.usage["recorder"].cpu_s if "recorder" in report.usage else None,
+            "messages": r.get("messages"), "messages_per_s": (r.get("messages") or 0) / run_wall if run_wall else None,
+            "recorder_gaps": r.get("total_gaps"), "rejected": r.get("rejected"),
+            "world_ticks": w.get("ticks"), "missed_ticks": w.get("missed_ticks"),
+            "zeroed_commands": w.get("zeroed_commands"), "cost_ratio": w.get("cost_ratio"), "l2": w.get("l2"),
+            "log": str(report.log_path),
+        }
+        out.append(row)
+    return out

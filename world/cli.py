@@ -112,16 +112,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK if all(c.holds for c in found) else EXIT_FAILED
 
 
+def _print_figures(title: str, figures: dict) -> None:
+    width = max(len(k) for k in figures)
+    print(title)
+    for k, v in figures.items():
+        print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    from world.benchmarks import bench_core
+    from world.benchmarks import bench_core, bench_processes
 
     scenario = _load(args)
     if args.suite in ("core", "all"):
-        figures = bench_core(scenario)
-        width = max(len(k) for k in figures)
-        print("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)")
-        for k, v in figures.items():
-            print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+        _print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
+                       "adaptation)", bench_core(scenario))
+    if args.suite in ("processes", "all"):
+        counts = tuple(int(c) for c in args.robots.split(","))
+        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs)):
+            _print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
+            sys.stdout.flush()
     return EXIT_OK
 
 
@@ -160,9 +169,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
     p.set_defaults(func=cmd_compare)
 
+    from world import log_commands
+
+    log_commands.add_commands(sub)
+
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "all"), help="which benchmark")
+    p.add_argument("suite", choices=("core", "processes", "all"), help="which benchmark")
     _scenario_args(p)
+    p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
+    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -29,7 +29,7 @@ from protocol.config import Scenario, replace_in, scenario_to_toml
 from protocol.keys import Keys
 from protocol.transport import AsyncInbox, Envelope
 from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
-from world.process import resolve
+from world.resolve import resolve_scenario
 from world.truth import compute_truth
 
 log = logging.getLogger(__name__)
@@ -91,6 +91,29 @@ def wait_for_port(endpoint: str, timeout: float) -> bool:
     return False
 
 
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class ProcessSample:
+    cpu_s: float  # user + system
+    rss_mb: float
+    peak_rss_mb: float
+
+
+def sample_process(pid: int) -> ProcessSample | None:
+    """CPU time and resident memory of a live process from /proc (None once it has gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # after the command name, which may hold spaces
+    cpu = (int(fields[11]) + int(fields[12])) / _TICK
+    mem = {line.split(":")[0]: line.split()[1] for line in status.splitlines() if line.startswith(("VmRSS", "VmHWM"))}
+    return ProcessSample(cpu_s=cpu, rss_mb=int(mem.get("VmRSS", 0)) / 1024, peak_rss_mb=int(mem.get("VmHWM", 0)) / 1024)
+
+
 @dataclass
 class RunReport:
     run_id: str
@@ -101,6 +124,7 @@ class RunReport:
     recorder: dict = field(default_factory=dict)
     wall_s: float = 0.0
     children: dict[str, int] = field(default_factory=dict)  # name -> exit status
+    usage: dict[str, ProcessSample] = field(default_factory=dict)  # name -> last sample before it ended
 
 
 class Launcher:
@@ -186,7 +210,7 @@ class Launcher:
         """Resolve the scenario (LP and k-means from the cache, computed on first use) into logs/<id>.toml."""
         truth = compute_truth(self.scenario, base_dir=self.base_dir)
         self.truth = truth
-        resolved = resolve(self.scenario, truth)
+        resolved = resolve_scenario(self.scenario, truth)
         if resolved.field.path and self.base_dir is not None and not Path(resolved.field.path).is_absolute():
             resolved = replace_in(resolved, **{"field.path": str((self.base_dir / resolved.field.path).resolve())})
         self.resolved = resolved
@@ -218,6 +242,7 @@ class Launcher:
                 if not wait_for_port(endpoint, 20.0):
                     raise RuntimeError(f"the router did not come up on {endpoint}")
             transport = ZenohTransport(endpoint)
+            self.endpoint = endpoint
             common = ["--connect", endpoint, "--run-id", self.run_id, "--parent-pid", str(os.getpid())]
             self.spawn("world", ["-m", "world.process", *common, "--scenario", str(scenario_file)])
             self.spawn("recorder", ["-m", "world.recorder", *common, "--out", str(self.mcap_path)])
@@ -234,6 +259,7 @@ class Launcher:
         finally:
             if main_thread:
                 signal.signal(signal.SIGINT, previous[signal.SIGINT])
+            self._sample_usage()
             try:
                 if transport is not None:
                     transport.publish(self.keys.control("stop"), json.dumps({"reason": self.report.outcome}).encode(),
@@ -278,10 +304,12 @@ class Launcher:
         inbox = AsyncInbox()
         handles = [transport.subscribe(self.keys.world("status"), inbox.deliver),
                    transport.subscribe(self.keys.world("truth"), inbox.deliver),
-                   transport.subscribe(self.keys.world("log"), inbox.deliver)]
+                   transport.subscribe(self.keys.world("log"), inbox.deliver),
+                   transport.subscribe(self.keys.control("start"), inbox.deliver)]
         s = self.scenario
         limit = s.network.startup_timeout + s.run.duration / s.network.speedup + 60.0
         last_print = 0.0
+        last_usage = 0.0
         latest: dict | None = None
         try:
             async with asyncio.timeout(limit):
@@ -291,6 +319,9 @@ class Launcher:
                             env = await inbox.get()
                     except TimeoutError:
                         env = None
+                    if time.monotonic() - last_usage >= 1.0:
+                        last_usage = time.monotonic()
+                        self._sample_usage()
                     if env is None:  # quiet for half a second: has a process we depend on died?
                         failed = [c for c in self.children
                                   if not c.alive() and c.name in ("world", "recorder", "router")]
@@ -306,7 +337,9 @@ class Launcher:
                         obj = json.loads(env.payload)
                     except ValueError:
                         continue
-                    if env.key == self.keys.world("truth"):
+                    if env.key == self.keys.control("start"):
+                        self._schedule_process_faults(transport, obj)
+                    elif env.key == self.keys.world("truth"):
                         latest = obj
                         if time.monotonic() - last_print >= 1.0:
                             last_print = time.monotonic()
@@ -327,6 +360,47 @@ class Launcher:
         finally:
             for h in handles:
                 h.close()
+
+    def _schedule_process_faults(self, transport: ZenohTransport, start: dict) -> None:
+        """Pauses and crashes of robot processes at their true times (scenario faults.processes)."""
+        faults = self.scenario.faults.processes
+        if not faults or getattr(self, "_faults_scheduled", False):
+            return
+        self._faults_scheduled = True
+        loop = asyncio.get_running_loop()
+        start_ns, speedup = int(start["start_unix_ns"]), float(start["speedup"])
+        seq = iter(range(10**9))
+
+        def at(true_s: float, action: Callable[[], None]) -> None:
+            delay = max(0.0, (start_ns + true_s / speedup * 1e9 - time.time_ns()) / 1e9)
+            loop.call_later(delay, action)
+
+        def act(kind: str, robot: int, sig: signal.Signals | None, true_s: float) -> None:
+            child = next((c for c in reversed(self.children) if c.name == f"robot{robot}"), None)
+            if kind == "restart":
+                self.spawn(f"robot{robot}", ["-m", "agents", "--connect", self.endpoint, "--run-id", self.run_id,
+                                             "--parent-pid", str(os.getpid()), "--robot", str(robot)])
+            elif child is not None and child.alive() and sig is not None:
+                os.kill(child.pid, sig)
+            record = {"kind": kind, "robot": robot, "t": true_s, "pid": child.pid if child else None}
+            transport.publish(f"{self.keys.prefix}/faults/processes", json.dumps(record).encode(), seq=next(seq),
+                              stamp_ns=time.time_ns())
+            self.progress(f"fault: {kind} robot {robot} at t = {true_s:.2f} s")
+
+        for f in faults:
+            if f.kind == "pause":
+                at(f.at, lambda f=f: act("pause", f.robot, signal.SIGSTOP, f.at))
+                at(f.at + f.duration, lambda f=f: act("resume", f.robot, signal.SIGCONT, f.at + f.duration))
+            else:
+                at(f.at, lambda f=f: act("crash", f.robot, signal.SIGKILL, f.at))
+                if f.duration > 0:
+                    at(f.at + f.duration, lambda f=f: act("restart", f.robot, None, f.at + f.duration))
+
+    def _sample_usage(self) -> None:
+        for c in self.children:
+            sample = sample_process(c.pid) if c.alive() else None
+            if sample is not None:
+                self.report.usage[c.name] = sample
 
     def _line(self, truth: dict) -> str:
         modes = truth.get("modes", [])
@@ -353,6 +427,11 @@ def print_report(report: RunReport, out=sys.stdout) -> None:
         if w.get(key) is not None:
             value = w[key]
             print(f"  {label:<24} {value:.4f}" if isinstance(value, float) else f"  {label:<24} {value}", file=out)
+    robots = [u for name, u in report.usage.items() if name.startswith("robot")]
+    if robots and report.wall_s > 0:
+        cpu = sum(u.cpu_s for u in robots) / len(robots)
+        peak = max(u.peak_rss_mb for u in robots)
+        print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
     r = report.recorder
     if r:
         print(f"  {'recorded':<24} {r.get('messages')} messages, {r.get('total_gaps')} sequence gaps, "

@@ -20,13 +20,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents import core
-from protocol.clock import PERFECT, ClockModel
+from protocol.clock import ClockModel, clock_models
 from protocol.config import Scenario
+from protocol.faults import CollisionWindow, FaultModel
 from protocol.messages import CommandMsg, EventMsg, FloodMsg, RobotStateMsg
+from protocol.zenoh_transport import LEASE_MS
 from world.model import Sample, WorldModel
+from world.resolve import resolve_scenario
 from world.truth import Truth
 
 _TIMER, _TICK, _DELIVER = 0, 1, 2
+LEASE_S = LEASE_MS / 1000  # a paused process longer than this loses its session, as over Zenoh
 
 
 @dataclass
@@ -45,6 +49,8 @@ class RunResult:
     end_time: float
     converged: bool
     stats: Counter = field(default_factory=Counter)
+    faults: list[dict] = field(default_factory=list)  # every fault decision: t, kind, sender, receiver, seq, ...
+    process_events: list[dict] = field(default_factory=list)  # pauses, crashes, restarts as they happened
 
     @property
     def final(self) -> Sample:
@@ -55,28 +61,32 @@ class RunResult:
         return {e.msg.robot: list(e.msg.data["centres"]) for e in self.events if e.msg.event == "tour"}
 
 
-def phi_eps_for_robots(scenario: Scenario, truth: Truth) -> float:
-    configured = scenario.estimator.phi_eps_max
-    return truth.optimal.phi_eps_max if configured == "auto" else float(configured)
-
-
 def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
                  sample_interval: float | None = None,
                  on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
                  step_times: list[float] | None = None) -> RunResult:
-    """Run a scenario to its time limit or to convergence. ``on_tick`` sees the world after each tick;
-    ``step_times``, if given, receives the duration in seconds of every robot control step."""
+    """Run a scenario to its time limit or to convergence, with its clocks and faults.
+
+    ``on_tick`` sees the world after each tick; ``step_times``, if given, receives the duration in seconds
+    of every robot control step.
+    """
+    scenario = resolve_scenario(scenario, truth)
     n = scenario.robots.count
     dt = scenario.run.dt
     geometry = truth.geometry
-    phi_eps = phi_eps_for_robots(scenario, truth)
+    phi_eps = float(scenario.estimator.phi_eps_max)
     known = truth.phi_grid if scenario.run.algorithm == "clairvoyant" else None
     params = [core.make_params(scenario, i, phi_eps, geometry=geometry, known_field=known) for i in range(n)]
     states = [core.initial_state(p) for p in params]
-    clocks = clocks or [PERFECT] * n
+    clocks = clocks or clock_models(scenario.clocks, n, scenario.run.seed)
     world = WorldModel(scenario, truth)
+    faults = FaultModel(scenario.faults, scenario.run.seed)
+    radios = [CollisionWindow(scenario.faults.airtime) for _ in range(n)] if scenario.faults.airtime > 0 else None
+    running = [True] * n  # False while a robot's process is paused or crashed
     stats: Counter = Counter()
     events: list[RobotEvent] = []
+    decisions: list[dict] = []
+    process_events: list[dict] = []
     samples: list[Sample] = []
     trajectory = [world.positions.copy()]
 
@@ -87,29 +97,76 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
     def push(t: float, priority: int, item: tuple) -> None:
         heapq.heappush(queue, (t, priority, next(order), item))
 
-    def schedule_timer(i: int, t_true: float) -> None:
+    def schedule_timer(i: int, t_true: float, *, after_nothing: bool = False) -> None:
         timer_version[i] += 1
         local = clocks[i].local(t_true)
         due = clocks[i].true_at(core.next_deadline(params[i], states[i], local))
+        if after_nothing:  # a noisy reading said "not yet": try again a little later, never at the same t
+            due = max(due, t_true + 1e-4)
         push(max(due, t_true), _TIMER, ("timer", i, timer_version[i]))
 
     def send(t: float, msg: core.Outgoing) -> None:
         push(t, _DELIVER, ("msg", msg))
 
+    def hand_over(t: float, j: int, msg: RobotStateMsg | FloodMsg) -> None:
+        if running[j] and world.alive[j] and msg.robot in states[j].neighbours:
+            states[j], verdict = core.on_message(params[j], states[j], msg)
+            stats[f"{msg.KIND}:{verdict}"] += 1
+
     def deliver(t: float, msg: core.Outgoing) -> None:
         if isinstance(msg, CommandMsg):
-            world.on_command(msg, now=t)
-            stats["command"] += 1
+            if running[msg.robot]:
+                world.on_command(msg, now=t)
+                stats["command"] += 1
             return
         if isinstance(msg, EventMsg):
             events.append(RobotEvent(t=t, msg=msg))
             return
         if isinstance(msg, RobotStateMsg):
             world.on_state(msg)
+        kind = "flood" if isinstance(msg, FloodMsg) else "state"
         for j in range(n):
-            if world.alive[j] and msg.robot in states[j].neighbours:
-                states[j], verdict = core.on_message(params[j], states[j], msg)
-                stats[f"{msg.KIND}:{verdict}"] += 1
+            if not (running[j] and world.alive[j] and msg.robot in states[j].neighbours):
+                continue
+            if not (faults.active and faults.applies_to(kind)):
+                hand_over(t, j, msg)
+                continue
+            decision = faults.decide(kind, msg.robot, j, msg.seq, t)
+            decisions.append({"t": t, "kind": kind, "sender": msg.robot, "receiver": j, "seq": msg.seq,
+                              "decision": decision.reason, "delays": list(decision.delays)})
+            for delay in decision.delays:
+                if radios is not None and kind == "flood":
+                    push(t + delay, _DELIVER, ("radio", j, msg))
+                elif delay > 0:
+                    push(t + delay, _DELIVER, ("late", j, msg))
+                else:
+                    hand_over(t, j, msg)
+
+    def release_radio(t: float, j: int) -> None:
+        assert radios is not None
+        for sender, seq, msg, lost in radios[j].release(t):
+            if lost:
+                decisions.append({"t": t, "kind": "flood", "sender": sender, "receiver": j, "seq": seq,
+                                  "decision": "collision", "delays": []})
+            else:
+                hand_over(t, j, msg)
+
+    def dispatch(t: float, item: tuple) -> None:
+        """Message-like events: a send, a late delivery, a broadcast reaching a radio, a radio's window."""
+        what = item[0]
+        if what == "msg":
+            deliver(t, item[1])
+        elif what == "late":
+            hand_over(t, item[1], item[2])
+        elif what == "radio":
+            _, j, msg = item
+            radios[j].offer(msg.robot, msg.seq, t, msg)
+            push(t + scenario.faults.airtime, _DELIVER, ("release", j))
+        else:
+            release_radio(t, item[1])
+
+    for fault in scenario.faults.processes:
+        push(fault.at, _TIMER, ("process", fault.kind, fault.robot, fault.duration))
 
     ticks = int(round(scenario.run.duration / dt))
     every = max(1, int(round((sample_interval or scenario.truth.metrics_interval) / dt)))
@@ -123,14 +180,16 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
         kind = item[0]
         if kind == "timer":
             _, i, version = item
-            if version != timer_version[i] or not world.alive[i]:
+            if version != timer_version[i] or not running[i]:
                 continue
             states[i], out = core.on_timer(params[i], states[i], clocks[i].local(t))
             for msg in out:
                 send(t, msg)
-            schedule_timer(i, t)
-        elif kind == "msg":
-            deliver(t, item[1])
+            schedule_timer(i, t, after_nothing=not out)
+        elif kind in ("msg", "late", "radio", "release"):
+            dispatch(t, item)
+        elif kind == "process":
+            _handle_process_fault(item, t, running, world, states, params, schedule_timer, push, process_events)
         else:
             tick = item[1]
             if tick > 0:
@@ -138,6 +197,8 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
                 trajectory.append(world.positions.copy())
             for obs in world.observations():
                 i = obs.robot
+                if not running[i]:
+                    continue
                 started = time.perf_counter()
                 states[i], out, _ = core.on_observation(params[i], states[i], obs, clocks[i].local(t))
                 if step_times is not None:
@@ -147,8 +208,7 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
             end_time = t
             # states published this tick reach the world before it judges convergence
             while queue and queue[0][0] <= t and queue[0][1] == _DELIVER:
-                _, _, _, pending = heapq.heappop(queue)
-                deliver(t, pending[1])
+                dispatch(t, heapq.heappop(queue)[3])
             done = tick >= ticks
             if scenario.run.stop_on_convergence and world.converged():
                 converged, done = True, True
@@ -161,7 +221,42 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
             push((tick + 1) * dt, _TICK, ("tick", tick + 1))
     stats["zeroed_commands"] = world.zeroed_commands
     return RunResult(scenario=scenario, samples=samples, trajectory=np.array(trajectory), events=events,
-                     final_states=states, end_time=end_time, converged=converged, stats=stats)
+                     final_states=states, end_time=end_time, converged=converged, stats=stats, faults=decisions,
+                     process_events=process_events)
+
+
+def _handle_process_fault(item: tuple, t: float, running: list[bool], world: WorldModel,
+                          states: list[core.RobotState], params: list[core.RobotParams], schedule_timer,
+                          push, log: list[dict]) -> None:
+    """Pause, crash, resume and restart, as the launcher does them to processes."""
+    _, what, i, duration = item
+    if what == "pause":
+        running[i] = False
+        log.append({"t": t, "robot": i, "event": "pause"})
+        if duration > LEASE_S:  # its session lapses: the world sees it gone, until it resumes
+            push(t + LEASE_S, _TIMER, ("process", "lapse", i, 0.0))
+        push(t + duration, _TIMER, ("process", "resume", i, 0.0))
+    elif what == "lapse":
+        if not running[i] and world.alive[i]:
+            world.drop_robot(i)
+    elif what == "resume":
+        running[i] = True
+        if not world.alive[i]:
+            world.revive_robot(i)
+        log.append({"t": t, "robot": i, "event": "resume"})
+        schedule_timer(i, t)
+    elif what == "crash":
+        running[i] = False
+        world.drop_robot(i)
+        log.append({"t": t, "robot": i, "event": "crash"})
+        if duration > 0:
+            push(t + duration, _TIMER, ("process", "restart", i, 0.0))
+    elif what == "restart":
+        states[i] = core.initial_state(params[i])
+        running[i] = True
+        world.revive_robot(i)
+        log.append({"t": t, "robot": i, "event": "restart"})
+        schedule_timer(i, t)
 
 
 def summary(result: RunResult, truth: Truth) -> dict[str, float]:

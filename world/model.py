@@ -126,6 +126,14 @@ class WorldModel:
         self.latest.pop(robot, None)
         self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
 
+    def revive_robot(self, robot: int) -> None:
+        """A robot's process is back (restarted, or resumed after its lease ran out): it rejoins where it is."""
+        self.alive[robot] = True
+        self.velocities[robot] = 0.0
+        self.command_time[robot] = -math.inf
+        self.samples[robot] = self._read_sensor(np.array([self.positions[robot]]), robot)
+        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+
     # -- the tick
 
     def advance(self) -> None:

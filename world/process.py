@@ -24,13 +24,14 @@ import numpy as np
 
 from protocol import foxglove
 from protocol.clock import RunClock
-from protocol.config import Scenario, load_scenario, replace_in, scenario_to_toml
+from protocol.config import Scenario, load_scenario, scenario_to_toml
 from protocol.errors import WireError
 from protocol.keys import Keys
 from protocol.lifecycle import configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.messages import CommandMsg, Limits, RobotStateMsg
 from protocol.transport import AsyncInbox, Envelope, Transport, wall_ns
 from world.model import Sample, WorldModel
+from world.resolve import resolve_scenario
 from world.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
@@ -40,17 +41,10 @@ TRAIL_POINTS = 120
 _STOP = object()
 
 
-def resolve(scenario: Scenario, truth: Truth) -> Scenario:
-    """The scenario as the robots get it: phi_eps_max is a number (the robots know the bound)."""
-    if scenario.estimator.phi_eps_max == "auto":
-        return replace_in(scenario, **{"estimator.phi_eps_max": truth.optimal.phi_eps_max})
-    return scenario
-
-
 class WorldProcess:
     def __init__(self, scenario: Scenario, truth: Truth, transport: Transport, keys: Keys, *,
                  expect_recorder: bool = True, parent_pid: int | None = None) -> None:
-        self.scenario = resolve(scenario, truth)
+        self.scenario = resolve_scenario(scenario, truth)
         self.truth = truth
         self.transport = transport
         self.keys = keys
@@ -113,9 +107,11 @@ class WorldProcess:
                 return self.summary()
             start_ns = wall_ns() + int(START_MARGIN_S * 1e9)
             self.clock = RunClock(start_ns, self.scenario.network.speedup)
-            self.publish(self.keys.control("start"), {"start_unix_ns": start_ns,
-                                                      "speedup": self.scenario.network.speedup,
-                                                      "run_id": self.keys.run_id})
+            start = json.dumps({"start_unix_ns": start_ns, "speedup": self.scenario.network.speedup,
+                                "run_id": self.keys.run_id}).encode()
+            # a robot restarted mid-run asks for the start: served from now on
+            handles.append(self.transport.serve(self.keys.control("start"), lambda: (start, 0, start_ns)))
+            self.publish(self.keys.control("start"), start)
             self.status("running", start_unix_ns=start_ns)
             for i in range(self.n):
                 self.transport.advertise(self.keys.observation(i))
@@ -244,6 +240,10 @@ class WorldProcess:
             return
         if up:
             self.alive_tokens.add(parsed)
+            role, i = parsed
+            if role == "robot" and i is not None and i < self.n and not self.model.alive[i] and self.clock:
+                self.model.revive_robot(i)
+                self.log_line("info", f"robot {i}'s process is back; it rejoins at t = {self.model.t:.2f} s")
             return
         self.alive_tokens.discard(parsed)
         role, i = parsed
