@@ -181,6 +181,7 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
                     known=known, a_hat=a_hat, last_time=obs.stamp)
 
     state, velocity, events = _control(params, state, cell, moments, now)
+    events = [(name, {**data, "tick": obs.tick}) for name, data in events]
     seqs = dict(state.seq)
     out: list[Outgoing] = []
 

@@ -210,7 +210,7 @@ class RobotAgent:
         self.decisions.append([t, kind, msg.robot, msg.seq, decision.reason, list(decision.delays)])
         loop = asyncio.get_running_loop()
         for delay in decision.delays:
-            if self.radio is not None and kind == "flood":
+            if self.radio is not None and kind == "flood" and t < self.faults.faults.active_until:
                 loop.call_later(delay / self.clock.speedup, self._on_air, msg)
             elif delay > 0:
                 loop.call_later(delay / self.clock.speedup, self._inbox.deliver, ("late", msg))

@@ -216,6 +216,8 @@ class FaultsConfig:
     duplicate_rate: float = param(0.0, "probability a message is delivered twice", ge=0, le=1)
     airtime: float = param(0.0, "TDMA collisions: two neighbours' broadcasts reaching a robot within this "
                                 "many seconds of each other are both lost (0 = off)", ge=0)
+    active_until: float = param(1e9, "true time after which the network faults stop: the fault-free tail in "
+                                     "which the checkers judge liveness", ge=0)
     partitions: tuple[PartitionConfig, ...] = param((), "network partitions on a schedule")
     processes: tuple[ProcessFaultConfig, ...] = param((), "robot process pauses and crashes")
 

@@ -82,9 +82,9 @@ class FaultModel:
 
     def decide(self, kind: str, sender: int, receiver: int, seq: int, t: float) -> Decision:
         """What happens to message ``seq`` of ``kind`` from ``sender`` at ``receiver``, arriving at true time t."""
-        if not self.applies_to(kind):
-            return DELIVER
         f = self.faults
+        if not self.applies_to(kind) or t >= f.active_until:
+            return DELIVER
         k = KINDS.index(kind)
         for part in f.partitions:
             if part.start <= t < part.end and ((sender in part.members) != (receiver in part.members)):
@@ -129,6 +129,16 @@ class _Held:
     t: float
     payload: object
     collided: bool = False
+
+
+def network_fault_end(faults: FaultsConfig) -> float:
+    """True time from which no network fault acts any more (the start of the fault-free tail)."""
+    continuous = (faults.loss != "none" and faults.loss_rate > 0) or faults.delay != "none" or \
+        faults.duplicate_rate > 0 or faults.airtime > 0
+    end = faults.active_until if continuous else 0.0
+    for part in faults.partitions:
+        end = max(end, min(part.end, faults.active_until))
+    return end
 
 
 class CollisionWindow:

@@ -134,6 +134,52 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    from world.checkers import check_trace, exit_status
+    from world.logs import read_run
+    from world.trace import trace_from_log
+
+    run = read_run(args.log)
+    if run.scenario is None:
+        from protocol.errors import LogReadError
+        raise LogReadError(f"{args.log}: expected a run's scenario in the log's metadata, found none")
+    verdicts = check_trace(trace_from_log(run), only=args.only.split(",") if args.only else None)
+    if args.json:
+        print(json.dumps({"log": str(args.log), "damage": run.damage.describe(),
+                          "verdicts": [v.as_dict() for v in verdicts]}, default=float))
+    else:
+        print(f"{args.log}: {run.damage.describe()}")
+        width = max(len(v.name) for v in verdicts)
+        for v in verdicts:
+            print(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")
+            for example in v.counterexamples[:3]:
+                print(f"          {' ' * width}  e.g. {example}")
+    return exit_status(verdicts)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from world.sweeps import parse_axis, run_sweep, write_sweep
+
+    scenario = _load(args)
+    axes = [parse_axis(text) for text in args.param]
+    out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
+    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers,
+                     logs_dir=out / "runs")
+    result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
+    print(result["table"])
+    print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
+    return EXIT_OK
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from world.study import run_study
+
+    out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = run_study(out, seeds=args.seeds, workers=args.workers)
+    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rac", description="Robust adaptive coverage for robot networks.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
@@ -168,6 +214,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
+    p.add_argument("log", help="a run's MCAP file")
+    p.add_argument("--json", action="store_true", help="verdicts as JSON")
+    p.add_argument("--only", help="comma-separated checker names")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
+    _scenario_args(p)
+    p.add_argument("--param", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)")
+    p.add_argument("--seeds", type=_parse_seeds, default=[0, 1, 2, 3, 4])
+    p.add_argument("--backend", choices=("lockstep", "processes"), default="lockstep")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel lockstep runs")
+    p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("study", help="the documented fault study (loss, bursts, skew, drift, partition, crash)")
+    p.add_argument("--seeds", type=_parse_seeds, default=list(range(12)))
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", help="output folder (default logs/study-<time>)")
+    p.set_defaults(func=cmd_study)
 
     from world import log_commands
 

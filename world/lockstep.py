@@ -51,6 +51,9 @@ class RunResult:
     stats: Counter = field(default_factory=Counter)
     faults: list[dict] = field(default_factory=list)  # every fault decision: t, kind, sender, receiver, seq, ...
     process_events: list[dict] = field(default_factory=list)  # pauses, crashes, restarts as they happened
+    floods: list[dict] = field(default_factory=list)  # every broadcast: robot, t (true), stamp, seq, modes
+    states: list[dict] = field(default_factory=list)  # every state's robot, tick, mode, phase, used
+    neighbours: dict[tuple[int, int], tuple[int, ...]] = field(default_factory=dict)  # (robot, tick) -> ids
 
     @property
     def final(self) -> Sample:
@@ -87,6 +90,9 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
     events: list[RobotEvent] = []
     decisions: list[dict] = []
     process_events: list[dict] = []
+    flood_log: list[dict] = []
+    state_log: list[dict] = []
+    neighbour_log: dict[tuple[int, int], tuple[int, ...]] = {}
     samples: list[Sample] = []
     trajectory = [world.positions.copy()]
 
@@ -106,6 +112,11 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
         push(max(due, t_true), _TIMER, ("timer", i, timer_version[i]))
 
     def send(t: float, msg: core.Outgoing) -> None:
+        if isinstance(msg, FloodMsg):
+            flood_log.append({"robot": msg.robot, "t": t, "stamp": msg.stamp, "seq": msg.seq, "modes": msg.modes})
+        elif isinstance(msg, RobotStateMsg):
+            state_log.append({"robot": msg.robot, "tick": msg.tick, "mode": msg.mode, "phase": msg.phase,
+                              "used": msg.used})
         push(t, _DELIVER, ("msg", msg))
 
     def hand_over(t: float, j: int, msg: RobotStateMsg | FloodMsg) -> None:
@@ -135,7 +146,7 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
             decisions.append({"t": t, "kind": kind, "sender": msg.robot, "receiver": j, "seq": msg.seq,
                               "decision": decision.reason, "delays": list(decision.delays)})
             for delay in decision.delays:
-                if radios is not None and kind == "flood":
+                if radios is not None and kind == "flood" and t < scenario.faults.active_until:
                     push(t + delay, _DELIVER, ("radio", j, msg))
                 elif delay > 0:
                     push(t + delay, _DELIVER, ("late", j, msg))
@@ -199,6 +210,7 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
                 i = obs.robot
                 if not running[i]:
                     continue
+                neighbour_log[(i, obs.tick)] = obs.neighbours
                 started = time.perf_counter()
                 states[i], out, _ = core.on_observation(params[i], states[i], obs, clocks[i].local(t))
                 if step_times is not None:
@@ -222,7 +234,7 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
     stats["zeroed_commands"] = world.zeroed_commands
     return RunResult(scenario=scenario, samples=samples, trajectory=np.array(trajectory), events=events,
                      final_states=states, end_time=end_time, converged=converged, stats=stats, faults=decisions,
-                     process_events=process_events)
+                     process_events=process_events, floods=flood_log, states=state_log, neighbours=neighbour_log)
 
 
 def _handle_process_fault(item: tuple, t: float, running: list[bool], world: WorldModel,

@@ -1,0 +1,496 @@
+"""``rac inspect``: what happened in a recorded run, as data, as text that fits a terminal, and as JSON.
+
+``summarize(run)`` builds a :class:`Summary` from a :class:`world.logs.RunLog`; ``render`` turns it into
+text and ``Summary.as_json()`` into plain JSON types. Counts, bytes and rates come from the records'
+headers (no payload is decoded for them); only the few messages a section needs are decoded: the last
+truth sample and status, each robot's first and last state, the events and the fault batches.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import re
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from world.logs import MODE_NAMES, RunLog, read_run
+
+CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
+TOP_LINKS = 8  # links shown in the terminal's fault table
+WARNING_LEVEL = 3  # foxglove.Log: 3 warning, 4 error, 5 fatal
+
+
+@dataclass
+class Summary:
+    """Everything ``rac inspect`` shows; each section is plain data (see ``as_json``)."""
+
+    run: dict[str, Any]
+    robots: list[dict[str, Any]]
+    channels: list[dict[str, Any]]
+    sequences: dict[str, Any]
+    faults: dict[str, Any]
+    timelines: list[dict[str, Any]]
+    metrics: dict[str, Any]
+    checkers: dict[str, Any]
+    damage: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+    def as_json(self) -> dict[str, Any]:
+        """The summary with only JSON types (non-finite numbers become null)."""
+        return _jsonable(asdict(self))
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if x is None or isinstance(x, str):
+        return x
+    return str(x)
+
+
+def sender_of(topic: str) -> str:
+    """Who publishes a topic: ``robot 3`` (/robot/3/..., /faults/3), ``launcher`` or ``world``."""
+    parts = topic.strip("/").split("/")
+    if parts[0] == "robot" and len(parts) >= 2:
+        return f"robot {parts[1]}"
+    if parts[0] == "faults" and len(parts) == 2:
+        return "launcher" if parts[1] == "processes" else f"robot {parts[1]}"
+    if parts[0] == "_recorder":
+        return "recorder"
+    return "world"
+
+
+def channel_group(topic: str) -> str:
+    """A topic with its robot id replaced by ``*`` (/robot/3/state -> /robot/*/state)."""
+    return re.sub(r"/\d+(?=/|$)", "/*", topic)
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def _run_section(run: RunLog) -> dict[str, Any]:
+    s = run.scenario
+    lt = run.messages.log_time
+    span = float((lt.max() - lt.min()) / 1e9) if lt.size else 0.0
+    last_truth = run.last_json("/world/truth")
+    final = run.final_status()
+    scenario = None
+    if s is not None:
+        scenario = {"name": s.run.name, "seed": s.run.seed, "robots": s.robots.count,
+                    "basis": s.basis.per_side ** 2, "field": s.field.kind, "duration_limit_s": s.run.duration,
+                    "dt": s.run.dt, "tdma_period_s": s.control.tdma_period, "speedup": s.network.speedup,
+                    "faults": describe_configured_faults(run)}
+    return {"run_id": run.run_id, "path": str(run.path), "file_bytes": run.file_bytes,
+            "messages": len(run.records), "scenario": scenario,
+            "log_span_s": span, "run_time_s": None if last_truth is None else last_truth.get("t"),
+            "outcome": None if final is None else (final.get("reason") or final.get("status")),
+            "status": None if final is None else final.get("status")}
+
+
+def describe_configured_faults(run: RunLog) -> str:
+    """The scenario's fault section in one line ("none" when it injects nothing)."""
+    s = run.scenario
+    if s is None:
+        return "unknown (no scenario)"
+    f = s.faults
+    parts = []
+    if f.loss != "none" and f.loss_rate > 0:
+        parts.append(f"{f.loss} loss {f.loss_rate:g}" + (f" (bursts of {f.burst_length:g})" if f.loss == "gilbert"
+                                                          else ""))
+    if f.delay != "none":
+        parts.append(f"{f.delay} delay {f.delay_mean:g} s" + (f" +- {f.delay_jitter:g}" if f.delay == "uniform"
+                                                               else ""))
+    if f.duplicate_rate > 0:
+        parts.append(f"duplicates {f.duplicate_rate:g}")
+    if f.airtime > 0:
+        parts.append(f"TDMA airtime {f.airtime:g} s")
+    parts += [f"partition {p.kind} {p.start:g}-{p.end:g} s" for p in f.partitions]
+    if parts:
+        parts[-1] += f" on {f.scope} traffic" + (f", until t = {f.active_until:g} s" if f.active_until < 1e8 else "")
+    parts += [f"{p.kind} robot {p.robot} at {p.at:g} s" + (f" for {p.duration:g} s" if p.duration else "")
+              for p in f.processes]
+    return ", ".join(parts) or "none"
+
+
+def _robots_section(run: RunLog) -> list[dict[str, Any]]:
+    last = run.last_json("/world/truth") or {}
+    modes = last.get("modes") or []
+    alive = last.get("alive") or []
+    out = []
+    for i, state in enumerate(run.final_states()):
+        mode = modes[i] if i < len(modes) and isinstance(modes[i], int) else None
+        out.append({"robot": i,
+                    "mode": MODE_NAMES[mode] if mode is not None and 0 <= mode < len(MODE_NAMES) else "unknown",
+                    "phase": state.get("phase") if state else None,
+                    "alive": bool(alive[i]) if i < len(alive) else None,
+                    "states": len(run.topic(f"/robot/{i}/state"))})
+    return out
+
+
+def _channels_section(run: RunLog, span_s: float) -> list[dict[str, Any]]:
+    out = []
+    for topic, c in run.channel_stats().items():
+        out.append({"topic": topic, "schema": c.schema, "count": c.count, "bytes": c.bytes,
+                    "rate_hz": c.count / span_s if span_s > 0 else None})
+    return out
+
+
+_SEQUENCE_KEYS = ("gaps", "total_gaps", "before_join", "duplicates", "reordered", "restarts")
+
+
+def _per_sender(gaps: dict[str, int]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for topic, count in sorted(gaps.items()):
+        entry = out.setdefault(sender_of(topic), {"missing": 0, "topics": {}})
+        entry["missing"] += count
+        entry["topics"][topic] = count
+    return out
+
+
+def _sequences_section(run: RunLog) -> dict[str, Any]:
+    recomputed = run.recount_sequences()
+    recorded = run.recorder_summary
+    if recorded is not None:
+        base = {k: recorded.get(k, {} if k != "total_gaps" else 0) for k in _SEQUENCE_KEYS}
+        source = "recorder summary"
+        agrees = all(base[k] == recomputed.get(k, base[k]) for k in ("gaps", "duplicates", "reordered")
+                     if k in recorded)
+    else:
+        base = {k: recomputed.get(k, {} if k != "total_gaps" else 0) for k in _SEQUENCE_KEYS}
+        source = "recomputed from the records (no recorder summary)"
+        agrees = None
+    return {"source": source, **base, "per_sender": _per_sender(base["gaps"]),
+            "records_agree": agrees,
+            "recomputed": {k: recomputed.get(k) for k in _SEQUENCE_KEYS},
+            "rejected": len(run.topic("/_recorder/rejected"))}
+
+
+def _faults_section(run: RunLog) -> dict[str, Any]:
+    table = run.fault_table()
+    processes = [asdict(p) for p in run.process_faults()]
+    configured = describe_configured_faults(run)
+    if not len(table) and not processes:
+        return {"injected": False, "configured": configured, "decisions": 0, "lost": 0, "by_reason": {},
+                "links": [], "processes": []}
+    by_reason: dict[str, int] = {}
+    for reason in table.reason[table.lost]:
+        by_reason[str(reason)] = by_reason.get(str(reason), 0) + 1
+    links = []
+    pairs = sorted({(int(s), int(r)) for s, r in zip(table.sender, table.receiver)})
+    for s, r in pairs:
+        on = (table.sender == s) & (table.receiver == r)
+        lost = on & table.lost
+        reasons: dict[str, int] = {}
+        for reason in table.reason[lost]:
+            reasons[str(reason)] = reasons.get(str(reason), 0) + 1
+        links.append({"sender": s, "receiver": r, "decisions": int(on.sum()), "lost": int(lost.sum()),
+                      "by_reason": reasons})
+    return {"injected": True, "configured": configured, "decisions": len(table), "lost": int(table.lost.sum()),
+            "by_reason": by_reason, "links": links, "processes": processes}
+
+
+def _timelines_section(run: RunLog) -> list[dict[str, Any]]:
+    return [{"robot": i, "changes": [[start, phase] for start, _end, phase in run.phase_intervals(i)]}
+            for i in range(run.n)]
+
+
+def _finite_max(values: Any) -> float | None:
+    a = np.array([np.nan if v is None else v for v in (values or [])], dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else None
+
+
+def _finite_mean(values: Any) -> float | None:
+    a = np.array([np.nan if v is None else v for v in (values or [])], dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else None
+
+
+def _metrics_section(run: RunLog) -> dict[str, Any]:
+    last = run.last_json("/world/truth")
+    final = run.final_status()
+    kmeans = run.kmeans_cost
+    out: dict[str, Any] = {"t": None, "kmeans_cost": kmeans}
+    if last is not None:
+        errors = last.get("errors") or {}
+        cost = last.get("cost")
+        out.update(t=last.get("t"), cost=cost, cost_model=last.get("cost_model"),
+                   cost_over_kmeans=cost / kmeans if isinstance(cost, (int, float)) and kmeans else None,
+                   lyapunov=last.get("lyapunov"), consensus=last.get("consensus"),
+                   max_centroid_error=_finite_max(last.get("centroid_error")),
+                   max_param_error=_finite_max(last.get("param_error")), bound=last.get("bound"),
+                   min_eig_sum=last.get("min_eig_sum"), l2_mean=_finite_mean(errors.get("l2")),
+                   linf_max=_finite_max(errors.get("linf")), l2_optimal=(run.basis or {}).get("optimal_l2"),
+                   phi_eps_max=(run.basis or {}).get("phi_eps_max"), converged=last.get("converged"),
+                   missed_ticks=last.get("missed_ticks"),
+                   alive=sum(1 for a in last.get("alive") or [] if a))
+    if final is not None:
+        world = final.get("summary") or {}
+        out["final_status"] = {k: world.get(k) for k in ("outcome", "t", "ticks", "missed_ticks", "worst_lateness_s",
+                                                         "zeroed_commands", "alive") if k in world}
+    return out
+
+
+def _checkers_section(run: RunLog) -> dict[str, Any]:
+    """The checkers' verdicts when ``world.checkers`` exists; a clear note otherwise."""
+    try:
+        checkers = importlib.import_module("world.checkers")
+    except ModuleNotFoundError as exc:
+        if exc.name == "world.checkers":
+            return {"available": False, "verdicts": [], "error": None}
+        return {"available": False, "verdicts": [], "error": f"importing world.checkers: {type(exc).__name__}: {exc}"}
+    try:
+        verdicts = checkers.run_checks(run)
+    except Exception as exc:  # a checker's bug must not hide the rest of the summary; it is shown instead
+        return {"available": True, "verdicts": [], "error": f"run_checks: {type(exc).__name__}: {exc}"}
+    out = []
+    for v in verdicts:
+        out.append({"name": v.name, "property": v.property, "status": v.status, "detail": v.detail,
+                    "counterexamples": list(v.counterexamples), "stats": dict(v.stats)})
+    return {"available": True, "verdicts": out, "error": None}
+
+
+def _damage_section(run: RunLog) -> dict[str, Any]:
+    d = run.damage
+    return {"ok": d.ok, "description": d.describe(), "truncated": d.truncated, "corrupt_chunks": list(d.corrupt_chunks),
+            "corrupt_attachments": list(d.corrupt_attachments), "error": d.error, "chunks_read": d.chunks_read,
+            "unknown_channel_messages": d.unknown_channel_messages, "missing": run.missing()}
+
+
+def _warnings(run: RunLog) -> list[str]:
+    return [str(line.get("message", "")) for line in run.world_log()
+            if isinstance(line.get("level"), int) and line["level"] >= WARNING_LEVEL]
+
+
+def summarize(run: RunLog, *, with_checks: bool = True) -> Summary:
+    """The whole summary of a run's log."""
+    run_section = _run_section(run)
+    return Summary(run=run_section, robots=_robots_section(run),
+                   channels=_channels_section(run, run_section["log_span_s"]), sequences=_sequences_section(run),
+                   faults=_faults_section(run), timelines=_timelines_section(run), metrics=_metrics_section(run),
+                   checkers=_checkers_section(run) if with_checks else {"available": False, "verdicts": [],
+                                                                          "error": "not run"},
+                   damage=_damage_section(run), warnings=_warnings(run))
+
+
+# ----------------------------------------------------------------------------- text
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+def _num(x: Any, fmt: str = ".4g") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+
+
+def _render_channels(summary: Summary, *, everything: bool) -> list[str]:
+    rows: dict[str, dict[str, Any]] = {}
+    for c in summary.channels:
+        key = c["topic"] if everything else channel_group(c["topic"])
+        row = rows.setdefault(key, {"topics": 0, "count": 0, "bytes": 0, "rate": 0.0})
+        row["topics"] += 1
+        row["count"] += c["count"]
+        row["bytes"] += c["bytes"]
+        row["rate"] += c["rate_hz"] or 0.0
+    width = max([len(k) for k in rows] + [10])
+    lines = [f"channels{'':<{width - 6}}topics  messages    rate/s      bytes"]
+    for key in sorted(rows):
+        r = rows[key]
+        lines.append(f"  {key:<{width}}{r['topics']:>6}{r['count']:>10}{r['rate']:>10.1f}{_size(r['bytes']):>11}")
+    total = {"topics": len(summary.channels), "count": sum(c["count"] for c in summary.channels),
+             "bytes": sum(c["bytes"] for c in summary.channels),
+             "rate": sum(c["rate_hz"] or 0.0 for c in summary.channels)}
+    lines.append(f"  {'total':<{width}}{total['topics']:>6}{total['count']:>10}{total['rate']:>10.1f}"
+                 f"{_size(total['bytes']):>11}")
+    return lines
+
+
+def _short_topic(topic: str) -> str:
+    """/robot/3/state -> state, /faults/3 -> faults; others whole."""
+    parts = topic.strip("/").split("/")
+    if parts[0] == "robot" and len(parts) == 3:
+        return parts[2]
+    if parts[0] == "faults" and len(parts) == 2 and parts[1].isdigit():
+        return "faults"
+    return topic
+
+
+def _render_sequences(seq: dict[str, Any]) -> list[str]:
+    agree = {True: "; the records agree", False: "; the records DIFFER (recomputed below)", None: ""}[seq["records_agree"]]
+    lines = [f"sequence gaps ({seq['source']}{agree})"]
+    if not seq["per_sender"]:
+        lines.append("  none")
+    for sender, entry in sorted(seq["per_sender"].items()):
+        topics = ", ".join(f"{_short_topic(t)} {n}" for t, n in entry["topics"].items())
+        lines.append(f"  {sender}: {entry['missing']} missing ({topics})")
+    if seq["records_agree"] is False:
+        lines.append(f"  recomputed from the records: {seq['recomputed']['total_gaps']} missing in "
+                     f"{len(seq['recomputed']['gaps'])} topics")
+    extras = []
+    for key, label in (("duplicates", "duplicates"), ("reordered", "reordered"), ("restarts", "restarts"),
+                       ("before_join", "sent before the recorder joined")):
+        if seq.get(key):
+            extras.append(f"{label}: " + ", ".join(f"{t} {n}" for t, n in sorted(seq[key].items())))
+    if seq["rejected"]:
+        extras.append(f"rejected payloads: {seq['rejected']}")
+    lines += [f"  {e}" for e in extras]
+    return lines
+
+
+def _render_faults(faults: dict[str, Any]) -> list[str]:
+    if not faults["injected"]:
+        return [f"faults: no fault injection (configured: {faults['configured']})"]
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(faults["by_reason"].items())) or "none lost"
+    lines = [f"faults (configured: {faults['configured']})",
+             f"  network: {faults['decisions']} decisions, {faults['lost']} lost ({reasons})"]
+    lossy = sorted((link for link in faults["links"] if link["lost"]), key=lambda link: -link["lost"])
+    for link in lossy[:TOP_LINKS]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(link["by_reason"].items()))
+        lines.append(f"    {link['sender']:>3} -> {link['receiver']:<3} {link['lost']:>5} of {link['decisions']:<6} "
+                     f"({100 * link['lost'] / link['decisions']:.1f}%: {why})")
+    if len(lossy) > TOP_LINKS:
+        lines.append(f"    ... {len(lossy) - TOP_LINKS} more links with losses (--all or --json)")
+    for p in faults["processes"]:
+        lines.append(f"  process: {p['kind']} robot {p['robot']} at t = {_num(p['t'], '.2f')} s")
+    return lines
+
+
+def _render_timelines(summary: Summary, *, everything: bool) -> list[str]:
+    lines = ["mode timelines (true time in s: phase entered)"]
+    if everything or len(summary.timelines) <= CONDENSE_ABOVE:
+        for tl in summary.timelines:
+            steps = "  ".join(f"{t:6.2f} {phase}" for t, phase in tl["changes"]) or "no state messages"
+            lines.append(f"  robot {tl['robot']:>2}  {steps}")
+        return lines
+    entered: dict[str, list[float]] = {}
+    for tl in summary.timelines:
+        for t, phase in tl["changes"][1:]:
+            entered.setdefault(phase, []).append(t)
+    for phase in ("partition", "stopped", "wait", "tour", "cover"):
+        ts = entered.get(phase)
+        if ts:
+            lines.append(f"  {phase:<9} {len(ts):>3} robots entered, from {min(ts):.2f} to {max(ts):.2f} s "
+                         f"(median {statistics.median(ts):.2f})")
+    lines.append("  (every robot's timeline: --all or --json)")
+    return lines
+
+
+def _render_metrics(m: dict[str, Any]) -> list[str]:
+    if m.get("t") is None:
+        return ["final metrics: no ground-truth sample in the log"]
+    ratio = f" = {m['cost_over_kmeans']:.4f} x the k-means reference {_num(m['kmeans_cost'])}" \
+        if m.get("cost_over_kmeans") else " (no k-means reference in the log)"
+    lines = [f"final metrics (last truth sample, t = {_num(m['t'], '.2f')} s; {m.get('alive')} robots alive"
+             + (", converged" if m.get("converged") else "") + ")",
+             f"  cost H {_num(m.get('cost'))}{ratio}; under K^T a {_num(m.get('cost_model'))}",
+             f"  consensus spread {_num(m.get('consensus'))}, max |p - C_hat| {_num(m.get('max_centroid_error'))}, "
+             f"max |a_hat - a| {_num(m.get('max_param_error'))} (bound (17): {_num(m.get('bound'))})",
+             f"  L2(phi_hat - phi) mean {_num(m.get('l2_mean'))} (optimal reconstruction {_num(m.get('l2_optimal'))}),"
+             f" Linf max {_num(m.get('linf_max'))}, Lyapunov V {_num(m.get('lyapunov'))}"]
+    fs = m.get("final_status")
+    if fs:
+        lines.append("  world: " + ", ".join(f"{k} {_num(v) if isinstance(v, float) else v}" for k, v in fs.items()))
+    return lines
+
+
+def _render_checkers(c: dict[str, Any]) -> list[str]:
+    if not c["available"] and c["error"] is None:
+        return ["checkers: not available"]
+    if c["error"] is not None:
+        return [f"checkers: failed ({c['error']})"]
+    if not c["verdicts"]:
+        return ["checkers: none ran"]
+    mark = {"true": "ok", "false": "FAIL", "unknown": "?"}
+    lines = ["checkers"]
+    for v in c["verdicts"]:
+        cx = f" [{len(v['counterexamples'])} counterexamples]" if v["counterexamples"] else ""
+        lines.append(f"  {mark.get(v['status'], v['status']):>4}  {v['name']}: {v['detail']}{cx}")
+    return lines
+
+
+def render(summary: Summary, *, everything: bool = False) -> str:
+    """The summary as text that fits a terminal (``everything``: every topic, robot and link)."""
+    r = summary.run
+    lines = [f"run {r['run_id']}  {r['path']}  ({_size(r['file_bytes'])}, {r['messages']} messages)"]
+    s = r["scenario"]
+    if s is None:
+        lines.append("scenario: not in the log")
+    else:
+        lines.append(f"scenario {s['name']!r}, seed {s['seed']}: {s['robots']} robots, {s['basis']} basis functions, "
+                     f"field {s['field']}, limit {s['duration_limit_s']:g} s, T = {s['tdma_period_s']:g} s, "
+                     f"speed-up {s['speedup']:g}")
+        lines.append(f"  faults configured: {s['faults']}")
+    lines.append(f"duration: run time {_num(r['run_time_s'], '.2f')} s (last truth sample), log spans "
+                 f"{r['log_span_s']:.2f} s; outcome: {r['outcome'] or 'no final status'}")
+    lines.append(f"damage: {summary.damage['description']}")
+    if summary.damage["missing"]:
+        lines.append("  missing: " + "; ".join(summary.damage["missing"]))
+    lines.append("")
+    modes: dict[str, list[int]] = {}
+    for rb in summary.robots:
+        modes.setdefault(rb["mode"] + ("" if rb["alive"] is not False else " (dead)"), []).append(rb["robot"])
+    if everything or len(summary.robots) <= CONDENSE_ABOVE:
+        robots = "  ".join(f"{rb['robot']} {rb['mode']}" + ("" if rb["alive"] is not False else " (dead)")
+                           for rb in summary.robots)
+    else:
+        robots = ", ".join(f"{len(ids)} {mode}" for mode, ids in sorted(modes.items()))
+    lines.append(f"robots ({len(summary.robots)}), final modes: {robots or 'none'}")
+    lines += _render_timelines(summary, everything=everything)
+    lines.append("")
+    lines += _render_channels(summary, everything=everything)
+    lines.append("")
+    lines += _render_sequences(summary.sequences)
+    lines += _render_faults(summary.faults)
+    lines.append("")
+    lines += _render_metrics(summary.metrics)
+    if summary.warnings:
+        shown = summary.warnings[:3]
+        lines.append(f"world warnings ({len(summary.warnings)}): " + " | ".join(shown)
+                     + (" | ..." if len(summary.warnings) > 3 else ""))
+    lines += _render_checkers(summary.checkers)
+    layout = Path(__file__).resolve().parent / "foxglove" / "layout.json"
+    lines.append(f"foxglove: open the .mcap in Foxglove and import the layout {layout}")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+
+def bench_inspect(path: str | Path) -> dict[str, Any]:
+    """How long ``rac inspect`` takes on one log: reading, summarising (with the checkers), rendering."""
+    started = time.perf_counter()
+    run = read_run(path)
+    read_s = time.perf_counter() - started
+    t = time.perf_counter()
+    summary = summarize(run, with_checks=False)
+    summary_s = time.perf_counter() - t
+    t = time.perf_counter()
+    summary.checkers = _checkers_section(run)
+    checks_s = time.perf_counter() - t
+    t = time.perf_counter()
+    render(summary)
+    render_s = time.perf_counter() - t
+    return {"path": str(path), "file_bytes": run.file_bytes, "file_mb": run.file_bytes / 1e6,
+            "messages": len(run.records), "robots": run.n, "chunks": run.damage.chunks_read,
+            "inspect_s": time.perf_counter() - started, "read_s": read_s, "summary_s": summary_s,
+            "checkers_s": checks_s, "render_s": render_s,
+            "checkers": "available" if summary.checkers["available"] else "not available"}

@@ -1,0 +1,483 @@
+"""``rac plot``: the figures of a recorded run, from its MCAP log alone.
+
+Each figure is drawn from a :class:`world.logs.RunLog`; a figure whose data the log lacks is skipped
+with the reason, never guessed. The numbers behind the figures are pure functions of the log
+(``flood_latencies``, ``clock_offsets``, ``link_losses``, ``sender_losses``, ``fault_periods``), so a
+notebook can use them without drawing anything.
+
+Times: "true time" is the world's simulated time (tick * dt); "run time" of a recorder receive time
+is (log_time - start) * speed-up, which includes the delivery latency of the message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from agents.geometry import make_region  # noqa: E402
+from world.figures import field_panels, trajectory_panels  # noqa: E402
+from world.logs import LOST_REASONS, RunLog  # noqa: E402
+from world.topology import voronoi_graph  # noqa: E402
+
+PHASE_COLOURS = {"partition": (0.55, 0.55, 0.55), "stopped": (0.99, 0.85, 0.55), "wait": (0.97, 0.72, 0.3),
+                 "tour": (0.93, 0.55, 0.1), "cover": (0.15, 0.7, 0.3)}
+RANDOM_LOSS = ("loss", "burst-loss")  # what the configured loss rate predicts; partitions and collisions aside
+DPI = 110
+
+
+class Skip(Exception):
+    """The log lacks what a figure needs; the message says what."""
+
+
+@dataclass(frozen=True)
+class Plotted:
+    """One figure of ``plot_all``: where it went, or why it was skipped."""
+
+    name: str
+    path: Path | None
+    skipped: str | None = None
+
+
+# ----------------------------------------------------------------------------- numbers behind the figures
+
+
+def _finite_max(a: np.ndarray, axis: int) -> np.ndarray:
+    """nanmax along ``axis`` that gives NaN (not a warning) where a slice has no finite value."""
+    finite = np.isfinite(a)
+    out = np.where(finite, a, -np.inf).max(axis=axis)
+    return np.where(finite.any(axis=axis), out, np.nan)
+
+
+@dataclass(frozen=True)
+class FloodLatency:
+    """Algorithm 2's flood latency: from the last robot entering explore (true time ``last_explore``) to
+    each robot planning its tour, i.e. learning that every entry of its mode tuple is explore."""
+
+    last_explore: float | None  # s, true time
+    latencies: dict[int, float]  # robot -> s
+    n_T: float  # the n T that Algorithm 2 waits (s)
+    source: str  # where the times come from
+
+
+def flood_latencies(run: RunLog) -> FloodLatency:
+    """Per robot: true time of its tour event minus the true time the last robot entered explore.
+
+    Event times are tick * dt of the observation the robot acted on (``RunLog.event_records``). A robot
+    without a tour event (a baseline, or a lost chunk) falls back to its first flood broadcast whose
+    tuple is all at least explore, on the recorder's clock."""
+    s = run.scenario
+    n_T = s.robots.count * s.control.tdma_period if s is not None else float("nan")
+    explore: dict[int, float] = {}
+    tours: dict[int, float] = {}
+    for i in range(run.n):
+        for t, _received, e in run.event_records(i):
+            data = e.get("data") or {}
+            if e.get("event") == "mode" and data.get("mode") == "explore":
+                explore.setdefault(i, t)
+            elif e.get("event") == "tour":
+                tours.setdefault(i, t)
+    source = "tour events (tick * dt)"
+    for i in range(run.n):
+        if i in explore and i not in tours:
+            for log_time, _publish, msg in run.floods(i):
+                modes = msg.get("modes") or []
+                if modes and all(isinstance(m, int) and m >= 1 for m in modes):
+                    tours[i] = float(run.run_time(log_time))
+                    source = "tour events (tick * dt), and all-explore floods (recorder clock) where no tour event"
+                    break
+    if not explore:
+        return FloodLatency(None, {}, n_T, source)
+    last = max(explore.values())
+    return FloodLatency(last, {i: t - last for i, t in sorted(tours.items())}, n_T, source)
+
+
+def clock_offsets(run: RunLog, robot: int) -> tuple[np.ndarray, np.ndarray]:
+    """(t (S,), offset (S,)) of a robot's state messages: t is the run time of the recorder's receive
+    time, offset = (publish_time - start) / 1e9 - t, the robot's clock reading minus the recorder's, in
+    run seconds. Delivery latency (and the robot's own step time) makes it more negative."""
+    records = run.topic(f"/robot/{robot}/state")
+    start = run.start_unix_ns
+    if not records or start is None:
+        return np.zeros(0), np.zeros(0)
+    log_time = np.array([r.log_time for r in records], dtype=np.int64)
+    publish = np.array([r.publish_time for r in records], dtype=np.int64)
+    t = run.run_time(log_time)
+    return t, (publish - start) / 1e9 - t
+
+
+@dataclass(frozen=True)
+class LinkLoss:
+    """One link's losses: configured mean loss against measured (from the receiver's fault records)."""
+
+    sender: int
+    receiver: int
+    decisions: int  # messages the receiver's fault layer judged (in scope, before the faults stop)
+    configured: float  # the scenario's mean loss rate for this link
+    measured: float  # fraction lost to the loss model (loss, burst-loss)
+    other_lost: dict[str, int] = field(default_factory=dict)  # partition, collision: counts
+
+
+def link_losses(run: RunLog) -> list[LinkLoss]:
+    """Configured against measured loss per link, from the ``/faults/<receiver>`` records.
+
+    Only decisions the loss model applies to are counted: kinds within ``faults.scope`` and true times
+    before ``faults.active_until``."""
+    table = run.fault_table()
+    s = run.scenario
+    if not len(table):
+        return []
+    f = s.faults if s is not None else None
+    configured = f.loss_rate if f is not None and f.loss != "none" else 0.0
+    kinds = ("flood",) if f is not None and f.scope == "flood" else ("flood", "state")
+    until = f.active_until if f is not None else np.inf
+    judged = np.isin(table.kind, kinds) & (table.t < until)
+    out = []
+    for sender, receiver in sorted({(int(a), int(b)) for a, b in zip(table.sender[judged], table.receiver[judged])}):
+        on = judged & (table.sender == sender) & (table.receiver == receiver)
+        count = int(on.sum())
+        random = int((on & table.lost & np.isin(table.reason, RANDOM_LOSS)).sum())
+        other = {str(r): int((on & table.lost & (table.reason == r)).sum()) for r in LOST_REASONS
+                 if r not in RANDOM_LOSS}
+        out.append(LinkLoss(sender, receiver, count, configured, random / count if count else float("nan"),
+                            {k: v for k, v in other.items() if v}))
+    return out
+
+
+def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
+    """Per sender: (messages missing at the recorder by sequence gaps, messages received), from the
+    recorder summary, else recomputed from the records."""
+    summary = run.recorder_summary
+    gaps = (summary or {}).get("gaps")
+    if gaps is None:
+        gaps = run.recount_sequences()["gaps"]
+    from world.inspect import sender_of
+
+    out: dict[str, list[int]] = {}
+    for topic in run.topics:
+        if topic.startswith("/_recorder"):
+            continue
+        entry = out.setdefault(sender_of(topic), [0, 0])
+        entry[0] += int(gaps.get(topic, 0))
+        entry[1] += len(run.topic(topic))
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
+    """Per robot, (start, end, what) in true time: process pauses and crashes (from ``/faults/processes``),
+    partitions (from the scenario) and death (the truth's ``alive`` turning false)."""
+    end = float(np.nanmax(run.truth.t)) if run.truth.t.size else 0.0
+    out: dict[int, list[tuple[float, float, str]]] = {i: [] for i in range(run.n)}
+    opened: dict[tuple[int, str], float] = {}
+    for p in run.process_faults():
+        if p.kind in ("pause", "crash"):
+            opened[(p.robot, p.kind)] = p.t
+        elif p.kind in ("resume", "restart"):
+            begun = opened.pop((p.robot, "pause" if p.kind == "resume" else "crash"), None)
+            if begun is not None and p.robot in out:
+                out[p.robot].append((begun, p.t, "paused" if p.kind == "resume" else "crashed"))
+    for (robot, kind), begun in opened.items():
+        if robot in out:
+            out[robot].append((begun, max(end, begun), "paused" if kind == "pause" else "crashed"))
+    s = run.scenario
+    if s is not None:
+        for part in s.faults.partitions:
+            members = getattr(part, "members", ()) or ((part.robot,) if part.kind == "isolate" else tuple(range(run.n)))
+            for i in members:
+                if i in out:
+                    out[i].append((part.start, min(part.end, s.faults.active_until), "partition"))
+    tr = run.truth
+    for i in range(min(run.n, tr.alive.shape[1] if tr.alive.ndim == 2 else 0)):
+        dead = np.flatnonzero(~tr.alive[:, i])
+        if dead.size:
+            out[i].append((float(tr.t[dead[0]]), end, "dead"))
+    return out
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _region(run: RunLog):
+    if run.basis is None or not run.basis.get("region"):
+        raise Skip("no basis.json attachment (region and grid)")
+    return make_region(run.basis["region"])
+
+
+def _robot_for_fig3(run: RunLog, robot: int | None) -> int:
+    a = run.final_a_hat()
+    have = [i for i in range(len(a)) if a.shape[1] and np.all(np.isfinite(a[i]))]
+    if robot is not None:
+        if robot not in have:
+            raise Skip(f"robot {robot} has no state message with parameters in the log")
+        return robot
+    if not have:
+        raise Skip("no robot state message with parameters in the log")
+    return have[0]
+
+
+def plot_weighting(run: RunLog, path: Path, *, robot: int | None = None) -> Path:
+    """Fig. 3: the true phi, the optimal reconstruction K^T a* and a robot's final phi_hat."""
+    region = _region(run)
+    panels = []
+    for name, title in (("phi", "true phi"), ("phi_optimal", "optimal reconstruction K^T a")):
+        grid = run.grid(name)
+        if grid is not None:
+            panels.append((title, grid))
+    i = _robot_for_fig3(run, robot)
+    phi_hat = run.phi_hat(i)
+    if phi_hat is not None:
+        panels.append((f"robot {i}'s final phi_hat", phi_hat))
+    if not panels:
+        raise Skip("no phi grid attachments and no robot estimate")
+    return field_panels(path, panels, region, title=f"{run.run_id}: weighting functions (Fig. 3)")
+
+
+def _filled(traj: np.ndarray) -> np.ndarray:
+    """(T, n, 2) with each robot's gaps held at its last known position (and its start at its first)."""
+    out = traj.copy()
+    for i in range(out.shape[1]):
+        known = np.flatnonzero(np.isfinite(out[:, i, 0]))
+        if not known.size:
+            continue
+        index = np.maximum.accumulate(np.where(np.isfinite(out[:, i, 0]), np.arange(len(out)), 0))
+        index = np.where(np.arange(len(out)) < known[0], known[0], index)
+        out[:, i] = out[index, i]
+    return out
+
+
+def plot_trajectories(run: RunLog, path: Path) -> Path:
+    """Fig. 4: trajectories from the observations, start circles, end crosses, the final Voronoi cells."""
+    region = _region(run)
+    tr = run.trajectories()
+    if not tr.tick.size:
+        raise Skip("no observation messages in the log")
+    traj = _filled(tr.positions)
+    final = traj[-1]
+    alive = np.isfinite(final[:, 0])
+    last_alive = run.truth.alive[-1] if run.truth.alive.size else None
+    if last_alive is not None and last_alive.shape == alive.shape:
+        alive &= last_alive
+    centre = region.vertices.mean(axis=0)
+    _neighbours, cells = voronoi_graph(region, np.where(np.isfinite(final), final, centre), alive)
+    cells = [c for i, c in enumerate(cells) if alive[i]]
+    basis = run.basis_functions
+    return trajectory_panels(path, [(f"{run.run_id}: {tr.tick.size} ticks, t = {np.nanmax(tr.t):.1f} s", traj, cells)],
+                             region, centres=None if basis is None else basis.centres,
+                             title="trajectories (Fig. 4): start o, end x, final Voronoi cells")
+
+
+def plot_cost(run: RunLog, path: Path) -> Path:
+    """H(t) under the true phi and under K^T a, against the clairvoyant (k-means) reference."""
+    tr = run.truth
+    if not tr.t.size:
+        raise Skip("no ground-truth samples (/world/truth)")
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    ax.plot(tr.t, tr.cost, label="H (true phi)", color="C0")
+    if np.isfinite(tr.cost_model).any():
+        ax.plot(tr.t, tr.cost_model, label="H under K^T a_hat", color="C1", lw=0.9, ls="--")
+    kmeans = run.kmeans_cost
+    if kmeans is not None:
+        ax.axhline(kmeans, color="k", lw=0.9, ls=":", label=f"k-means reference {kmeans:.4g}")
+        last = tr.cost[np.isfinite(tr.cost)]
+        if last.size:
+            ax.set_title(f"final H = {last[-1] / kmeans:.3f} x the k-means reference", fontsize=10)
+    else:
+        ax.text(0.98, 0.95, "no clairvoyant / k-means reference in the log", transform=ax.transAxes,
+                ha="right", va="top", fontsize=9, color="0.3")
+    ax.set_xlabel("true time (s)")
+    ax.set_ylabel("coverage cost H")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _positive(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    return np.where(np.isfinite(a) & (a > 0), a, np.nan)
+
+
+def plot_convergence(run: RunLog, path: Path) -> Path:
+    """Consensus spread, max |p_i - C_hat_i| and max |a_hat_i - a| against bound (17), on a log scale."""
+    tr = run.truth
+    if not tr.t.size:
+        raise Skip("no ground-truth samples (/world/truth)")
+    alive = tr.alive if tr.alive.shape == tr.centroid_error.shape else np.ones_like(tr.centroid_error, bool)
+    series = [("consensus spread max |a_i - a_j|", tr.consensus, "C0", "-"),
+              ("max |p_i - C_hat_i|", _finite_max(np.where(alive, tr.centroid_error, np.nan), 1), "C1", "-"),
+              ("max |a_hat_i - a|", _finite_max(np.where(alive, tr.param_error, np.nan), 1), "C2", "-"),
+              ("bound (17)", tr.bound, "k", "--")]
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    drawn = 0
+    for label, values, colour, style in series:
+        v = _positive(values)
+        if np.isfinite(v).any():
+            ax.plot(tr.t, v, label=label, color=colour, ls=style)
+            drawn += 1
+    if not drawn:
+        plt.close(fig)
+        raise Skip("the truth samples hold no positive consensus, centroid or parameter errors")
+    ax.set_yscale("log")
+    ax.set_xlabel("true time (s)")
+    ax.legend(fontsize=8)
+    ax.set_title("convergence against the bound (17)", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_modes(run: RunLog, path: Path) -> Path:
+    """A Gantt chart of each robot's phases, with fault periods shaded and lost messages as ticks."""
+    rows = {i: run.phase_intervals(i) for i in range(run.n)}
+    if not any(rows.values()):
+        raise Skip("no robot state messages in the log")
+    periods = fault_periods(run)
+    table = run.fault_table()
+    n = run.n
+    fig, ax = plt.subplots(figsize=(7.5, max(2.5, 0.28 * n + 1.4)), constrained_layout=True)
+    for i, intervals in rows.items():
+        for start, end, phase in intervals:
+            ax.barh(i, end - start, left=start, height=0.7, color=PHASE_COLOURS.get(phase, (0.3, 0.3, 0.9)),
+                    edgecolor="none")
+        for start, end, what in periods.get(i, []):
+            ax.barh(i, end - start, left=start, height=0.9, color=(0.85, 0.1, 0.1, 0.25), hatch="//",
+                    edgecolor=(0.7, 0.0, 0.0, 0.6), lw=0)
+        if len(table):
+            lost = table.t[table.lost & (table.receiver == i)]
+            ax.plot(lost, np.full(lost.shape, i - 0.42), "|", color="k", ms=3, mew=0.5)
+    handles = [Patch(color=c, label=p) for p, c in PHASE_COLOURS.items()]
+    handles.append(Patch(facecolor=(0.85, 0.1, 0.1, 0.25), edgecolor=(0.7, 0.0, 0.0, 0.6), hatch="//",
+                         label="fault (pause, crash, partition, dead)"))
+    note = "lost messages: ticks under the row" if len(table) else "no network fault records"
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), title=note,
+              title_fontsize=7)
+    ax.set_yticks(range(n))
+    ax.set_yticklabels([f"robot {i}" for i in range(n)], fontsize=7 if n > 20 else 9)
+    ax.invert_yaxis()
+    ax.set_xlabel("true time (s)")
+    ax.set_title("phases per robot", fontsize=10)
+    return _save(fig, path)
+
+
+def plot_flood_latency(run: RunLog, path: Path) -> Path:
+    """The distribution of flood latencies (see ``flood_latencies``) against n T."""
+    fl = flood_latencies(run)
+    if not fl.latencies:
+        raise Skip("no robot entered explore and planned a tour in the log (no flood to measure)")
+    values = np.array(list(fl.latencies.values()))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    bins = int(np.clip(len(values) // 2, 5, 30))
+    ax.hist(values, bins=bins, color="C0", alpha=0.8, label=f"{len(values)} robots")
+    ax.plot(values, np.zeros_like(values), "|", color="k", ms=12)
+    if np.isfinite(fl.n_T):
+        ax.axvline(fl.n_T, color="C3", ls="--", label=f"n T = {fl.n_T:.2f} s")
+    ax.set_xlabel("latency (s): tour planned - last robot entered explore")
+    ax.set_ylabel("robots")
+    ax.set_title(f"flood latency (last robot entered explore at t = {fl.last_explore:.2f} s)", fontsize=10)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_clock_offsets(run: RunLog, path: Path) -> Path:
+    """Each robot's clock against the recorder's, over time (from its state messages)."""
+    if run.start_unix_ns is None:
+        raise Skip("no /control/start message (the run's start time)")
+    curves = {i: clock_offsets(run, i) for i in range(run.n)}
+    curves = {i: c for i, c in curves.items() if c[0].size}
+    if not curves:
+        raise Skip("no robot state messages in the log")
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    cmap = plt.get_cmap("tab10" if len(curves) <= 10 else "viridis")
+    for k, (i, (t, offset)) in enumerate(curves.items()):
+        colour = cmap(k % 10) if len(curves) <= 10 else cmap(k / max(1, len(curves) - 1))
+        ax.plot(t, 1e3 * offset, lw=0.8, color=colour, label=f"robot {i}" if len(curves) <= 10 else None)
+    s = run.scenario
+    if s is not None and s.clocks.offsets:
+        for i, off in enumerate(s.clocks.offsets):
+            ax.axhline(1e3 * off, color="0.5", lw=0.6, ls=":")
+    ax.set_xlabel("run time of the recorder's receive time (s)")
+    ax.set_ylabel("publish time - receive time (ms)")
+    ax.set_title("clock offset per robot (delivery latency included)", fontsize=10)
+    if len(curves) <= 10:
+        ax.legend(fontsize=7, ncol=2)
+    return _save(fig, path)
+
+
+def plot_loss(run: RunLog, path: Path) -> Path:
+    """Configured against measured loss per link (fault records), and loss per sender at the recorder."""
+    links = link_losses(run)
+    senders = sender_losses(run)
+    if not links and not senders:
+        raise Skip("no messages in the log")
+    fig, axes = plt.subplots(1, 2 if links else 1, figsize=(10.5 if links else 6.4, 3.8), constrained_layout=True)
+    axes = np.atleast_1d(axes)
+    if links:
+        ax = axes[0]
+        conf = np.array([link.configured for link in links])
+        meas = np.array([link.measured for link in links])
+        count = np.array([link.decisions for link in links])
+        sd = np.sqrt(np.maximum(conf * (1 - conf), 0) / np.maximum(count, 1))
+        ax.errorbar(conf, meas, yerr=2 * sd, fmt="o", ms=3, alpha=0.7, label="link (2 sd of a binomial)")
+        top = max(0.05, float(np.nanmax(np.concatenate([conf, meas]))) * 1.15)
+        ax.plot([0, top], [0, top], color="k", lw=0.8, ls=":")
+        ax.set_xlim(-0.01, top)
+        ax.set_ylim(-0.01, top)
+        ax.set_xlabel("configured mean loss")
+        ax.set_ylabel("measured loss (loss model only)")
+        other = sum(sum(link.other_lost.values()) for link in links)
+        ax.set_title(f"{len(links)} links; {other} more lost to partitions and collisions", fontsize=9)
+        ax.legend(fontsize=7)
+    ax = axes[-1]
+    names = sorted(senders, key=lambda k: (not k.startswith("robot"), int(k.split()[1]) if k.startswith("robot")
+                                           and k.split()[1].isdigit() else 0, k))
+    fraction = [senders[k][0] / max(1, senders[k][0] + senders[k][1]) for k in names]
+    ax.bar(range(len(names)), fraction, color="C1")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=90, fontsize=6 if len(names) > 20 else 8)
+    ax.set_ylabel("missing at the recorder (sequence gaps)")
+    if not links:
+        ax.set_title("no fault injection: configured loss = 0 on every link;\nmeasured: sequence gaps per sender",
+                     fontsize=9)
+    else:
+        ax.set_title("sequence gaps per sender, at the recorder", fontsize=9)
+    return _save(fig, path)
+
+
+FIGURES: dict[str, tuple[str, Callable[[RunLog, Path], Path]]] = {
+    "fig3_weighting_functions": ("the paper's Fig. 3: phi, optimal reconstruction, a robot's phi_hat", plot_weighting),
+    "fig4_trajectories": ("the paper's Fig. 4: trajectories and final cells", plot_trajectories),
+    "cost": ("H(t) against the k-means reference", plot_cost),
+    "convergence": ("consensus, centroid and parameter errors against bound (17)", plot_convergence),
+    "modes": ("mode Gantt chart with fault periods", plot_modes),
+    "flood_latency": ("flood latency distribution against n T", plot_flood_latency),
+    "clock_offset": ("each robot's clock offset over time", plot_clock_offsets),
+    "loss": ("configured against measured loss per link", plot_loss),
+}
+
+
+def plot_all(run: RunLog, out: str | Path, *, robot: int | None = None) -> list[Plotted]:
+    """Every figure as ``out/<name>.png``; ``robot`` picks Fig. 3's estimate (default: the first)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for name, (_what, draw) in FIGURES.items():
+        path = out / f"{name}.png"
+        try:
+            if draw is plot_weighting:
+                plot_weighting(run, path, robot=robot)
+            else:
+                draw(run, path)
+        except Skip as why:
+            done.append(Plotted(name, None, str(why)))
+            continue
+        done.append(Plotted(name, path))
+    return done
