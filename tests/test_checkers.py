@@ -158,3 +158,59 @@ def test_rac_check_on_a_real_log(real_run):
     proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(path) + ".missing"], capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 2 and "rac: error:" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def rewrite_log(src, dst, change) -> None:
+    """Copy an MCAP log message by message, letting ``change(topic, obj)`` edit decoded JSON payloads."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        writer = Writer(f_out)
+        writer.start(profile="rac", library="test")
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, dict(m.metadata))
+        for a in reader.iter_attachments():
+            writer.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name,
+                                  media_type=a.media_type, data=a.data)
+        schemas, channels = {}, {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                               schemas[schema.id])
+            obj = json.loads(msg.data)
+            obj = change(channel.topic, obj)
+            writer.add_message(channels[channel.id], msg.log_time, json.dumps(obj).encode(), msg.publish_time,
+                               msg.sequence)
+        writer.finish()
+
+
+def test_planted_violations_in_a_real_log_are_found(real_run, tmp_path):
+    _, _, _, path, _ = real_run
+    planted_at = {}
+
+    def change(topic, obj):
+        if topic == "/robot/1/state" and obj.get("tick") == 200:
+            obj["used"] = [0, 1, 2, 3]  # itself and everyone: at least one is not a neighbour
+            planted_at["state"] = True
+        if topic == "/robot/2/flood" and obj.get("seq") == 30:
+            obj["modes"] = [0] * len(obj["modes"])  # entries go back to partition
+            obj["stamp"] += 0.5 / 4  # and it broadcast in robot 3's slot
+            planted_at["flood"] = True
+        return obj
+
+    bad = tmp_path / "planted.mcap"
+    rewrite_log(path, bad, change)
+    assert planted_at == {"state": True, "flood": True}
+    proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(bad), "--json"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    verdicts = {v["name"]: v for v in json.loads(proc.stdout)["verdicts"]}
+    assert verdicts["neighbours-only"]["status"] == "false"
+    assert verdicts["neighbours-only"]["counterexamples"][0]["robot"] == 1
+    assert verdicts["modes-forward"]["status"] == "false"
+    assert verdicts["own-slot"]["status"] == "false"
+    assert verdicts["own-slot"]["counterexamples"][0]["robot"] == 2

@@ -296,3 +296,37 @@ def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path)
     s, meta, _, messages = read(tmp_path / "term.mcap")  # indexed: the recorder finished the file
     assert s.statistics.message_count == len(messages) > 100
     assert "recorder" in meta
+
+
+def test_a_run_with_loss_skew_and_a_crash_restart_is_checked_end_to_end(tmp_path):
+    from world.checkers import check_trace
+    from world.logs import read_run
+    from world.trace import fault_decisions, trace_from_log
+
+    spawned = Spawned()
+    try:
+        proc = rac_run(spawned, tmp_path, "faulty", "faults.loss=gilbert", "faults.loss_rate=0.3",
+                       "faults.burst_length=3", "faults.active_until=12", "clocks.offset_max=0.02",
+                       "clocks.drift_ppm_max=100", "faults.processes=[{kind='crash',robot=1,at=5.0,duration=2.0}]",
+                       "run.duration=40")
+        code = proc.wait(timeout=300)
+        pids = pids_of(tmp_path / "faulty.d")
+    finally:
+        spawned.reap()
+    assert code == 0, (tmp_path / "faulty.launcher.log").read_text()
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    run = read_run(tmp_path / "faulty.mcap")
+    decisions = fault_decisions(run)
+    floods = [d for d in decisions if d["kind"] == "flood" and d["t"] < 12.0]
+    lost = [d for d in floods if d["decision"] == "burst-loss"]
+    assert len(floods) > 100 and 0.15 < len(lost) / len(floods) < 0.45
+    assert all(d["t"] < 12.0 or d["decision"] == "deliver" for d in decisions)
+    kinds = [p["kind"] for p in run.json("/faults/processes")]
+    assert kinds == ["crash", "restart"]
+    messages = " ".join(m["message"] for m in run.world_log())
+    assert "robot 1's process is gone" in messages and "robot 1's process is back" in messages
+    verdicts = {v.name: v for v in check_trace(trace_from_log(run))}
+    for name in ("reach-cover", "modes-forward", "neighbours-only", "own-slot", "centroids", "consensus"):
+        assert verdicts[name].status == "true", (name, verdicts[name].detail)
+    # the restarted robot planned a second tour while the others covered: the paper's guarantee is gone
+    assert verdicts["stopped-at-tour"].status == "false"

@@ -67,9 +67,10 @@ DEFAULT_SPEEDUPS = {10: 1.0, 25: 0.5, 50: 0.25}
 
 
 def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), *, logs_dir: Path,
-                    speedups: dict[int, float] | None = None) -> list[dict]:
+                    speedups: dict[int, float] | None = None, fidelity_for: tuple[int, ...] = (10,)) -> list[dict]:
     """The default scenario as real processes at several team sizes: wall time, CPU and memory per robot
-    process, message rate, recorder completeness and missed world ticks."""
+    process, message rate, recorder completeness and missed world ticks; for the sizes in
+    ``fidelity_for``, the final true cost and L2 error against a lockstep run of the same scenario."""
     from world.launcher import Launcher
 
     speedups = speedups or DEFAULT_SPEEDUPS
@@ -97,5 +98,13 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), 
             "zeroed_commands": w.get("zeroed_commands"), "cost_ratio": w.get("cost_ratio"), "l2": w.get("l2"),
             "log": str(report.log_path),
         }
+        if n in fidelity_for and w.get("cost") is not None:
+            truth = compute_truth(s)
+            lock = run_lockstep(s, truth)
+            alive = lock.final.alive
+            lock_l2 = float(np.nanmean(lock.final.errors["l2"][alive]))
+            row.update(lockstep_cost=lock.final.cost, lockstep_l2=lock_l2,
+                       fidelity_cost_rel=abs(w["cost"] - lock.final.cost) / lock.final.cost,
+                       fidelity_l2_rel=abs(w["l2"] - lock_l2) / lock_l2 if w.get("l2") else None)
         out.append(row)
     return out

@@ -18,7 +18,6 @@ from world.trace import Trace
 
 TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness
-SLOT_LATENCY_S = 0.005  # allowance for delivery latency when broadcast times come from a recorder
 COST_RTOL = 1e-3  # relative increase of the true cost between samples tolerated (discretisation)
 LYAPUNOV_RTOL = 1e-5  # measured: at most 2.4e-6 per tick from Euler steps (tests/test_lockstep.py)
 MAX_EXAMPLES = 10
@@ -138,13 +137,13 @@ def check_modes_forward(trace: Trace) -> Verdict:
     for s in trace.states:
         by_robot[s["robot"]].append(s)
     for i, rows in by_robot.items():
-        for life in _incarnations(rows, "tick"):
+        for life in _incarnations(rows, "seq"):
             modes = [r["mode"] for r in life]
             for k in range(1, len(modes)):
                 if modes[k] < modes[k - 1]:
                     bad.append({"robot": i, "tick": life[k]["tick"], "from": modes[k - 1], "to": modes[k]})
     floods: defaultdict[int, list[dict]] = defaultdict(list)
-    for f in sorted(trace.floods, key=lambda f: (f["robot"], f["seq"] if f["seq"] is not None else -1)):
+    for f in sorted(trace.floods, key=lambda f: (f["robot"], f["t"])):  # in time: numbering restarts
         floods[f["robot"]].append(f)
     tuples = 0
     for i, rows in floods.items():
@@ -165,7 +164,7 @@ def check_modes_forward(trace: Trace) -> Verdict:
 def check_own_slot(trace: Trace) -> Verdict:
     prop = "each robot broadcasts only in its own TDMA slot, by true time"
     T, n = trace.period, trace.n
-    allow = SLOT_LATENCY_S if trace.source == "log" else 0.0
+    allow = 3.0 * trace.scenario.clocks.jitter  # true send times ignore a reading's noise
     slot = T / n
     bad, dev = [], []
     for f in trace.floods:

@@ -122,6 +122,14 @@ def _print_figures(title: str, figures: dict) -> None:
 def cmd_bench(args: argparse.Namespace) -> int:
     from world.benchmarks import bench_core, bench_processes
 
+    if args.suite == "inspect":
+        from world.inspect import bench_inspect
+
+        if not args.scenario:
+            print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
+            return EXIT_USAGE
+        _print_figures(f"inspect: rac inspect on {args.scenario}", bench_inspect(args.scenario))
+        return EXIT_OK
     scenario = _load(args)
     if args.suite in ("core", "all"):
         _print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
@@ -242,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     log_commands.add_commands(sub)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "all"), help="which benchmark")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario)")
     _scenario_args(p)
     p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")

@@ -12,6 +12,7 @@ import importlib
 import math
 import re
 import statistics
+import textwrap
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,11 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from world.logs import MODE_NAMES, RunLog, read_run
+from world.logs import MODE_NAMES, RunLog, read_run, sender_of
 
 CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
 TOP_LINKS = 8  # links shown in the terminal's fault table
+WIDTH = 100  # longer lines are wrapped
+MAX_COUNTEREXAMPLES = 10  # per verdict in the summary (their count is kept)
 WARNING_LEVEL = 3  # foxglove.Log: 3 warning, 4 error, 5 fatal
+LAYOUT = Path(__file__).resolve().parent / "foxglove" / "layout.json"  # the Foxglove layout shipped with us
 
 
 @dataclass
@@ -62,18 +66,6 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
-def sender_of(topic: str) -> str:
-    """Who publishes a topic: ``robot 3`` (/robot/3/..., /faults/3), ``launcher`` or ``world``."""
-    parts = topic.strip("/").split("/")
-    if parts[0] == "robot" and len(parts) >= 2:
-        return f"robot {parts[1]}"
-    if parts[0] == "faults" and len(parts) == 2:
-        return "launcher" if parts[1] == "processes" else f"robot {parts[1]}"
-    if parts[0] == "_recorder":
-        return "recorder"
-    return "world"
-
-
 def channel_group(topic: str) -> str:
     """A topic with its robot id replaced by ``*`` (/robot/3/state -> /robot/*/state)."""
     return re.sub(r"/\d+(?=/|$)", "/*", topic)
@@ -107,23 +99,29 @@ def describe_configured_faults(run: RunLog) -> str:
     if s is None:
         return "unknown (no scenario)"
     f = s.faults
-    parts = []
+    network = []
     if f.loss != "none" and f.loss_rate > 0:
-        parts.append(f"{f.loss} loss {f.loss_rate:g}" + (f" (bursts of {f.burst_length:g})" if f.loss == "gilbert"
-                                                          else ""))
+        network.append(f"{f.loss} loss {f.loss_rate:g}" + (f" (bursts of {f.burst_length:g})"
+                                                            if f.loss == "gilbert" else ""))
     if f.delay != "none":
-        parts.append(f"{f.delay} delay {f.delay_mean:g} s" + (f" +- {f.delay_jitter:g}" if f.delay == "uniform"
-                                                               else ""))
+        network.append(f"{f.delay} delay {f.delay_mean:g} s" + (f" +- {f.delay_jitter:g}" if f.delay == "uniform"
+                                                                 else ""))
     if f.duplicate_rate > 0:
-        parts.append(f"duplicates {f.duplicate_rate:g}")
+        network.append(f"duplicates {f.duplicate_rate:g}")
     if f.airtime > 0:
-        parts.append(f"TDMA airtime {f.airtime:g} s")
-    parts += [f"partition {p.kind} {p.start:g}-{p.end:g} s" for p in f.partitions]
-    if parts:
-        parts[-1] += f" on {f.scope} traffic" + (f", until t = {f.active_until:g} s" if f.active_until < 1e8 else "")
-    parts += [f"{p.kind} robot {p.robot} at {p.at:g} s" + (f" for {p.duration:g} s" if p.duration else "")
-              for p in f.processes]
-    return ", ".join(parts) or "none"
+        network.append(f"TDMA airtime {f.airtime:g} s")
+    for p in f.partitions:
+        who = f" robot {p.robot}" if p.kind == "isolate" else ""
+        network.append(f"partition {p.kind}{who} {p.start:g}-{p.end:g} s")
+    parts = []
+    if network:
+        until = f", until t = {f.active_until:g} s" if f.active_until < 1e8 else ""
+        parts.append(f"network ({f.scope} traffic{until}): " + ", ".join(network))
+    processes = [f"{p.kind} robot {p.robot} at {p.at:g} s" + (f" for {p.duration:g} s" if p.duration else "")
+                 for p in f.processes]
+    if processes:
+        parts.append("processes: " + ", ".join(processes))
+    return "; ".join(parts) or "none"
 
 
 def _robots_section(run: RunLog) -> list[dict[str, Any]]:
@@ -132,9 +130,10 @@ def _robots_section(run: RunLog) -> list[dict[str, Any]]:
     alive = last.get("alive") or []
     out = []
     for i, state in enumerate(run.final_states()):
-        mode = modes[i] if i < len(modes) and isinstance(modes[i], int) else None
-        out.append({"robot": i,
-                    "mode": MODE_NAMES[mode] if mode is not None and 0 <= mode < len(MODE_NAMES) else "unknown",
+        mode = modes[i] if i < len(modes) and isinstance(modes[i], int) and 0 <= modes[i] < len(MODE_NAMES) else None
+        if mode is None and state is not None:  # a dead robot: the world no longer knows; its last state does
+            mode = state.get("mode") if state.get("mode") in range(len(MODE_NAMES)) else None
+        out.append({"robot": i, "mode": MODE_NAMES[mode] if mode is not None else "unknown",
                     "phase": state.get("phase") if state else None,
                     "alive": bool(alive[i]) if i < len(alive) else None,
                     "states": len(run.topic(f"/robot/{i}/state"))})
@@ -260,7 +259,8 @@ def _checkers_section(run: RunLog) -> dict[str, Any]:
     out = []
     for v in verdicts:
         out.append({"name": v.name, "property": v.property, "status": v.status, "detail": v.detail,
-                    "counterexamples": list(v.counterexamples), "stats": dict(v.stats)})
+                    "counterexamples": list(v.counterexamples)[:MAX_COUNTEREXAMPLES],
+                    "counterexample_count": len(v.counterexamples), "stats": dict(v.stats)})
     return {"available": True, "verdicts": out, "error": None}
 
 
@@ -335,7 +335,8 @@ def _short_topic(topic: str) -> str:
 
 
 def _render_sequences(seq: dict[str, Any]) -> list[str]:
-    agree = {True: "; the records agree", False: "; the records DIFFER (recomputed below)", None: ""}[seq["records_agree"]]
+    agree = {True: "; the records agree", False: "; the records DIFFER (recomputed below)",
+             None: ""}[seq["records_agree"]]
     lines = [f"sequence gaps ({seq['source']}{agree})"]
     if not seq["per_sender"]:
         lines.append("  none")
@@ -422,7 +423,7 @@ def _render_checkers(c: dict[str, Any]) -> list[str]:
     mark = {"true": "ok", "false": "FAIL", "unknown": "?"}
     lines = ["checkers"]
     for v in c["verdicts"]:
-        cx = f" [{len(v['counterexamples'])} counterexamples]" if v["counterexamples"] else ""
+        cx = f" [{v['counterexample_count']} counterexamples]" if v["counterexample_count"] else ""
         lines.append(f"  {mark.get(v['status'], v['status']):>4}  {v['name']}: {v['detail']}{cx}")
     return lines
 
@@ -435,7 +436,7 @@ def render(summary: Summary, *, everything: bool = False) -> str:
     if s is None:
         lines.append("scenario: not in the log")
     else:
-        lines.append(f"scenario {s['name']!r}, seed {s['seed']}: {s['robots']} robots, {s['basis']} basis functions, "
+        lines.append(f"scenario {s['name']!r}, seed {s['seed']}: {s['robots']} robots, m = {s['basis']}, "
                      f"field {s['field']}, limit {s['duration_limit_s']:g} s, T = {s['tdma_period_s']:g} s, "
                      f"speed-up {s['speedup']:g}")
         lines.append(f"  faults configured: {s['faults']}")
@@ -467,9 +468,19 @@ def render(summary: Summary, *, everything: bool = False) -> str:
         lines.append(f"world warnings ({len(summary.warnings)}): " + " | ".join(shown)
                      + (" | ..." if len(summary.warnings) > 3 else ""))
     lines += _render_checkers(summary.checkers)
-    layout = Path(__file__).resolve().parent / "foxglove" / "layout.json"
-    lines.append(f"foxglove: open the .mcap in Foxglove and import the layout {layout}")
-    return "\n".join(lines) + "\n"
+    lines.append(f"foxglove: open the .mcap in Foxglove and import the layout {LAYOUT}")
+    return "\n".join(_wrapped(lines)) + "\n"
+
+
+def _wrapped(lines: list[str]) -> list[str]:
+    out = []
+    for line in lines:
+        if len(line) <= WIDTH:
+            out.append(line)
+            continue
+        indent = " " * (len(line) - len(line.lstrip()) + 4)
+        out += textwrap.wrap(line, width=WIDTH, subsequent_indent=indent, break_on_hyphens=False)
+    return out
 
 
 # ----------------------------------------------------------------------------- benchmark

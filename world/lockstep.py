@@ -52,7 +52,7 @@ class RunResult:
     faults: list[dict] = field(default_factory=list)  # every fault decision: t, kind, sender, receiver, seq, ...
     process_events: list[dict] = field(default_factory=list)  # pauses, crashes, restarts as they happened
     floods: list[dict] = field(default_factory=list)  # every broadcast: robot, t (true), stamp, seq, modes
-    states: list[dict] = field(default_factory=list)  # every state's robot, tick, mode, phase, used
+    states: list[dict] = field(default_factory=list)  # every state's robot, tick, seq, mode, phase, used
     neighbours: dict[tuple[int, int], tuple[int, ...]] = field(default_factory=dict)  # (robot, tick) -> ids
 
     @property
@@ -115,8 +115,8 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
         if isinstance(msg, FloodMsg):
             flood_log.append({"robot": msg.robot, "t": t, "stamp": msg.stamp, "seq": msg.seq, "modes": msg.modes})
         elif isinstance(msg, RobotStateMsg):
-            state_log.append({"robot": msg.robot, "tick": msg.tick, "mode": msg.mode, "phase": msg.phase,
-                              "used": msg.used})
+            state_log.append({"robot": msg.robot, "tick": msg.tick, "seq": msg.seq, "mode": msg.mode,
+                              "phase": msg.phase, "used": msg.used})
         push(t, _DELIVER, ("msg", msg))
 
     def hand_over(t: float, j: int, msg: RobotStateMsg | FloodMsg) -> None:

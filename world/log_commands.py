@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -18,11 +19,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from world.logs import read_run
 
     summary = summarize(read_run(args.log))
-    if args.json:
-        json.dump(summary.as_json(), sys.stdout, indent=1, allow_nan=False)
-        sys.stdout.write("\n")
-    else:
-        sys.stdout.write(render(summary, everything=args.all))
+    text = json.dumps(summary.as_json(), indent=1, allow_nan=False) + "\n" if args.json else \
+        render(summary, everything=args.all)
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:  # ``rac inspect LOG | head``: the reader has gone, which is fine
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

@@ -3,15 +3,26 @@
 
 One streaming pass over the file's records: every chunk is decompressed and its CRC checked on its own,
 so a damaged chunk is reported and skipped, and a file cut short (a killed recorder) yields everything
-up to its last complete chunk, with a note of what is missing. Message indexes are skipped unread (they
-only repeat what the chunks hold), which makes the pass about five times faster than the mcap
-library's stream reader.
+up to its last complete chunk, with a note of what is missing. The pass reads the MCAP records itself
+(https://mcap.dev/spec) rather than through the mcap library's stream reader, to check attachment CRCs
+too, to recover channels from the summary section when the chunk declaring them is lost, to say at
+which byte a file stops being readable, and to skip message indexes unread (on a 210k-message log,
+0.9-1.7 s where the library's stream reader took 1.7-2.9 s). The tests check it against the library.
 
 >>> run = read_run("logs/<run-id>.mcap")                    # doctest: +SKIP
->>> t, cost = run.truth.t, run.truth.cost                    # doctest: +SKIP
->>> a = run.states(0).a_hat                                  # (samples, m)  # doctest: +SKIP
->>> path = run.trajectories().positions                      # (ticks, n, 2)  # doctest: +SKIP
->>> lt = run.messages.log_time[run.messages.of("/robot/0/state")]  # (k,) Unix ns  # doctest: +SKIP
+>>> run.damage.describe()                                    # doctest: +SKIP
+'intact (85 chunks, CRCs checked)'
+>>> t, cost = run.truth.t, run.truth.cost                    # (T,) ground truth  # doctest: +SKIP
+>>> p = run.trajectories().positions                         # (ticks, n, 2)  # doctest: +SKIP
+>>> a = run.states(0).a_hat                                  # (S, m) robot 0's estimates  # doctest: +SKIP
+>>> phi_hat = run.phi_hat(0)                                 # (Ny, Nx) its final estimate  # doctest: +SKIP
+>>> run.phase_intervals(0)                                   # [(start, end, phase), ...]  # doctest: +SKIP
+>>> m = run.messages                                         # every header as (N,) arrays  # doctest: +SKIP
+>>> lt = m.log_time[m.of("/robot/0/state")]                  # Unix ns  # doctest: +SKIP
+>>> f = run.fault_table()                                    # fault decisions as (F,) arrays  # doctest: +SKIP
+
+Times: ``log_time`` is the recorder's receive time (Unix ns); ``run_time(log_time)`` converts it to run
+seconds; events and observations carry their tick, and tick * dt is the true (world) time.
 """
 
 from __future__ import annotations
@@ -211,6 +222,18 @@ class ProcessFault:
 LOST_REASONS = ("loss", "burst-loss", "partition", "collision")
 
 
+def sender_of(topic: str) -> str:
+    """Who publishes a topic: ``robot 3`` (/robot/3/..., /faults/3), ``launcher`` or ``world``."""
+    parts = topic.strip("/").split("/")
+    if parts[0] == "robot" and len(parts) >= 2:
+        return f"robot {parts[1]}"
+    if parts[0] == "faults" and len(parts) == 2:
+        return "launcher" if parts[1] == "processes" else f"robot {parts[1]}"
+    if parts[0] == "_recorder":
+        return "recorder"
+    return "world"
+
+
 def _nan(x: Any) -> float:
     return np.nan if x is None else float(x)
 
@@ -302,8 +325,14 @@ class RunLog:
 
     @cached_property
     def recorder_summary(self) -> dict | None:
+        """The recorder's closing counts and sequence gaps (None if it never finished, or is unreadable:
+        metadata records carry no CRC)."""
         raw = self.metadata.get("recorder", {}).get("summary")
-        return json.loads(raw) if raw else None
+        try:
+            summary = json.loads(raw) if raw else None
+        except ValueError:
+            return None
+        return summary if isinstance(summary, dict) else None
 
     @cached_property
     def basis(self) -> dict | None:
@@ -463,7 +492,10 @@ class RunLog:
             positions[k, :len(pos)] = pos[:n]
         scalar = lambda key: np.array([_nan(r.get(key)) for r in rows])  # noqa: E731
         modes = per_robot("modes")
-        alive = np.array([[bool(a) for a in (r.get("alive") or [True] * n)[:n]] for r in rows]).reshape(T, n)
+        alive = np.ones((T, n), dtype=bool)  # a robot the sample does not mention counts as alive
+        for k, row in enumerate(rows):
+            flags = [bool(a) for a in (row.get("alive") or [])[:n]]
+            alive[k, :len(flags)] = flags
         return TruthSeries(t=scalar("t"), cost=scalar("cost"), cost_model=scalar("cost_model"),
                            lyapunov=scalar("lyapunov"), positions=positions, centroid_error=per_robot("centroid_error"),
                            consensus=scalar("consensus"), param_error=per_robot("param_error"), bound=scalar("bound"),
@@ -588,8 +620,7 @@ class RunLog:
             if not isinstance(new, str) or new == phase:
                 continue
             t = min(max(t, start), end)
-            if t > start:
-                out.append((start, t, phase))
+            out.append((start, t, phase))  # possibly empty: a robot can leave a phase on the step it entered
             start, phase = t, new
         out.append((start, max(end, start), phase))
         return out
@@ -721,11 +752,17 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
     if compression == "zstd":
         import zstandard
 
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        try:
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        except zstandard.ZstdError as exc:
+            raise _Malformed(f"zstd: {exc}") from None
     if compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(bytes(data))
+        try:
+            return lz4.frame.decompress(bytes(data))
+        except RuntimeError as exc:
+            raise _Malformed(f"lz4: {exc}") from None
     raise _Malformed(f"unsupported compression {compression!r}")
 
 
@@ -826,8 +863,8 @@ def _scan(buf: memoryview, state: _Pass) -> None:
         name = _RECORD_NAMES.get(op, f"unknown (opcode {op:#x})")
         stop = pos + 9 + length
         if stop > size:
-            state.damage.error = (f"the file ends inside a {name} record at byte {pos} "
-                                  f"({size - pos - 9} of its {length} bytes present)")
+            state.damage.error = (f"the file ends inside a {name} record at byte {pos}: "
+                                  f"{size - pos - 9} of its {length} bytes present")
             return
         content = buf[pos + 9:stop]
         try:
@@ -888,6 +925,6 @@ def read_run(path: str | Path, *, check_crcs: bool = True) -> RunLog:
             continue
         records.append(Record(known[0], log_time, publish_time, sequence, data))
     if not state.schemas and not records and not state.metadata:
-        raise LogReadError(f"{path}: expected an MCAP log of a run, got {len(raw)} bytes with no complete record "
-                           f"({damage.error or 'no records'})")
+        raise LogReadError(f"{path}: expected an MCAP log of a run, got {len(raw)} bytes with no complete record: "
+                           f"{damage.error or 'no records'}")
     return RunLog(path, records, topic_schema, state.metadata, state.attachments, damage, len(raw))

@@ -21,10 +21,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from agents.geometry import make_region  # noqa: E402
 from world.figures import field_panels, trajectory_panels  # noqa: E402
-from world.logs import LOST_REASONS, RunLog  # noqa: E402
+from world.logs import LOST_REASONS, RunLog, sender_of  # noqa: E402
 from world.topology import voronoi_graph  # noqa: E402
 
 PHASE_COLOURS = {"partition": (0.55, 0.55, 0.55), "stopped": (0.99, 0.85, 0.55), "wait": (0.97, 0.72, 0.3),
@@ -158,8 +159,6 @@ def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
     gaps = (summary or {}).get("gaps")
     if gaps is None:
         gaps = run.recount_sequences()["gaps"]
-    from world.inspect import sender_of
-
     out: dict[str, list[int]] = {}
     for topic in run.topics:
         if topic.startswith("/_recorder"):
@@ -173,7 +172,8 @@ def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
 def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
     """Per robot, (start, end, what) in true time: process pauses and crashes (from ``/faults/processes``),
     partitions (from the scenario) and death (the truth's ``alive`` turning false)."""
-    end = float(np.nanmax(run.truth.t)) if run.truth.t.size else 0.0
+    known = run.truth.t[np.isfinite(run.truth.t)]
+    end = float(known.max()) if known.size else 0.0
     out: dict[int, list[tuple[float, float, str]]] = {i: [] for i in range(run.n)}
     opened: dict[tuple[int, str], float] = {}
     for p in run.process_faults():
@@ -189,16 +189,22 @@ def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
     s = run.scenario
     if s is not None:
         for part in s.faults.partitions:
-            members = getattr(part, "members", ()) or ((part.robot,) if part.kind == "isolate" else tuple(range(run.n)))
+            # members are filled in by the world from the start graph; without them, shade everyone
+            members = part.members or ((part.robot,) if part.kind == "isolate" else tuple(range(run.n)))
             for i in members:
                 if i in out:
                     out[i].append((part.start, min(part.end, s.faults.active_until), "partition"))
     tr = run.truth
-    for i in range(min(run.n, tr.alive.shape[1] if tr.alive.ndim == 2 else 0)):
-        dead = np.flatnonzero(~tr.alive[:, i])
-        if dead.size:
-            out[i].append((float(tr.t[dead[0]]), end, "dead"))
+    for i in range(min(run.n, tr.alive.shape[1])):
+        out[i] += [(start, stop, "dead") for start, stop in _runs(~tr.alive[:, i], tr.t, end)]
     return out
+
+
+def _runs(mask: np.ndarray, t: np.ndarray, end: float) -> list[tuple[float, float]]:
+    """(start, stop) of each run of True in ``mask`` (T,) sampled at times ``t`` (T,); the last runs to ``end``."""
+    edges = np.diff(np.concatenate([[0], mask.astype(int), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [(float(t[a]), float(t[b]) if b < len(t) else end) for a, b in zip(starts, stops)]
 
 
 # ----------------------------------------------------------------------------- figures
@@ -382,6 +388,7 @@ def plot_flood_latency(run: RunLog, path: Path) -> Path:
         ax.axvline(fl.n_T, color="C3", ls="--", label=f"n T = {fl.n_T:.2f} s")
     ax.set_xlabel("latency (s): tour planned - last robot entered explore")
     ax.set_ylabel("robots")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(f"flood latency (last robot entered explore at t = {fl.last_explore:.2f} s)", fontsize=10)
     ax.legend(fontsize=8)
     return _save(fig, path)
@@ -399,15 +406,17 @@ def plot_clock_offsets(run: RunLog, path: Path) -> Path:
     cmap = plt.get_cmap("tab10" if len(curves) <= 10 else "viridis")
     for k, (i, (t, offset)) in enumerate(curves.items()):
         colour = cmap(k % 10) if len(curves) <= 10 else cmap(k / max(1, len(curves) - 1))
-        ax.plot(t, 1e3 * offset, lw=0.8, color=colour, label=f"robot {i}" if len(curves) <= 10 else None)
+        started = t >= 0  # before the start, robots have no run clock to stamp with
+        ax.plot(t[started], 1e3 * offset[started], lw=0.8, color=colour,
+                label=f"robot {i}" if len(curves) <= 10 else None)
     s = run.scenario
     if s is not None and s.clocks.offsets:
-        for i, off in enumerate(s.clocks.offsets):
-            ax.axhline(1e3 * off, color="0.5", lw=0.6, ls=":")
+        for k, off in enumerate(s.clocks.offsets):
+            ax.axhline(1e3 * off, color="0.4", lw=0.7, ls=":", label="configured offsets" if k == 0 else None)
     ax.set_xlabel("run time of the recorder's receive time (s)")
     ax.set_ylabel("publish time - receive time (ms)")
     ax.set_title("clock offset per robot (delivery latency included)", fontsize=10)
-    if len(curves) <= 10:
+    if len(curves) <= 10 or (s is not None and s.clocks.offsets):
         ax.legend(fontsize=7, ncol=2)
     return _save(fig, path)
 
@@ -426,7 +435,8 @@ def plot_loss(run: RunLog, path: Path) -> Path:
         meas = np.array([link.measured for link in links])
         count = np.array([link.decisions for link in links])
         sd = np.sqrt(np.maximum(conf * (1 - conf), 0) / np.maximum(count, 1))
-        ax.errorbar(conf, meas, yerr=2 * sd, fmt="o", ms=3, alpha=0.7, label="link (2 sd of a binomial)")
+        ax.errorbar(conf, meas, yerr=2 * sd, fmt="o", ms=3, alpha=0.7,
+                    label="link, with 2 sd of a binomial (bursty loss spreads wider)")
         top = max(0.05, float(np.nanmax(np.concatenate([conf, meas]))) * 1.15)
         ax.plot([0, top], [0, top], color="k", lw=0.8, ls=":")
         ax.set_xlim(-0.01, top)
@@ -439,11 +449,14 @@ def plot_loss(run: RunLog, path: Path) -> Path:
     ax = axes[-1]
     names = sorted(senders, key=lambda k: (not k.startswith("robot"), int(k.split()[1]) if k.startswith("robot")
                                            and k.split()[1].isdigit() else 0, k))
-    fraction = [senders[k][0] / max(1, senders[k][0] + senders[k][1]) for k in names]
+    fraction = np.array([senders[k][0] / max(1, senders[k][0] + senders[k][1]) for k in names])
     ax.bar(range(len(names)), fraction, color="C1")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=90, fontsize=6 if len(names) > 20 else 8)
+    ax.set_ylim(0, max(0.01, 1.15 * float(fraction.max(initial=0.0))))
     ax.set_ylabel("missing at the recorder (sequence gaps)")
+    if not fraction.any():
+        ax.text(0.5, 0.5, "no sequence gaps", transform=ax.transAxes, ha="center", va="center", color="0.3")
     if not links:
         ax.set_title("no fault injection: configured loss = 0 on every link;\nmeasured: sequence gaps per sender",
                      fontsize=9)

@@ -281,7 +281,7 @@ class WorldProcess:
         if first is not None:
             phi_hat = g.basis.on_grid(m.latest[first].a_hat, g.gx[::step], g.gy[::step])
             self.publish(self.keys.viz("phi_hat"), foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell,
-                                                                 name=f"phi_hat_{first}"), stamp_ns=stamp)
+                                                                 name="phi_hat"), stamp_ns=stamp)
 
     def summary(self) -> dict:
         s = self.last_sample

@@ -45,7 +45,7 @@ def write_context(writer: RunLogWriter, scenario_toml: str) -> None:
     scenario = scenario_from_dict(tomllib.loads(scenario_toml))
     writer.metadata("scenario", {"toml": scenario_to_toml(scenario, with_docs=False),
                                  "json": scenario_to_json(scenario)})
-    truth = compute_truth(scenario, with_kmeans=False)
+    truth = compute_truth(scenario)  # the launcher has filled the LP and k-means caches
     g = truth.geometry
     now = wall_ns()
     writer.attachment("phi.npy", "application/x-npy", npy_bytes(truth.phi_grid.astype("<f8")), unix_ns=now)

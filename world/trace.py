@@ -2,8 +2,8 @@
 so every property is checked by the same code whichever runtime produced the run.
 
 Times are true (simulated) seconds. From a log, an event's true time is its observation's tick times dt
-(the control step happens at the observation's instant); a broadcast's true send time is estimated from
-the recorder's receive time, so it includes the delivery latency (a few ms).
+(the control step happens at the observation's instant); a broadcast's true send time is its stamp (the
+sender's clock) mapped back through the scenario's clock model for that robot (reading noise aside).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.clock import clock_models
 from protocol.faults import network_fault_end
 from protocol.config import Scenario
 
@@ -23,7 +24,7 @@ class Trace:
     source: str  # "log" or "lockstep"
     events: list[dict]  # robot, t, tick, event, data
     floods: list[dict]  # robot, t (true send time), stamp (its clock), seq, modes
-    states: list[dict]  # robot, tick, mode, phase, used
+    states: list[dict]  # robot, tick, seq, mode, phase, used
     neighbours: dict[tuple[int, int], tuple[int, ...]]  # (robot, tick) -> neighbour ids it was told
     positions: dict[int, np.ndarray]  # tick -> (n, 2) true positions
     truth_t: np.ndarray  # (T,)
@@ -134,15 +135,19 @@ def trace_from_log(run) -> Trace:
         t = tick * dt if isinstance(tick, (int, float)) else e.get("stamp", math.nan)
         events.append({"robot": e["robot"], "t": t, "tick": tick, "event": e["event"], "data": e.get("data", {})})
     floods = []
+    clocks = clock_models(s.clocks, n, s.run.seed)  # the configured clocks, to turn stamps into true times
     for i in range(n):
         for log_time, _publish, msg in run.floods(i):
-            floods.append({"robot": i, "t": (log_time - start) * 1e-9 * speedup, "stamp": msg.get("stamp"),
-                           "seq": msg.get("seq"), "modes": tuple(msg.get("modes", ()))})
+            stamp = msg.get("stamp")
+            t = (clocks[i].true_at(stamp) if isinstance(stamp, (int, float))
+                 else (log_time - start) * 1e-9 * speedup)
+            floods.append({"robot": i, "t": t, "stamp": stamp, "seq": msg.get("seq"),
+                           "modes": tuple(msg.get("modes", ()))})
     states, neighbours, positions = [], {}, {}
     for i in range(n):
         for row in run.json(f"/robot/{i}/state"):
-            states.append({"robot": i, "tick": row.get("tick"), "mode": row.get("mode"), "phase": row.get("phase"),
-                           "used": tuple(row.get("used", ()))})
+            states.append({"robot": i, "tick": row.get("tick"), "seq": row.get("seq"), "mode": row.get("mode"),
+                           "phase": row.get("phase"), "used": tuple(row.get("used", ()))})
         for obs in run.observations(i):
             tick = obs.get("tick")
             neighbours[(i, tick)] = tuple(obs.get("neighbours", ()))
@@ -155,4 +160,4 @@ def trace_from_log(run) -> Trace:
                  bound=tr.bound, lyapunov=tr.lyapunov, centres=len(_centre_ids(s)), centre_ids=_centre_ids(s),
                  end_time=float(status.get("t", tr.t[-1] if len(tr.t) else 0.0)),
                  process_faults=run.json("/faults/processes"),
-                 latency_note="broadcast times are the recorder's receive times (delivery latency included)")
+                 latency_note="broadcast true times from each stamp through the scenario's clock model")
