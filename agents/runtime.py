@@ -146,6 +146,8 @@ class RobotAgent:
             await asyncio.sleep(self.clock.wall_delay(self.model.true_at(deadline)))
             self.state, out = core.on_timer(self.params, self.state, self.local_now())
             self._publish(out)
+            if not out:  # a noisy clock read "not yet": look again shortly rather than spin
+                await asyncio.sleep(0.0005)
 
     # -- messages
 

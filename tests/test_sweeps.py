@@ -59,3 +59,13 @@ def test_a_small_sweep_writes_every_output(tmp_path):
     assert len(data["runs"]) == 4 and not any(isinstance(v, float) and math.isnan(v)
                                               for r in data["runs"] for v in r.values())
     assert "| faults.loss_rate | runs |" in result["table"]
+
+
+def test_axes_of_tables_group_and_print(tmp_path):
+    rows = [{"seed": 0, "faults.partitions": (), "check:x": "true"},
+            {"seed": 1, "faults.partitions": ({"kind": "bisection", "start": 1.0, "end": 2.0},), "check:x": "false"}]
+    summary = summarize(rows, ["faults.partitions"])
+    assert [s["faults.partitions"] for s in summary] == [
+        "none", '[{"end":2.0,"kind":"bisection","start":1.0}]']
+    result = write_sweep(tmp_path, "part", rows, ["faults.partitions"])
+    assert "bisection" in result["table"]

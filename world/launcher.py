@@ -144,6 +144,7 @@ class Launcher:
         self.children: list[Child] = []
         self.extra_robot_args = extra_robot_args or {}
         self.report = RunReport(run_id=self.run_id)
+        self._world_ended = False
         self.run_dir = logs_dir / f"{self.run_id}.d"
         self.mcap_path = logs_dir / f"{self.run_id}.mcap"
 
@@ -261,7 +262,7 @@ class Launcher:
                 signal.signal(signal.SIGINT, previous[signal.SIGINT])
             self._sample_usage()
             try:
-                if transport is not None:
+                if transport is not None and not self._world_ended:  # the world sends its own stop at the end
                     transport.publish(self.keys.control("stop"), json.dumps({"reason": self.report.outcome}).encode(),
                                       seq=0, stamp_ns=time.time_ns())
                 order = [c.name for c in self.children if c.name.startswith("robot")]
@@ -350,6 +351,7 @@ class Launcher:
                     elif obj.get("status") == "running":
                         self.progress("all processes connected; the clock has started")
                     elif obj.get("status") in ("done", "failed"):
+                        self._world_ended = True
                         self.report.outcome = obj.get("reason", obj["status"])
                         self.report.world = obj.get("summary", {})
                         if latest is not None:

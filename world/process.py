@@ -15,7 +15,6 @@ import asyncio
 import json
 import logging
 import math
-import os
 import sys
 from collections import Counter, deque
 from pathlib import Path

@@ -180,14 +180,23 @@ def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend
             rows.append(future.result())
             if show_progress:
                 _progress(len(rows), len(jobs), started)
-    return sorted(rows, key=lambda r: (tuple(str(r.get(a.key)) for a in axes), r["seed"]))
+    return sorted(rows, key=lambda r: (tuple(str(label(r.get(a.key))) for a in axes), r["seed"]))
+
+
+def label(value: Any) -> Any:
+    """A grid value as a hashable, printable label: scalars as they are, tables and lists as compact text."""
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, (list, tuple)) and not value:
+        return "none"
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
 
 
 def summarize(rows: list[dict], keys: list[str]) -> list[dict]:
     """Per grid point: runs, P(valid) with Wilson 95% interval per property, and mean figures."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in rows:
-        groups[tuple(r.get(k) for k in keys)].append(r)
+        groups[tuple(label(r.get(k)) for k in keys)].append(r)
     checks = sorted({k for r in rows for k in r if k.startswith("check:")})
     out = []
     for point, members in groups.items():
@@ -241,7 +250,7 @@ def write_sweep(out: Path, name: str, rows: list[dict], keys: list[str], *, n_pe
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         for r in rows:
-            writer.writerow({k: r.get(k, "") for k in columns})
+            writer.writerow({k: label(r.get(k, "")) for k in columns})
     (out / f"{name}.json").write_text(json.dumps(_jsonable({"runs": rows, "summary": summary}), indent=1))
     table = markdown(summary, keys)
     (out / f"{name}.md").write_text(f"# {name}\n\n{table}\n")
