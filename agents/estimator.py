@@ -26,7 +26,7 @@ _EIG_RTOL = 1e-8
 # nothing), so the extremes and their vectors come from LAPACK (dsyevr) every _EXACT_EVERY updates, and
 # whenever trace(Lambda) has grown by _EXACT_GROWTH since the last exact solve (early in a tour), but
 # at most every _EXACT_SPACING updates.
-_POWER_ITER_PER_STEP = 8  # at most; usually one or two meet the tolerance
+_POWER_ITER_PER_STEP = 2  # the exact solves every few updates re-seed the vectors
 _INVERSE_ITER_PER_STEP = 1  # each costs two triangular solves
 _EXACT_EVERY = 20
 _EXACT_GROWTH = 1.1
