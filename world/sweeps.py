@@ -180,7 +180,7 @@ def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend
             rows.append(future.result())
             if show_progress:
                 _progress(len(rows), len(jobs), started)
-    return sorted(rows, key=lambda r: (tuple(str(label(r.get(a.key))) for a in axes), r["seed"]))
+    return sorted(rows, key=lambda r: (tuple(_order(r.get(a.key)) for a in axes), r["seed"]))
 
 
 def label(value: Any) -> Any:
@@ -190,6 +190,14 @@ def label(value: Any) -> Any:
     if isinstance(value, (list, tuple)) and not value:
         return "none"
     return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
+def _order(value: Any) -> tuple:
+    """Sort key: numbers by value, before anything else by its label; the fault-free baseline first."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return (0, float(value), "")
+    text = str(label(value))
+    return (1, 0.0 if text == "none" else 1.0, text)
 
 
 def summarize(rows: list[dict], keys: list[str]) -> list[dict]:
@@ -208,11 +216,12 @@ def summarize(rows: list[dict], keys: list[str]) -> list[dict]:
             lo, hi = wilson(valid, len(decided))
             s[c] = {"valid": valid, "decided": len(decided), "unknown": len(members) - len(decided),
                     "p": valid / len(decided) if decided else math.nan, "lo": lo, "hi": hi}
+        s["n_T"] = members[0].get("n_T")
         for figure in ("cost_ratio_kmeans", "l2", "end_time", "max_flood_latency", "messages_lost"):
             vals = [m[figure] for m in members if isinstance(m.get(figure), (int, float)) and math.isfinite(m[figure])]
             s[figure] = float(np.mean(vals)) if vals else math.nan
         out.append(s)
-    return out
+    return sorted(out, key=lambda s: tuple(_order(s[k]) for k in keys))
 
 
 def _jsonable(obj: Any) -> Any:
@@ -292,36 +301,47 @@ def _figures(out: Path, name: str, rows: list[dict], summary: list[dict], keys: 
         paths["heatmap"] = out / f"{name}_pvalid.png"
         fig.savefig(paths["heatmap"], dpi=100)
         plt.close(fig)
-    elif len(numeric) == 1:  # one axis: P(valid) curves with intervals, and the figures against it
+    elif len(numeric) == 1:  # one axis: P(valid) with intervals, the flood against n T, and the figures
         key = numeric[0]
         order = sorted(summary, key=lambda s: s[key])
         x = np.array([s[key] for s in order], dtype=float)
-        fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(14, 3.8), constrained_layout=True)
+        fig, (a1, a2, a3, a4) = plt.subplots(1, 4, figsize=(18, 3.8), constrained_layout=True)
         for c in checks:
             p = np.array([s[c]["p"] for s in order])
             if np.all(p == 1) or np.all(np.isnan(p)):
                 continue
-            lo = np.array([s[c]["lo"] for s in order])
-            hi = np.array([s[c]["hi"] for s in order])
             a1.plot(x, p, marker="o", label=c.removeprefix("check:"))
-            a1.fill_between(x, lo, hi, alpha=0.15)
-        if name.startswith("loss") and n_periods is not None:
-            miss = [r for r in rows if r.get("diameter")]
-            if miss:
-                d = int(np.median([r["diameter"] for r in miss]))
-                grid_x = np.linspace(0, max(x.max(), 0.01), 100)
-                a1.plot(grid_x, [1 - flood_miss_probability(p, n_periods, d) for p in grid_x], "k--",
-                        label=f"analytic: 1 - P(Bin({n_periods}, 1-p) < D={d})")
+            a1.fill_between(x, [s[c]["lo"] for s in order], [s[c]["hi"] for s in order], alpha=0.15)
+        a1.set_title("properties that did not always hold", fontsize=9)
         a1.set_xlabel(key)
         a1.set_ylabel("P(valid), Wilson 95%")
         a1.set_ylim(-0.02, 1.02)
-        a1.legend(fontsize=7)
-        a2.plot(x, [s["cost_ratio_kmeans"] for s in order], marker="o")
-        a2.set_xlabel(key)
-        a2.set_ylabel("final cost / k-means optimum")
-        a3.plot(x, [s["l2"] for s in order], marker="o")
+        if a1.lines:
+            a1.legend(fontsize=7)
+        flood = "check:flood-latency"
+        if flood in order[0]:
+            a2.plot(x, [1 - s[flood]["p"] for s in order], marker="o", label="measured P(flood misses n T)")
+            a2.fill_between(x, [1 - s[flood]["hi"] for s in order], [1 - s[flood]["lo"] for s in order], alpha=0.15)
+            hops = [r["diameter"] for r in rows if r.get("diameter")]
+            if key == "faults.loss_rate" and n_periods is not None and hops:
+                d = int(np.median(hops))
+                gx = np.linspace(0.0, max(float(x.max()), 0.01), 100)
+                a2.plot(gx, [flood_miss_probability(p, n_periods, d) for p in gx], "k--",
+                        label=f"analytic, independent loss: P(Bin({n_periods}, 1-p) < D = {d})")
+            a2.set_ylim(-0.02, 1.02)
+            a2.set_xlabel(key)
+            a2.set_ylabel("P(miss)")
+            a2.legend(fontsize=7, loc="upper left")
+            twin = a2.twinx()
+            twin.plot(x, [s["max_flood_latency"] for s in order], color="tab:red", marker="s", lw=0.8)
+            twin.set_ylabel("largest flood latency, mean of runs (s)", color="tab:red", fontsize=8)
+            a2.set_title(f"the flood against the n T = {order[0].get('n_T')} s wait", fontsize=9)
+        a3.plot(x, [s["cost_ratio_kmeans"] for s in order], marker="o")
         a3.set_xlabel(key)
-        a3.set_ylabel("L2(phi_hat - phi)")
+        a3.set_ylabel("final cost / k-means optimum")
+        a4.plot(x, [s["l2"] for s in order], marker="o")
+        a4.set_xlabel(key)
+        a4.set_ylabel("L2(phi_hat - phi)")
         fig.suptitle(name, fontsize=10)
         paths["curves"] = out / f"{name}_curves.png"
         fig.savefig(paths["curves"], dpi=100)
