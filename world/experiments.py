@@ -54,6 +54,9 @@ def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
     inside = truth.geometry.region.contains(truth.geometry.basis.centres, tol=1e-9)
     metrics["centres_toured"] = float(np.count_nonzero(counts[inside] > 0)) if algorithm == "robust" else math.nan
     metrics["centres_total"] = float(np.count_nonzero(inside))
+    if algorithm == "clairvoyant":  # it knows phi and learns nothing: its estimate's figures mean nothing
+        for key in ("l2", "linf", "l2_over_optimal", "max_param_error", "consensus", "bound"):
+            metrics[key] = math.nan
     return RunOutcome(algorithm=algorithm, seed=seed, metrics=metrics, a_hat=result.final_states[0].a_hat,
                       trajectory=result.trajectory, toured=[int(i) for i in np.flatnonzero(counts)],
                       tour_counts=counts.tolist())
