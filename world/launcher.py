@@ -123,6 +123,7 @@ class RunReport:
     world: dict = field(default_factory=dict)
     recorder: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP and k-means, computed on first use)
     children: dict[str, int] = field(default_factory=dict)  # name -> exit status
     usage: dict[str, ProcessSample] = field(default_factory=dict)  # name -> last sample before it ended
 
@@ -234,6 +235,7 @@ class Launcher:
         transport: ZenohTransport | None = None
         try:
             scenario_file = self.prepare()
+            self.report.prepare_s = time.monotonic() - started
             endpoint = self.scenario.network.connect
             if endpoint:
                 check_endpoint(endpoint, what="network.connect")
@@ -421,8 +423,10 @@ class Launcher:
 
 def print_report(report: RunReport, out=sys.stdout) -> None:
     w = report.world
+    prepared = (f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP and k-means on first use)"
+                if report.prepare_s >= 1.0 else "")
     print(f"\nrun {report.run_id}: {report.outcome} after {w.get('t', float('nan')):.2f} simulated s, "
-          f"{report.wall_s:.1f} s wall", file=out)
+          f"{report.wall_s:.1f} s wall{prepared}", file=out)
     for key, label in (("cost_ratio", "cost / k-means optimum"), ("l2", "L2(phi_hat - phi)"),
                        ("max_centroid_error", "max |p_i - C_hat_i|"), ("consensus", "consensus spread"),
                        ("missed_ticks", "world ticks missed"), ("alive", "robots alive at the end")):
