@@ -329,3 +329,25 @@ def test_a_run_with_loss_skew_and_a_crash_restart_is_checked_end_to_end(tmp_path
         assert verdicts[name].status == "true", (name, verdicts[name].detail)
     # the restarted robot planned a second tour while the others covered: the paper's guarantee is gone
     assert verdicts["stopped-at-tour"].status == "false"
+
+
+def test_a_paused_robot_lapses_and_rejoins(tmp_path):
+    from world.logs import read_run
+
+    spawned = Spawned()
+    try:
+        proc = rac_run(spawned, tmp_path, "pause", "faults.processes=[{kind='pause',robot=2,at=3.0,duration=3.0}]")
+        code = proc.wait(timeout=300)
+        pids = pids_of(tmp_path / "pause.d")
+    finally:
+        spawned.reap()
+    assert code == 0, (tmp_path / "pause.launcher.log").read_text()
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    run = read_run(tmp_path / "pause.mcap")
+    assert [p["kind"] for p in run.json("/faults/processes")] == ["pause", "resume"]
+    messages = [m["message"] for m in run.world_log()]
+    gone = next(m for m in messages if "robot 2's process is gone" in m)
+    assert any("robot 2's process is back" in m for m in messages)
+    t_gone = float(gone.split("t = ")[1].split(" s")[0])
+    assert 3.0 < t_gone < 5.0  # SIGSTOP at 3 s: the lease (1 s) runs out
+    assert run.truth.alive[-1].all()
