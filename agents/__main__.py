@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from agents.core import make_params
     from agents.runtime import RobotAgent
     from protocol.config import load_scenario, scenario_from_dict
-    from protocol.errors import ConfigError
+    from protocol.errors import ConfigError, RuntimeFailure
     from protocol.keys import Keys
     from protocol.transport import fetch_when_served
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
@@ -47,7 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"robot: error: {exc}", file=sys.stderr)
         return 2
-    transport = ZenohTransport(args.connect)
+    try:
+        transport = ZenohTransport(args.connect)
+    except RuntimeFailure as exc:
+        print(f"robot {args.robot}: error: {exc}", file=sys.stderr)
+        return 1
     try:
         if args.scenario:
             scenario = load_scenario(args.scenario)

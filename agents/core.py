@@ -133,14 +133,6 @@ def _next_seq(state: RobotState, kind: str) -> tuple[int, dict[str, int]]:
 # ----------------------------------------------------------------------------- the control step
 
 
-@dataclass(frozen=True, eq=False)
-class StepDiagnostics:
-    cell: Cell
-    moments: CellMoments
-    substeps: int
-    used: tuple[int, ...]
-
-
 def _moments(params: RobotParams, window: CellWindow, a_hat: np.ndarray, position: np.ndarray) -> CellMoments:
     moments = estimated_moments(params.geometry.grid, window, a_hat, position)
     if params.known_field is not None:
@@ -155,7 +147,7 @@ def _saturate(u: np.ndarray, v_max: float) -> np.ndarray:
 
 
 def on_observation(params: RobotParams, state: RobotState, obs: Observation,
-                   now: float) -> tuple[RobotState, list[Outgoing], StepDiagnostics]:
+                   now: float) -> tuple[RobotState, list[Outgoing]]:
     """Algorithm 1's control step, with the adaptation law integrated since the last observation."""
     position = obs.position
     samples = obs.samples
@@ -171,11 +163,11 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
     # The moments under this tick's a_hat serve both the control and the adaptation law.
     moments = _moments(params, window, state.a_hat, position)
 
-    a_hat, substeps = state.a_hat, 0
+    a_hat = state.a_hat
     if params.algorithm != "clairvoyant" and state.last_time is not None:
         lengths = cell.edge_lengths()
         pairs = [(lengths[j], known[j].a_hat) for j in used if lengths.get(j, 0.0) > 0.0]
-        a_hat, substeps = est.adapt(state.a_hat, info, moments, est.Neighbours.of(pairs, a_hat.size),
+        a_hat, _ = est.adapt(state.a_hat, info, moments, est.Neighbours.of(pairs, a_hat.size),
                                     params.estimator, obs.stamp - state.last_time)
     state = replace(state, info=info, position=position, last_sample=samples[-1].copy(), neighbours=neighbours,
                     known=known, a_hat=a_hat, last_time=obs.stamp)
@@ -197,7 +189,7 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
                              beta_norm=info.beta_norm, mass=moments.mass))
     out.append(CommandMsg(robot=params.robot, seq=seq(CommandMsg.KIND), stamp=now, tick=obs.tick,
                           velocity=velocity))
-    return replace(state, seq=seqs), out, StepDiagnostics(cell=cell, moments=moments, substeps=substeps, used=used)
+    return replace(state, seq=seqs), out
 
 
 def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMoments,

@@ -80,7 +80,7 @@ class RobotAgent:
 
     def stamp_ns(self, local: float) -> int:
         assert self.clock is not None
-        return self.clock.start_unix_ns + int(round(local * 1e9))
+        return self.clock.unix_ns(local)
 
     # -- the process
 
@@ -115,10 +115,6 @@ class RobotAgent:
             for h in reversed(handles):
                 h.close()
             log.info("robot %d stopped: %s", i, dict(self.counts))
-
-    def stop(self) -> None:
-        if self._inbox is not None:
-            self._inbox.deliver(_STOP)
 
     async def _watch_parent(self) -> None:
         assert self.parent_pid is not None
@@ -171,7 +167,7 @@ class RobotAgent:
                 self._reject(env.key, f"observation for robot {obs.robot}")
                 return
             # the control step happens at the observation's instant, by this robot's clock
-            self.state, out, _ = core.on_observation(self.params, self.state, obs, self.model.local(obs.stamp))
+            self.state, out = core.on_observation(self.params, self.state, obs, self.model.local(obs.stamp))
             self._publish(out)
             self._follow_neighbours()
             return

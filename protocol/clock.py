@@ -57,9 +57,6 @@ class ClockModel:
         return max((local - self.offset - jumps) / self.rate, start)
 
 
-PERFECT = ClockModel()
-
-
 def clock_models(clocks: ClocksConfig, n: int, seed: int) -> list[ClockModel]:
     """Each robot's clock: offsets and drifts drawn from the seed, unless listed explicitly."""
     rng = np.random.default_rng([seed, 3])
@@ -84,6 +81,10 @@ class RunClock:
 
     def true_now(self) -> float:
         return (self._wall_ns() - self.start_unix_ns) * 1e-9 * self.speedup
+
+    def unix_ns(self, seconds: float) -> int:
+        """A run-time reading (s since the start, by any clock) as Unix ns: the log's publish_time scale."""
+        return self.start_unix_ns + int(round(seconds * 1e9))
 
     def wall_delay(self, true_time: float) -> float:
         """Wall seconds from now until true time ``true_time`` (never negative)."""

@@ -123,7 +123,8 @@ class EstimatorConfig:
     phi_eps_max: float | Literal["auto"] = param(
         "auto", "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid")
     substep_courant: float = param(0.5, "adaptation sub-step: rate * h stays below this", gt=0, le=1.5)
-    max_substeps: int = param(64, "cap on adaptation sub-steps per tick", ge=1)
+    max_substeps: int = param(1000, "cap on adaptation sub-steps per tick (a long gap between observations, "
+                                    "e.g. after a pause, needs many)", ge=1)
 
 
 @dataclass(frozen=True)

@@ -156,9 +156,6 @@ class CollisionWindow:
                 other.collided = item.collided = True
         self.held.append(item)
 
-    def next_release(self) -> float | None:
-        return min((h.t for h in self.held), default=None)
-
     def release(self, now: float) -> list[tuple[int, int, object, bool]]:
         """(sender, seq, payload, lost) of every broadcast whose window has closed by ``now``."""
         done = [h for h in self.held if h.t + self.airtime <= now]

@@ -20,6 +20,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from protocol.errors import ConfigError
+
 ROOT = "rac"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 ROBOT_KINDS = ("state", "flood", "cmd", "event")
@@ -36,7 +38,7 @@ class Keys:
 
     def __post_init__(self) -> None:
         if not valid_run_id(self.run_id):
-            raise ValueError(f"run id: expected 1-64 letters, digits, '-' or '_', got {self.run_id!r}")
+            raise ConfigError("run id", "1-64 letters, digits, '-' or '_'", self.run_id)
 
     @property
     def prefix(self) -> str:

@@ -6,7 +6,7 @@
   (Unix ns, from the message header); ``sequence`` = the sender's sequence number on that key.
 - Payloads that are not JSON, or carry no valid header, are kept whole on ``/_recorder/rejected``
   (base64) with the reason; nothing is dropped.
-- Metadata ``run`` (run id, start time, speed-up), ``scenario`` (resolved TOML and JSON) and, at the
+- Metadata ``run`` (run id, the recorder's start), ``scenario`` (resolved TOML and JSON) and, at the
   end, ``recorder`` (counts, per-sender sequence gaps). Attachments: the true field and the optimal
   reconstruction on the integration grid (``.npy``), and the basis (JSON).
 """

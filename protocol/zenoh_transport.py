@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import socket
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from protocol.errors import ConfigError
+from protocol.errors import ConfigError, RuntimeFailure
 from protocol.transport import (Answer, Deliver, Envelope, Handle, TokenChange, Transport, pack_header,
                                 unpack_header, wall_ns)
 
@@ -56,23 +57,41 @@ def router_config(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.
     conf = _base("router")
     conf["listen"] = {"endpoints": [check_endpoint(listen, what="router listen")]}
     conf["connect"] = {"endpoints": []}
-    if extra:
-        for key in ("listen", "connect", "mode", "scouting"):
-            if key in extra:
-                raise ConfigError(f"router config {key}", "not set in the extra config (rac sets it)", extra[key])
-        conf.update(extra)
+    _merge_extra(conf, extra, "router config")
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
-def client_config(connect: str) -> zenoh.Config:
+def client_config(connect: str, *, extra: dict[str, Any] | None = None) -> zenoh.Config:
+    """A client of one loopback router. ``extra`` adds sections such as TLS root certificates or user
+    credentials (``$RAC_ZENOH_CLIENT_EXTRA``, see the README); it may not set listen, connect, mode or scouting."""
     conf = _base("client")
     conf["connect"] = {"endpoints": [check_endpoint(connect, what="connect")]}
     conf["listen"] = {"endpoints": []}  # never the default, which binds every interface
+    _merge_extra(conf, extra, "client config")
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
+def client_extra() -> dict[str, Any] | None:
+    """Extra client configuration from the JSON file named by $RAC_ZENOH_CLIENT_EXTRA, if set."""
+    path = os.environ.get("RAC_ZENOH_CLIENT_EXTRA")
+    return load_extra_config(path) if path else None
+
+
+def _merge_extra(conf: dict[str, Any], extra: dict[str, Any] | None, what: str) -> None:
+    if not extra:
+        return
+    for key in ("listen", "connect", "mode", "scouting"):
+        if key in extra:
+            raise ConfigError(f"{what} {key}", "not set in the extra config (rac sets it)", extra[key])
+    for key, value in extra.items():
+        if key == "transport" and isinstance(value, dict):  # keep rac's lease beside the user's TLS or auth
+            conf.setdefault("transport", {}).update(value)
+        else:
+            conf[key] = value
+
+
 def load_extra_config(path: str | Path) -> dict[str, Any]:
-    """Extra router configuration (TLS, access control) from a JSON file."""
+    """Extra router or client configuration (TLS, credentials, access control) from a JSON file."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
@@ -117,7 +136,10 @@ class ZenohTransport(Transport):
 
     def __init__(self, connect: str, *, congestion_block: bool = True) -> None:
         init_logging()
-        self.session = zenoh.open(client_config(connect))
+        try:
+            self.session = zenoh.open(client_config(connect, extra=client_extra()))
+        except zenoh.ZError as exc:
+            raise RuntimeFailure(f"cannot reach a Zenoh router at {connect} ({exc})") from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._congestion = zenoh.CongestionControl.BLOCK if congestion_block else zenoh.CongestionControl.DROP
         self._closed = False
@@ -198,4 +220,7 @@ class ZenohTransport(Transport):
 
 def open_router(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.Session:
     init_logging()
-    return zenoh.open(router_config(listen, extra=extra))
+    try:
+        return zenoh.open(router_config(listen, extra=extra))
+    except zenoh.ZError as exc:
+        raise RuntimeFailure(f"cannot listen on {listen} ({exc})") from None

@@ -107,9 +107,15 @@ def test_dead_zone_is_exactly_zero_below_its_threshold_and_along_x_above_it():
         assert np.allclose(above, x / np.linalg.norm(x) * c, rtol=1e-9)
 
 
-def test_dead_zone_off_is_the_identity():
-    x = np.arange(M, dtype=float)
-    assert est.dead_zone(x, toured_information(), params(dead_zone=False)) is x
+def test_dead_zone_off_is_the_identity_in_the_law_itself():
+    info = toured_information()
+    a = np.full(M, 0.3)
+    x = info.Lambda @ a - info.lam
+    assert est.dead_zone(x, info, params(dead_zone=False)) is x
+    pre, gain = est.pre_law(a, info, no_moments(), est.Neighbours.of([], M), params(dead_zone=False, zeta=0.0))
+    assert gain == 1.0 and np.allclose(pre, -5.0 * x, rtol=1e-12)  # the standard law: -gamma (Lambda a - lambda)
+    on, _ = est.pre_law(a, info, no_moments(), est.Neighbours.of([], M), params(zeta=0.0))
+    assert np.allclose(on, -5.0 * est.dead_zone(x, info, params()), rtol=1e-12)
 
 
 def test_dead_zone_term_never_opposes_the_parameter_error():
@@ -165,6 +171,12 @@ def test_projection_never_leaves_the_bounds(seed, duration, zeta, gamma):
     a, steps = est.adapt(a0, info, moments, nbrs, p, duration)
     assert 1 <= steps <= 4
     assert np.all(a >= p.a_min) and np.all(a <= p.a_max)
+    # eq 11 itself never pushes a parameter that sits on a bound further out (the clip only trims overshoot)
+    at_bounds = a0.copy()
+    at_bounds[::3], at_bounds[1::3] = p.a_min, p.a_max
+    pre, _ = est.pre_law(at_bounds, info, moments, nbrs, p)
+    rate = est.projected_rate(at_bounds, pre, p)
+    assert np.all(rate[::3] >= 0.0) and np.all(rate[1::3] <= 0.0)
 
 
 def test_projection_mask_follows_eq_10():

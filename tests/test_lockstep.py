@@ -46,16 +46,14 @@ def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
 
 
 def test_every_robot_is_stopped_when_any_robot_plans_its_tour():
-    stopped_at_plan = []
+    """By true positions: between the tick a tour is planned and the next, no other robot moves."""
+    from world.checkers import check_stopped_at_tour
+    from world.trace import trace_from_lockstep
 
-    def check(world, states):
-        planning = [i for i, s in enumerate(states) if s.phase == "wait" and s.tour_index == 0
-                    and abs(s.wait_until - world.t - s.flood.n * s.flood.period) < 1e-9]
-        if planning:
-            stopped_at_plan.append(all(s.phase in ("stopped", "wait") for s in states))
-
-    run("run.seed=1", on_tick=check)
-    assert stopped_at_plan and all(stopped_at_plan)
+    for seed in (1, 2):
+        _, truth, result = run(f"run.seed={seed}")
+        verdict = check_stopped_at_tour(trace_from_lockstep(result, truth))
+        assert verdict.status == "true" and verdict.stats["checked"] == 4, verdict.detail
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -168,3 +168,34 @@ def test_configs_disable_scouting_and_never_listen_by_default():
     assert get(r, "scouting/multicast/enabled") is False
     with pytest.raises(ConfigError, match="rac sets it"):
         router_config("tcp/127.0.0.1:7447", extra={"listen": {"endpoints": ["tcp/0.0.0.0:1"]}})
+
+
+def test_no_router_is_a_clear_error_not_a_traceback():
+    import subprocess
+    import sys
+
+    from protocol.errors import RuntimeFailure
+    from protocol.zenoh_transport import free_loopback_endpoint
+
+    nowhere = free_loopback_endpoint()
+    with pytest.raises(RuntimeFailure, match=f"cannot reach a Zenoh router at {nowhere}"):
+        ZenohTransport(nowhere)
+    proc = subprocess.run([sys.executable, "-m", "agents", "--connect", nowhere, "--run-id", "x", "--robot", "0"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "cannot reach a Zenoh router" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_extra_client_configuration_merges_but_cannot_move_endpoints(tmp_path, monkeypatch):
+    from protocol.zenoh_transport import client_extra
+
+    extra = tmp_path / "client.json"
+    extra.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": "lab", "password": "secret"}}}}))
+    monkeypatch.setenv("RAC_ZENOH_CLIENT_EXTRA", str(extra))
+    conf = client_config("tcp/127.0.0.1:7447", extra=client_extra())
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "lab"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 1000  # rac's lease is kept
+    with pytest.raises(ConfigError, match="client config connect: expected not set in the extra config"):
+        client_config("tcp/127.0.0.1:7447", extra={"connect": {"endpoints": ["tcp/10.0.0.1:7447"]}})
+    extra.write_text("{not json")
+    with pytest.raises(ConfigError, match="expected a readable JSON router configuration"):
+        client_extra()

@@ -191,19 +191,29 @@ def check_own_slot(trace: Trace) -> Verdict:
     return Verdict("own-slot", prop, TRUE, f"all {len(trace.floods)} broadcasts in their slots" + note, stats=stats)
 
 
-def flood_latencies(trace: Trace) -> tuple[float | None, dict[int, float]]:
-    """The true time the last robot entered explore, and each robot's delay from then to its tour plan."""
-    explore = {}
-    tours = {}
-    for e in trace.events:
-        if e["event"] == "mode" and e["data"].get("mode") == "explore":
+def latencies_from_events(events: list[dict]) -> tuple[float | None, dict[int, float], int]:
+    """The flood latency, one definition for the checker and the figure: the true time the last robot
+    entered explore, each robot's delay from then to its (first) tour plan, and how many robots explored.
+    ``events`` hold robot, t (true time), event and data."""
+    explore: dict[int, float] = {}
+    tours: dict[int, float] = {}
+    for e in events:
+        if e["event"] == "mode" and (e.get("data") or {}).get("mode") == "explore":
             explore.setdefault(e["robot"], e["t"])
         elif e["event"] == "tour":
             tours.setdefault(e["robot"], e["t"])
-    if len(explore) < trace.n - len(trace.dead_robots()) or not tours:
-        return None, {}
+    if not explore:
+        return None, {}, 0
     last = max(explore.values())
-    return last, {i: t - last for i, t in tours.items()}
+    return last, {i: t - last for i, t in sorted(tours.items())}, len(explore)
+
+
+def flood_latencies(trace: Trace) -> tuple[float | None, dict[int, float]]:
+    """``latencies_from_events``, when every live robot explored and some planned a tour."""
+    last, lat, explored = latencies_from_events(trace.events)
+    if explored < trace.n - len(trace.dead_robots()) or not lat:
+        return None, {}
+    return last, lat
 
 
 def check_flood_latency(trace: Trace) -> Verdict:

@@ -260,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     pin_blas()
-    from protocol.errors import ConfigError, FieldDataError, LogReadError
+    from protocol.errors import ConfigError, FieldDataError, LogReadError, RuntimeFailure
 
     args = build_parser().parse_args(argv)
     configure_logging("rac", verbose=args.verbose)
@@ -269,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FieldDataError, LogReadError) as exc:
         print(f"rac: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RuntimeFailure as exc:
+        print(f"rac: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("rac: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -54,6 +54,7 @@ def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
     inside = truth.geometry.region.contains(truth.geometry.basis.centres, tol=1e-9)
     metrics["centres_toured"] = float(np.count_nonzero(counts[inside] > 0)) if algorithm == "robust" else math.nan
     metrics["centres_total"] = float(np.count_nonzero(inside))
+    metrics["centres_toured_twice"] = float(np.count_nonzero(counts[inside] > 1)) if algorithm == "robust" else math.nan
     if algorithm == "clairvoyant":  # it knows phi and learns nothing: its estimate's figures mean nothing
         for key in ("l2", "linf", "l2_over_optimal", "max_param_error", "consensus", "bound"):
             metrics[key] = math.nan
@@ -100,8 +101,11 @@ def claims(truth: Truth, outcomes: list[RunOutcome]) -> list[Claim]:
     out: list[Claim] = []
     if robust:
         toured = [o.metrics["centres_toured"] / o.metrics["centres_total"] for o in robust]
+        twice = max(o.metrics["centres_toured_twice"] for o in robust)
         out.append(Claim("every basis centre lies in some robust robot's tour",
-                         f"{min(toured):.0%} of centres toured in the worst seed", min(toured) == 1.0))
+                         f"{min(toured):.0%} of centres toured in the worst seed, "
+                         f"{'each exactly once' if twice == 0 else f'up to {twice:.0f} in two tours'}",
+                         min(toured) == 1.0))
         ratio = [o.metrics["l2"] / truth.optimal.l2 for o in robust]
         out.append(Claim("robust L2(phi_hat - phi) <= 2x the optimal reconstruction's",
                          f"{_mean(ratio):.2f}x on average, {max(ratio):.2f}x worst (goal 1.5x)", max(ratio) <= 2.0))

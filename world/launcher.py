@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol.config import Scenario, replace_in, scenario_to_toml
+from protocol.errors import RuntimeFailure
 from protocol.keys import Keys
 from protocol.transport import AsyncInbox, Envelope
 from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
@@ -146,6 +147,7 @@ class Launcher:
         self.extra_robot_args = extra_robot_args or {}
         self.report = RunReport(run_id=self.run_id)
         self._world_ended = False
+        self._paused: set[str] = set()
         self.run_dir = logs_dir / f"{self.run_id}.d"
         self.mcap_path = logs_dir / f"{self.run_id}.mcap"
 
@@ -241,9 +243,9 @@ class Launcher:
                 check_endpoint(endpoint, what="network.connect")
             else:
                 endpoint = free_loopback_endpoint()
-                self.spawn("router", ["-m", "world.router", "--listen", endpoint])
+                self.spawn("router", ["-m", "world.router", "--listen", endpoint, "--parent-pid", str(os.getpid())])
                 if not wait_for_port(endpoint, 20.0):
-                    raise RuntimeError(f"the router did not come up on {endpoint}")
+                    raise RuntimeFailure(f"the router did not come up on {endpoint}")
             transport = ZenohTransport(endpoint)
             self.endpoint = endpoint
             common = ["--connect", endpoint, "--run-id", self.run_id, "--parent-pid", str(os.getpid())]
@@ -263,6 +265,10 @@ class Launcher:
             if main_thread:
                 signal.signal(signal.SIGINT, previous[signal.SIGINT])
             self._sample_usage()
+            for name in self._paused:  # a robot frozen by a pause fault must wake to hear the stop
+                child = next((c for c in reversed(self.children) if c.name == name), None)
+                if child is not None and child.alive():
+                    os.kill(child.pid, signal.SIGCONT)
             try:
                 if transport is not None and not self._world_ended:  # the world sends its own stop at the end
                     transport.publish(self.keys.control("stop"), json.dumps({"reason": self.report.outcome}).encode(),
@@ -382,10 +388,12 @@ class Launcher:
         def act(kind: str, robot: int, sig: signal.Signals | None, true_s: float) -> None:
             child = next((c for c in reversed(self.children) if c.name == f"robot{robot}"), None)
             if kind == "restart":
-                self.spawn(f"robot{robot}", ["-m", "agents", "--connect", self.endpoint, "--run-id", self.run_id,
-                                             "--parent-pid", str(os.getpid()), "--robot", str(robot)])
+                child = self.spawn(f"robot{robot}", ["-m", "agents", "--connect", self.endpoint, "--run-id",
+                                                     self.run_id, "--parent-pid", str(os.getpid()), "--robot",
+                                                     str(robot), *self.extra_robot_args.get(robot, [])])
             elif child is not None and child.alive() and sig is not None:
                 os.kill(child.pid, sig)
+                (self._paused.add if kind == "pause" else self._paused.discard)(child.name)
             record = {"kind": kind, "robot": robot, "t": true_s, "pid": child.pid if child else None}
             transport.publish(f"{self.keys.prefix}/faults/processes", json.dumps(record).encode(), seq=next(seq),
                               stamp_ns=time.time_ns())

@@ -212,7 +212,7 @@ def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] |
                     continue
                 neighbour_log[(i, obs.tick)] = obs.neighbours
                 started = time.perf_counter()
-                states[i], out, _ = core.on_observation(params[i], states[i], obs, clocks[i].local(t))
+                states[i], out = core.on_observation(params[i], states[i], obs, clocks[i].local(t))
                 if step_times is not None:
                     step_times.append(time.perf_counter() - started)
                 for msg in out:

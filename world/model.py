@@ -62,8 +62,9 @@ class Sample:
     alive: np.ndarray  # (n,) bool
 
     def as_dict(self) -> dict:
-        return {"t": self.t, "tick": self.tick, "positions": self.positions.tolist(), "cost": self.cost,
-                "cost_model": self.cost_model, "lyapunov": _finite_or_none(self.lyapunov),
+        return {"t": self.t, "tick": self.tick, "positions": self.positions.tolist(),
+                "cost": _finite_or_none(self.cost), "cost_model": _finite_or_none(self.cost_model),
+                "lyapunov": _finite_or_none(self.lyapunov),
                 "centroid_error": _list(self.centroid_error), "consensus": _finite_or_none(self.consensus),
                 "param_error": _list(self.param_error), "bound": _finite_or_none(self.bound),
                 "min_eig_sum": self.min_eig_sum, "errors": {k: _list(v) for k, v in self.errors.items()},
@@ -95,7 +96,10 @@ class WorldModel:
         self.samples = [self._read_sensor(np.array([self.positions[i]]), i) for i in range(n)]
         self.obs_seq = np.zeros(n, dtype=int)
         self.latest: dict[int, RobotStateMsg] = {}
-        self.lambda_sum = n * scenario.estimator.lambda0 * np.eye(self.basis.m)
+        # the world's own copy of each Lambda_j, integrated as the robots do, for the bound (17)
+        self.lambdas = np.repeat(scenario.estimator.lambda0 * np.eye(self.basis.m)[None], n, axis=0)
+        self.last_state_seq = np.full(n, -1)
+        self.rejoined = np.zeros(n, dtype=bool)
         self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
         self.converged_since: float | None = None
         self.zeroed_commands = 0
@@ -114,10 +118,17 @@ class WorldModel:
         self.command_time[msg.robot] = self.t if now is None else now
 
     def on_state(self, msg: RobotStateMsg) -> None:
-        if self.alive[msg.robot]:
-            previous = self.latest.get(msg.robot)
-            if previous is None or msg.seq > previous.seq:
-                self.latest[msg.robot] = msg
+        i = msg.robot
+        if not self.alive[i]:
+            return
+        if self.rejoined[i]:  # its first state since it came back: a restart numbers from zero again
+            self.rejoined[i] = False
+            if msg.seq < self.last_state_seq[i]:
+                self.lambdas[i] = self.scenario.estimator.lambda0 * np.eye(self.basis.m)
+        previous = self.latest.get(i)
+        if previous is None or msg.seq > previous.seq:
+            self.latest[i] = msg
+            self.last_state_seq[i] = msg.seq
 
     def drop_robot(self, robot: int) -> None:
         """A robot's process died: it stops, leaves the topology, and the others carry on."""
@@ -129,6 +140,7 @@ class WorldModel:
     def revive_robot(self, robot: int) -> None:
         """A robot's process is back (restarted, or resumed after its lease ran out): it rejoins where it is."""
         self.alive[robot] = True
+        self.rejoined[robot] = True
         self.velocities[robot] = 0.0
         self.command_time[robot] = -math.inf
         self.samples[robot] = self._read_sensor(np.array([self.positions[robot]]), robot)
@@ -153,7 +165,7 @@ class WorldModel:
                 continue
             new[i] = self.region.clamp(new[i])
             seg = old[i][None, :] + fractions[:, None] * (new[i] - old[i])[None, :]
-            self._accumulate(np.vstack([old[i][None, :], seg]))
+            self._accumulate(i, np.vstack([old[i][None, :], seg]))
             self.samples[i] = self._read_sensor(seg, i)
         self.positions = new
         self.tick += 1
@@ -167,12 +179,12 @@ class WorldModel:
             values = values + noise * rng.standard_normal(len(values))
         return np.column_stack([points, values])
 
-    def _accumulate(self, path: np.ndarray) -> None:
-        """The world's own copy of sum_j Lambda_j, integrated the way the robots do (for bound 17)."""
+    def _accumulate(self, robot: int, path: np.ndarray) -> None:
+        """The world's own copy of Lambda_j, integrated the way the robots do (for bound 17)."""
         w = trapezoid_weights(path)
         if np.any(w > 0):
             K = self.basis.evaluate(path)
-            self.lambda_sum += K.T @ (K * w[:, None])
+            self.lambdas[robot] += K.T @ (K * w[:, None])
 
     def observations(self) -> list[Observation]:
         out = []
@@ -225,7 +237,7 @@ class WorldModel:
         lyapunov = math.nan
         if len(states) == len(ids) and len(ids):
             lyapunov = cost_model + 0.5 * sum(float(np.sum((s.a_hat - a_opt) ** 2)) for s in states.values()) / gain
-        min_eig = float(np.linalg.eigvalsh(self.lambda_sum)[0])
+        min_eig = float(np.linalg.eigvalsh(self.lambdas[ids].sum(axis=0))[0]) if len(ids) else math.nan
         bound = math.nan
         if states:
             e = self.scenario.estimator

@@ -69,35 +69,17 @@ class FloodLatency:
 
 
 def flood_latencies(run: RunLog) -> FloodLatency:
-    """Per robot: true time of its tour event minus the true time the last robot entered explore.
+    """Per robot: true time of its tour event minus the true time the last robot entered explore
+    (``world.checkers.latencies_from_events``, the checker's definition). Event times are tick * dt of the
+    observation the robot acted on (``RunLog.event_records``)."""
+    from world.checkers import latencies_from_events
 
-    Event times are tick * dt of the observation the robot acted on (``RunLog.event_records``). A robot
-    without a tour event (a baseline, or a lost chunk) falls back to its first flood broadcast whose
-    tuple is all at least explore, on the recorder's clock."""
     s = run.scenario
     n_T = s.robots.count * s.control.tdma_period if s is not None else float("nan")
-    explore: dict[int, float] = {}
-    tours: dict[int, float] = {}
-    for i in range(run.n):
-        for t, _received, e in run.event_records(i):
-            data = e.get("data") or {}
-            if e.get("event") == "mode" and data.get("mode") == "explore":
-                explore.setdefault(i, t)
-            elif e.get("event") == "tour":
-                tours.setdefault(i, t)
-    source = "tour events (tick * dt)"
-    for i in range(run.n):
-        if i in explore and i not in tours:
-            for log_time, _publish, msg in run.floods(i):
-                modes = msg.get("modes") or []
-                if modes and all(isinstance(m, int) and m >= 1 for m in modes):
-                    tours[i] = float(run.run_time(log_time))
-                    source = "tour events (tick * dt), and all-explore floods (recorder clock) where no tour event"
-                    break
-    if not explore:
-        return FloodLatency(None, {}, n_T, source)
-    last = max(explore.values())
-    return FloodLatency(last, {i: t - last for i, t in sorted(tours.items())}, n_T, source)
+    events = [{"robot": i, "t": t, "event": e.get("event"), "data": e.get("data") or {}}
+              for i in range(run.n) for t, _received, e in run.event_records(i)]
+    last, latencies, _ = latencies_from_events(events)
+    return FloodLatency(last, latencies, n_T, "tour events (tick * dt)")
 
 
 def clock_offsets(run: RunLog, robot: int) -> tuple[np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.core import PHASE_MODE
 from protocol import foxglove
 from protocol.clock import RunClock
 from protocol.config import Scenario, load_scenario, scenario_to_toml
@@ -66,20 +67,24 @@ class WorldProcess:
 
     def _stamp(self, t: float) -> int:
         assert self.clock is not None
-        return self.clock.start_unix_ns + int(round(t * 1e9))
+        return self.clock.unix_ns(t)
 
     def publish(self, key: str, obj: dict | bytes, *, stamp_ns: int | None = None) -> None:
+        """Stamped by the world's clock: the run's true time once it has started, the wall clock before."""
         payload = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
         seq = self.seq[key]
         self.seq[key] += 1
-        self.transport.publish(key, payload, seq=seq, stamp_ns=stamp_ns if stamp_ns is not None else wall_ns())
+        if stamp_ns is None:
+            stamp_ns = self._stamp(self.model.t) if self.clock is not None else wall_ns()
+        self.transport.publish(key, payload, seq=seq, stamp_ns=stamp_ns)
 
     def status(self, status: str, **extra) -> None:
         self.publish(self.keys.world("status"), {"status": status, "t": self.model.t, **extra})
 
     def log_line(self, level: str, message: str) -> None:
         getattr(log, level if level != "fatal" else "critical")(message)
-        self.publish(self.keys.world("log"), foxglove.log_line(wall_ns(), level, message, name="world"))
+        stamp = self._stamp(self.model.t) if self.clock is not None else wall_ns()
+        self.publish(self.keys.world("log"), foxglove.log_line(stamp, level, message, name="world"), stamp_ns=stamp)
 
     # -- the run
 
@@ -263,8 +268,7 @@ class WorldProcess:
     def _viz(self, t: float) -> None:
         stamp = self._stamp(t)
         m = self.model
-        modes = [(-1 if i not in m.latest else {"partition": 0, "stopped": 1, "wait": 1, "tour": 1,
-                                                 "cover": 2}[m.latest[i].phase]) for i in range(self.n)]
+        modes = [(-1 if i not in m.latest else int(PHASE_MODE[m.latest[i].phase])) for i in range(self.n)]
         cells = [c.vertices for c in m.cells]
         self.publish(self.keys.viz("scene"), foxglove.scene_update(
             stamp, m.positions, modes, cells, [np.array(tr) for tr in self.trails], m.alive.tolist(),
@@ -312,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parent-pid", type=int)
     args = p.parse_args(argv)
     configure_logging("world")
-    from protocol.errors import ConfigError, FieldDataError
+    from protocol.errors import ConfigError, FieldDataError, RuntimeFailure
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
 
     try:
@@ -324,7 +328,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FieldDataError, ValueError) as exc:
         print(f"rac world: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    transport = ZenohTransport(args.connect)
+    try:
+        transport = ZenohTransport(args.connect)
+    except RuntimeFailure as exc:
+        print(f"rac world: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     try:
         world = WorldProcess(scenario, truth, transport, keys, expect_recorder=not args.no_recorder,
                              parent_pid=args.parent_pid)

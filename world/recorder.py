@@ -76,17 +76,18 @@ class RecorderProcess:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         stream = self.path.open("wb")
         writer = RunLogWriter(stream, self.keys)
-        writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(wall_ns())})
-        if self.scenario_toml is not None:
-            write_context(writer, self.scenario_toml)
-        writer.flush()
-        handles = [self.transport.subscribe(self.keys.everything, inbox.deliver)]
-        handles.append(self.transport.declare_token(self.keys.alive("recorder")))
+        handles = []
         watcher = None
-        if self.parent_pid is not None:
-            watcher = asyncio.create_task(parent_gone(self.parent_pid))
-            watcher.add_done_callback(lambda _: inbox.deliver(_STOP))
         try:
+            writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(wall_ns())})
+            if self.scenario_toml is not None:
+                write_context(writer, self.scenario_toml)
+            writer.flush()
+            handles.append(self.transport.subscribe(self.keys.everything, inbox.deliver))
+            handles.append(self.transport.declare_token(self.keys.alive("recorder")))
+            if self.parent_pid is not None:
+                watcher = asyncio.create_task(parent_gone(self.parent_pid))
+                watcher.add_done_callback(lambda _: inbox.deliver(_STOP))
             await self._record(inbox, writer)
         finally:
             if watcher is not None:
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parent-pid", type=int)
     args = p.parse_args(argv)
     configure_logging("recorder")
-    from protocol.errors import ConfigError
+    from protocol.errors import ConfigError, RuntimeFailure
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
 
     try:
@@ -149,7 +150,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rac recorder: error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out or f"logs/{args.run_id}.mcap")
-    transport = ZenohTransport(args.connect)
+    try:
+        transport = ZenohTransport(args.connect)
+    except RuntimeFailure as exc:
+        print(f"rac recorder: error: {exc}", file=sys.stderr)
+        return 1
     try:
         reply = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
         toml = reply.decode() if reply is not None else None

@@ -8,6 +8,7 @@ into ``--extra`` (see the README).
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -19,15 +20,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="rac router", description="A loopback Zenoh router for runs.")
     p.add_argument("--listen", required=True, help="tcp/127.0.0.1:PORT or unixsock-stream/PATH")
     p.add_argument("--extra", help="JSON file with extra router configuration (tls, access_control)")
+    p.add_argument("--parent-pid", type=int, help="stop when this process (the launcher) dies")
     args = p.parse_args(argv)
     configure_logging("router")
-    from protocol.errors import ConfigError
+    from protocol.errors import ConfigError, RuntimeFailure
     from protocol.zenoh_transport import load_extra_config, open_router
 
     try:
         extra = load_extra_config(args.extra) if args.extra else None
         session = open_router(args.listen, extra=extra)
-    except ConfigError as exc:
+    except (ConfigError, RuntimeFailure) as exc:
         print(f"rac router: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -36,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"router listening on {args.listen}", flush=True)
     try:
         while not stop.wait(0.5):
-            pass
+            if args.parent_pid is not None and os.getppid() != args.parent_pid:
+                break  # the launcher is gone
     finally:
         session.close()
     return 0

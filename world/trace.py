@@ -132,7 +132,7 @@ def trace_from_log(run) -> Trace:
     events = []
     for e in run.events():
         tick = e.get("data", {}).get("tick")
-        t = tick * dt if isinstance(tick, (int, float)) else e.get("stamp", math.nan)
+        t = tick * dt if isinstance(tick, (int, float)) else math.nan  # (a rejection: no observation's instant)
         events.append({"robot": e["robot"], "t": t, "tick": tick, "event": e["event"], "data": e.get("data", {})})
     floods = []
     clocks = clock_models(s.clocks, n, s.run.seed)  # the configured clocks, to turn stamps into true times
