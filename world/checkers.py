@@ -274,52 +274,43 @@ def check_centroids(trace: Trace) -> Verdict:
     return Verdict("centroids", prop, FALSE, f"max |p_i - C_hat_i| = {worst:.4f} > {tol}", bad, stats)
 
 
-def check_cost_monotone(trace: Trace) -> Verdict:
-    prop = "the true cost does not increase once all robots cover (in the fault-free tail)"
-    start = trace.fault_free_from
-    rows = []
-    for k in range(len(trace.truth_t)):
-        live = trace.alive[k]
-        if trace.truth_t[k] >= start and live.any() and np.all(trace.modes[k][live] == Mode.COVER):
-            rows.append(k)
-    if len(rows) < 2:
-        return Verdict("cost-monotone", prop, UNKNOWN, "fewer than two samples with every robot covering")
-    bad = []
-    worst = 0.0
-    for a, b in zip(rows, rows[1:]):
-        if b != a + 1 or not np.array_equal(trace.alive[a], trace.alive[b]):
-            continue
-        rise = (trace.cost[b] - trace.cost[a]) / trace.cost[a]
-        worst = max(worst, rise)
-        if rise > COST_RTOL:
-            bad.append({"t": float(trace.truth_t[b]), "relative_increase": float(rise)})
-    stats = {"samples": len(rows), "max_relative_increase": worst, "tolerance": COST_RTOL}
-    if bad:
-        return Verdict("cost-monotone", prop, FALSE, f"{len(bad)} increases above {COST_RTOL:g}", bad, stats)
-    return Verdict("cost-monotone", prop, TRUE, f"{len(rows)} samples, largest relative rise {worst:.1e}", stats=stats)
-
-
-def check_lyapunov(trace: Trace) -> Verdict:
-    prop = "the Lyapunov function (18), with H under K^T a, does not increase once all robots cover"
-    if trace.lyapunov is None or not len(trace.lyapunov):
-        return Verdict("lyapunov", prop, UNKNOWN, "no Lyapunov samples")
-    start = trace.fault_free_from
-    rows = [k for k in range(len(trace.truth_t)) if trace.truth_t[k] >= start and trace.alive[k].any()
-            and np.all(trace.modes[k][trace.alive[k]] == Mode.COVER) and math.isfinite(trace.lyapunov[k])]
+def _rises_while_covering(trace: Trace, values: np.ndarray, rtol: float) -> tuple[int, list[dict], float]:
+    """Relative rises of ``values`` (T,) between consecutive samples in the fault-free tail where every live
+    robot covers and no robot came or went: (samples considered, rises above rtol, largest rise)."""
+    rows = [k for k in range(len(trace.truth_t)) if trace.truth_t[k] >= trace.fault_free_from
+            and trace.alive[k].any() and np.all(trace.modes[k][trace.alive[k]] == Mode.COVER)
+            and math.isfinite(values[k])]
     bad, worst = [], 0.0
     for a, b in zip(rows, rows[1:]):
         if b != a + 1 or not np.array_equal(trace.alive[a], trace.alive[b]):
             continue
-        rise = (trace.lyapunov[b] - trace.lyapunov[a]) / trace.lyapunov[a]
-        worst = max(worst, rise)
-        if rise > LYAPUNOV_RTOL:
+        rise = (values[b] - values[a]) / values[a]
+        worst = max(worst, float(rise))
+        if rise > rtol:
             bad.append({"t": float(trace.truth_t[b]), "relative_increase": float(rise)})
-    stats = {"samples": len(rows), "max_relative_increase": worst, "tolerance": LYAPUNOV_RTOL}
-    if len(rows) < 2:
-        return Verdict("lyapunov", prop, UNKNOWN, "fewer than two samples with every robot covering", stats=stats)
+    return len(rows), bad, worst
+
+
+def _monotone(name: str, prop: str, trace: Trace, values: np.ndarray | None, rtol: float) -> Verdict:
+    if values is None or not len(values):
+        return Verdict(name, prop, UNKNOWN, "no samples")
+    count, bad, worst = _rises_while_covering(trace, values, rtol)
+    stats = {"samples": count, "max_relative_increase": worst, "tolerance": rtol}
+    if count < 2:
+        return Verdict(name, prop, UNKNOWN, "fewer than two samples with every robot covering", stats=stats)
     if bad:
-        return Verdict("lyapunov", prop, FALSE, f"{len(bad)} increases above {LYAPUNOV_RTOL:g}", bad, stats)
-    return Verdict("lyapunov", prop, TRUE, f"{len(rows)} samples, largest relative rise {worst:.1e}", stats=stats)
+        return Verdict(name, prop, FALSE, f"{len(bad)} increases above {rtol:g}", bad, stats)
+    return Verdict(name, prop, TRUE, f"{count} samples, largest relative rise {worst:.1e}", stats=stats)
+
+
+def check_cost_monotone(trace: Trace) -> Verdict:
+    return _monotone("cost-monotone", "the true cost does not increase once all robots cover (in the fault-free "
+                     "tail)", trace, trace.cost, COST_RTOL)
+
+
+def check_lyapunov(trace: Trace) -> Verdict:
+    return _monotone("lyapunov", "the Lyapunov function (18), with H under K^T a, does not increase once all "
+                     "robots cover", trace, trace.lyapunov, LYAPUNOV_RTOL)
 
 
 def check_neighbours_only(trace: Trace) -> Verdict:

@@ -147,14 +147,16 @@ def metrics_table(truth: Truth, outcomes: list[RunOutcome]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(obj: object) -> object:
-    """NaN and infinities become null, so the file is strict JSON."""
+def jsonable(obj: object) -> object:
+    """NaN and infinities become null and numpy scalars Python ones, so the file is strict JSON."""
+    if isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
+        return {k: jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     return obj
 
 
@@ -188,7 +190,7 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
         writer.writerow(["algorithm", "seed", *keys])
         for o in outcomes:
             writer.writerow([o.algorithm, o.seed, *(o.metrics[k] for k in keys)])
-    (out_dir / "metrics.json").write_text(json.dumps(_jsonable({
+    (out_dir / "metrics.json").write_text(json.dumps(jsonable({
         "scenario": scenario_to_dict(scenario),
         "optimal": {"phi_eps_max": truth.optimal.phi_eps_max, "eps_lp": truth.optimal.eps_lp,
                     "l2": truth.optimal.l2, "kmeans_cost": truth.kmeans_cost},

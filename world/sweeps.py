@@ -24,6 +24,7 @@ import numpy as np
 
 from protocol.config import Scenario, parse_override, replace_in, scenario_from_dict, scenario_to_dict
 from protocol.errors import ConfigError
+from world.experiments import jsonable
 
 
 @dataclass(frozen=True)
@@ -224,18 +225,6 @@ def summarize(rows: list[dict], keys: list[str]) -> list[dict]:
     return sorted(out, key=lambda s: tuple(_order(s[k]) for k in keys))
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
-
-
 def markdown(summary: list[dict], keys: list[str]) -> str:
     checks = sorted({k for s in summary for k in s if k.startswith("check:")})
     head = [*keys, "runs", *[c.removeprefix("check:") for c in checks], "cost/k-means", "L2", "flood latency (s)"]
@@ -260,7 +249,7 @@ def write_sweep(out: Path, name: str, rows: list[dict], keys: list[str], *, n_pe
         writer.writeheader()
         for r in rows:
             writer.writerow({k: label(r.get(k, "")) for k in columns})
-    (out / f"{name}.json").write_text(json.dumps(_jsonable({"runs": rows, "summary": summary}), indent=1))
+    (out / f"{name}.json").write_text(json.dumps(jsonable({"runs": rows, "summary": summary}), indent=1))
     table = markdown(summary, keys)
     (out / f"{name}.md").write_text(f"# {name}\n\n{table}\n")
     paths = {"csv": out / f"{name}.csv", "json": out / f"{name}.json", "md": out / f"{name}.md"}
