@@ -16,7 +16,7 @@ from pathlib import Path
 from protocol.keys import Keys
 from protocol.transport import Envelope
 from protocol.zenoh_transport import ZenohTransport, free_loopback_endpoint
-from world.launcher import child_env, wait_for_port
+from world.nodes.launcher import child_env, wait_for_port
 
 
 class Spawned:
@@ -45,7 +45,7 @@ class Spawned:
 @contextmanager
 def router(spawned: Spawned, tmp_path: Path) -> Iterator[str]:
     endpoint = free_loopback_endpoint()
-    spawned.start(["-m", "world.router", "--listen", endpoint], log=tmp_path / "router.log")
+    spawned.start(["-m", "world.nodes.router", "--listen", endpoint], log=tmp_path / "router.log")
     assert wait_for_port(endpoint, 20.0), "the router did not come up"
     yield endpoint
 

@@ -47,5 +47,5 @@ def test_world_uses_only_the_pure_math_of_agents(path):
 
 def test_the_checker_itself_can_fail(tmp_path):
     planted = tmp_path / "bad.py"
-    planted.write_text("import world.truth\nfrom agents.runtime import x\n")
-    assert imports(planted) == {"world.truth", "agents.runtime"}
+    planted.write_text("import world.sim.truth\nfrom agents.runtime import x\n")
+    assert imports(planted) == {"world.sim.truth", "agents.runtime"}

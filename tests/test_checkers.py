@@ -10,10 +10,10 @@ import sys
 import pytest
 from conftest import small_scenario
 
-from world.checkers import CHECKS, FALSE, TRUE, UNKNOWN, check_trace, exit_status
-from world.lockstep import run_lockstep
-from world.trace import trace_from_lockstep, trace_from_log
-from world.truth import compute_truth
+from world.analysis.checkers import CHECKS, FALSE, TRUE, UNKNOWN, check_trace, exit_status
+from world.sim.lockstep import run_lockstep
+from world.analysis.legacy_trace import trace_from_lockstep, trace_from_log
+from world.sim.truth import compute_truth
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +137,7 @@ def test_neighbours_only_fails_when_a_non_neighbour_is_used(clean):
 
 
 def test_exit_status():
-    from world.checkers import Verdict
+    from world.analysis.checkers import Verdict
     ok, no, maybe = (Verdict("a", "", TRUE, ""), Verdict("b", "", FALSE, ""), Verdict("c", "", UNKNOWN, ""))
     assert exit_status([ok]) == 0 and exit_status([ok, maybe]) == 2 and exit_status([maybe, no]) == 1
 
@@ -145,7 +145,7 @@ def test_exit_status():
 def test_rac_check_on_a_real_log(real_run):
     code, _, _, path, _ = real_run
     assert code == 0
-    from world.logs import read_run
+    from world.analysis.runlog import read_run
     results = {v.name: v.status for v in check_trace(trace_from_log(read_run(path)))}
     # the true cost may rise by a few 1e-3 as the robots settle on centroids of phi_hat, not of phi
     assert {n: s for n, s in results.items() if n != "cost-monotone"} == {n: TRUE for n in CHECKS if n != "cost-monotone"}

@@ -11,9 +11,9 @@ from conftest import small_scenario
 from protocol.clock import ClockModel, clock_models
 from protocol.config import load_scenario
 from protocol.faults import CollisionWindow, FaultModel, gilbert_rates, network_fault_end, unit
-from world.lockstep import run_lockstep
-from world.resolve import articulation_points, partition_members
-from world.truth import compute_truth
+from world.sim.lockstep import run_lockstep
+from world.sim.resolve import articulation_points, partition_members
+from world.sim.truth import compute_truth
 
 
 def model(*overrides: str, seed: int = 0) -> FaultModel:

@@ -8,7 +8,7 @@ import pytest
 from agents.geometry import make_region
 from protocol.config import load_scenario
 from protocol.errors import FieldDataError
-from world.fields import build_field
+from world.sim.fields import build_field
 
 UNIT = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 RECT = make_region([(0, 0), (2, 0), (2, 1), (0, 1)])

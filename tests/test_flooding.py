@@ -95,7 +95,7 @@ def graph_diameter(adj: list[set[int]]) -> int:
 @given(n=st.integers(2, 25), seed=st.integers(0, 10_000))
 def test_all_explore_is_reached_within_the_diameter_bound(n, seed):
     """After the last robot switches, every robot holds all-explore within D periods (D = diameter <= n-1)."""
-    from world.topology import voronoi_graph
+    from world.sim.topology import voronoi_graph
     from agents.geometry import make_region
 
     rng = np.random.default_rng(seed)

@@ -18,8 +18,8 @@ import pytest
 
 from protocol import foxglove
 from protocol.recording import schema_for
-from world.inspect import LAYOUT
-from world.logs import read_run
+from world.analysis.summary import LAYOUT
+from world.analysis.runlog import read_run
 
 START_NS = 1_800_000_000_123_456_789
 

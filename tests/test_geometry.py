@@ -14,7 +14,7 @@ from shapely.geometry import Polygon
 from agents.basis import make_basis
 from agents.geometry import (BOUNDARY, estimated_moments, field_moments, make_grid, make_region, polygon_area,
                              voronoi_cell)
-from world.topology import voronoi_graph
+from world.sim.topology import voronoi_graph
 
 UNIT = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 HEXAGON = make_region([(math.cos(a) + 1, math.sin(a) + 1) for a in np.linspace(0, 2 * math.pi, 7)[:-1]])

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import pytest
 from test_logs import LogBuilder, chunk_indexes, copy_log, library_counts, stream_count
 
-from world.inspect import Summary, bench_inspect, render, summarize
-from world.logs import read_run
+from world.analysis.summary import Summary, bench_inspect, render, summarize
+from world.analysis.runlog import read_run
 
 
 def rac(*args: str) -> subprocess.CompletedProcess:
@@ -227,7 +227,7 @@ def test_checker_verdicts_are_shown_when_the_module_exists(clean, monkeypatch):
                 FakeVerdict("own-slot", "broadcasts in slots", "false", "2 outside", [{"robot": 1}, {"robot": 2}]),
                 FakeVerdict("liveness", "liveness in the tail", "unknown", "tail too short")]
 
-    monkeypatch.setitem(sys.modules, "world.checkers", types.SimpleNamespace(run_checks=run_checks))
+    monkeypatch.setitem(sys.modules, "world.analysis.checkers", types.SimpleNamespace(run_checks=run_checks))
     run = read_run(clean)
     s = summarize(run)
     assert seen == [run.run_id]
@@ -240,7 +240,7 @@ def test_checker_verdicts_are_shown_when_the_module_exists(clean, monkeypatch):
 
 
 def test_without_a_checker_module_the_summary_says_so(clean, monkeypatch):
-    monkeypatch.setitem(sys.modules, "world.checkers", None)  # import of world.checkers now fails
+    monkeypatch.setitem(sys.modules, "world.analysis.checkers", None)  # import of world.analysis.checkers now fails
     s = summarize(read_run(clean))
     assert s.checkers == {"available": False, "verdicts": [], "error": None}
     assert "\ncheckers: not available\n" in render(s)
@@ -250,7 +250,7 @@ def test_a_failing_checker_does_not_hide_the_summary(clean, monkeypatch):
     def run_checks(run):
         raise KeyError("tick")
 
-    monkeypatch.setitem(sys.modules, "world.checkers", types.SimpleNamespace(run_checks=run_checks))
+    monkeypatch.setitem(sys.modules, "world.analysis.checkers", types.SimpleNamespace(run_checks=run_checks))
     s = summarize(read_run(clean))
     assert s.checkers["error"] == "run_checks: KeyError: 'tick'"
     assert "checkers: failed (run_checks: KeyError: 'tick')" in render(s)

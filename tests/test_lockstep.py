@@ -7,8 +7,8 @@ import pytest
 from conftest import small_scenario
 
 from protocol.flooding import Mode
-from world.lockstep import run_lockstep, summary
-from world.truth import compute_truth
+from world.sim.lockstep import run_lockstep, summary
+from world.sim.truth import compute_truth
 
 
 def run(*overrides: str, **kwargs):
@@ -47,8 +47,8 @@ def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
 
 def test_every_robot_is_stopped_when_any_robot_plans_its_tour():
     """By true positions: between the tick a tour is planned and the next, no other robot moves."""
-    from world.checkers import check_stopped_at_tour
-    from world.trace import trace_from_lockstep
+    from world.analysis.checkers import check_stopped_at_tour
+    from world.analysis.legacy_trace import trace_from_lockstep
 
     for seed in (1, 2):
         _, truth, result = run(f"run.seed={seed}")

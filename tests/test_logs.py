@@ -23,7 +23,7 @@ from protocol.errors import LogReadError
 from protocol.keys import Keys
 from protocol.recording import RunLogWriter
 from protocol.transport import Envelope
-from world.logs import MAGIC, read_run
+from world.analysis.runlog import MAGIC, read_run
 
 START_NS = 1_800_000_000_000_000_000
 

@@ -12,7 +12,7 @@ import pytest
 from conftest import SMALL
 
 from protocol.config import load_scenario
-from world.experiments import claims, run_comparison
+from world.experiments.compare import claims, run_comparison
 
 
 @pytest.mark.slow

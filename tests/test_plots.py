@@ -10,8 +10,8 @@ from matplotlib.image import imread
 from test_logs import START_NS, LogBuilder, chunk_indexes, copy_log
 
 from world import cli
-from world.logs import read_run
-from world.plots import (FIGURES, _filled, clock_offsets, fault_periods, flood_latencies, link_losses, plot_all,
+from world.analysis.runlog import read_run
+from world.analysis.plots import (FIGURES, _filled, clock_offsets, fault_periods, flood_latencies, link_losses, plot_all,
                          sender_losses)
 
 PNG = b"\x89PNG\r\n\x1a\n"

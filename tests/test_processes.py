@@ -19,8 +19,8 @@ from mcap.reader import make_reader
 from procs import Spawned, Watcher, alive, pids_of, router
 
 from protocol.config import load_scenario
-from world.lockstep import run_lockstep, summary
-from world.truth import compute_truth
+from world.sim.lockstep import run_lockstep, summary
+from world.sim.truth import compute_truth
 
 RUN = REAL_RUN
 
@@ -247,7 +247,7 @@ def test_a_sigkilled_recorder_leaves_readable_complete_chunks(tmp_path):
             served = source.serve(keys.scenario, lambda: (b'[robots]\ncount = 4\n[basis]\nper_side = 6\n'
                                                            b'[integration]\nresolution = 60\n'
                                                            b'[estimator]\nphi_eps_max = 0.05\n', 0, 1))
-            rec = spawned.start(["-m", "world.recorder", "--connect", endpoint, "--run-id", "rec",
+            rec = spawned.start(["-m", "world.nodes.recorder", "--connect", endpoint, "--run-id", "rec",
                                  "--out", str(path), "--flush", "0.2"], log=tmp_path / "rec.log")
             watch = Watcher(endpoint, "rec")
             ready = __import__("threading").Event()
@@ -298,9 +298,9 @@ def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path)
 
 
 def test_a_run_with_loss_skew_and_a_crash_restart_is_checked_end_to_end(tmp_path):
-    from world.checkers import check_trace
-    from world.logs import read_run
-    from world.trace import fault_decisions, trace_from_log
+    from world.analysis.checkers import check_trace
+    from world.analysis.runlog import read_run
+    from world.analysis.legacy_trace import fault_decisions, trace_from_log
 
     spawned = Spawned()
     try:
@@ -332,7 +332,7 @@ def test_a_run_with_loss_skew_and_a_crash_restart_is_checked_end_to_end(tmp_path
 
 
 def test_a_paused_robot_lapses_and_rejoins(tmp_path):
-    from world.logs import read_run
+    from world.analysis.runlog import read_run
 
     spawned = Spawned()
     try:

@@ -9,7 +9,7 @@ import pytest
 from conftest import small_scenario
 
 from protocol.errors import ConfigError
-from world.sweeps import (flood_miss_probability, graph_diameter, grid, parse_axis, run_sweep, summarize, wilson,
+from world.experiments.sweeps import (flood_miss_probability, graph_diameter, grid, parse_axis, run_sweep, summarize, wilson,
                           write_sweep)
 
 

@@ -59,7 +59,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from world.launcher import Launcher, print_report
+    from world.nodes.launcher import Launcher, print_report
 
     scenario = _load(args)
     launcher = Launcher(scenario, logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
@@ -75,8 +75,8 @@ def _exec_module(module: str, argv: list[str]) -> int:
 
 
 def cmd_lockstep(args: argparse.Namespace) -> int:
-    from world.lockstep import run_lockstep, summary
-    from world.truth import compute_truth
+    from world.sim.lockstep import run_lockstep, summary
+    from world.sim.truth import compute_truth
 
     scenario = _load(args)
     truth = compute_truth(scenario, base_dir=_base_dir(args))
@@ -94,7 +94,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from world.experiments import claims, metrics_table, run_comparison, write_outputs
+    from world.experiments.compare import claims, metrics_table, run_comparison, write_outputs
 
     scenario = _load(args)
     out = Path(args.out or f"logs/compare-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -119,10 +119,10 @@ def _print_figures(title: str, figures: dict) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from world.benchmarks import bench_core, bench_processes
+    from world.experiments.bench import bench_core, bench_processes
 
     if args.suite == "inspect":
-        from world.inspect import bench_inspect
+        from world.analysis.summary import bench_inspect
 
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
@@ -142,9 +142,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from world.checkers import check_trace, exit_status
-    from world.logs import read_run
-    from world.trace import trace_from_log
+    from world.analysis.checkers import check_trace, exit_status
+    from world.analysis.runlog import read_run
+    from world.analysis.legacy_trace import trace_from_log
 
     run = read_run(args.log)
     if run.scenario is None:
@@ -165,7 +165,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from world.sweeps import parse_axis, run_sweep, write_sweep
+    from world.experiments.sweeps import parse_axis, run_sweep, write_sweep
 
     scenario = _load(args)
     axes = [parse_axis(text) for text in args.param]
@@ -179,7 +179,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from world.study import run_study
+    from world.experiments.study import run_study
 
     out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
     result = run_study(out, seeds=args.seeds, workers=args.workers)
@@ -204,9 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     for name, module, text in (("robot", "agents", "one robot process (python -m agents)"),
-                               ("world", "world.process", "the world process of a run"),
-                               ("recorder", "world.recorder", "the recorder of a run"),
-                               ("router", "world.router", "a loopback Zenoh router")):
+                               ("world", "world.nodes.world_process", "the world process of a run"),
+                               ("recorder", "world.nodes.recorder", "the recorder of a run"),
+                               ("router", "world.nodes.router", "a loopback Zenoh router")):
         p = sub.add_parser(name, help=text, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=lambda a, m=module: _exec_module(m, a.rest))

@@ -15,8 +15,8 @@ from pathlib import Path
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from world.inspect import render, summarize
-    from world.logs import read_run
+    from world.analysis.summary import render, summarize
+    from world.analysis.runlog import read_run
 
     summary = summarize(read_run(args.log))
     text = json.dumps(summary.as_json(), indent=1, allow_nan=False) + "\n" if args.json else \
@@ -30,8 +30,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from world.logs import read_run
-    from world.plots import plot_all
+    from world.analysis.runlog import read_run
+    from world.analysis.plots import plot_all
 
     run = read_run(args.log)
     out = Path(args.out) if args.out else Path(args.log).with_suffix("").with_name(Path(args.log).stem + "-plots")

@@ -11,9 +11,9 @@ import dataclasses
 import numpy as np
 
 from protocol.config import PartitionConfig, Scenario, replace_in, scenario_to_dict, scenario_from_dict
-from world.model import initial_positions
-from world.topology import voronoi_graph
-from world.truth import Truth
+from world.sim.model import initial_positions
+from world.sim.topology import voronoi_graph
+from world.sim.truth import Truth
 
 
 def articulation_points(adj: list[tuple[int, ...]]) -> list[int]:

@@ -24,7 +24,7 @@ import numpy as np
 
 from protocol.config import Scenario, parse_override, replace_in, scenario_from_dict, scenario_to_dict
 from protocol.errors import ConfigError
-from world.experiments import jsonable
+from world.experiments.compare import jsonable
 
 
 @dataclass(frozen=True)
@@ -88,22 +88,22 @@ def graph_diameter(adj: dict[int, tuple[int, ...]]) -> int:
 
 def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, logs_dir: str) -> dict:
     """One run of a grid point (in a worker): its verdicts and figures, as a flat row."""
-    from world.checkers import check_trace
-    from world.checkers import flood_latencies
-    from world.trace import trace_from_lockstep, trace_from_log
-    from world.truth import compute_truth
+    from world.analysis.checkers import check_trace
+    from world.analysis.checkers import flood_latencies
+    from world.analysis.legacy_trace import trace_from_lockstep, trace_from_log
+    from world.sim.truth import compute_truth
 
     scenario = replace_in(scenario_from_dict(table), **{**overrides, "run.seed": seed})
     truth = compute_truth(scenario)
     started = time.perf_counter()
     if backend == "lockstep":
-        from world.lockstep import run_lockstep
+        from world.sim.lockstep import run_lockstep
 
         result = run_lockstep(scenario, truth)
         trace = trace_from_lockstep(result, truth)
     else:
-        from world.launcher import Launcher
-        from world.logs import read_run
+        from world.nodes.launcher import Launcher
+        from world.analysis.runlog import read_run
 
         report = Launcher(scenario, logs_dir=Path(logs_dir), progress=None).run()
         if report.log_path is None:
@@ -156,7 +156,7 @@ def _progress(done: int, total: int, started: float) -> None:
 def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend: str = "lockstep",
               workers: int = 2, logs_dir: Path = Path("logs"), show_progress: bool = True,
               extra_points: list[dict[str, Any]] | None = None) -> list[dict]:
-    from world.truth import compute_truth
+    from world.sim.truth import compute_truth
 
     points = grid(axes) if axes else [{}]
     points += extra_points or []

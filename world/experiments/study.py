@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocol.config import Scenario, load_scenario
-from world.sweeps import Axis, run_sweep, write_sweep
+from world.experiments.sweeps import Axis, run_sweep, write_sweep
 
 STUDY_SCENARIO = ["basis.per_side=10", "integration.resolution=100", "truth.metrics_interval=1.0",
                   "faults.active_until=25.0"]

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.flooding import Mode
-from world.trace import Trace
+from world.analysis.legacy_trace import Trace
 
 TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness
@@ -362,8 +362,8 @@ def check_trace(trace: Trace, *, only: list[str] | None = None) -> list[Verdict]
 
 
 def run_checks(run, *, only: list[str] | None = None) -> list[Verdict]:
-    """Every property of a recorded run (a ``world.logs.RunLog``)."""
-    from world.trace import trace_from_log
+    """Every property of a recorded run (a ``world.analysis.runlog.RunLog``)."""
+    from world.analysis.legacy_trace import trace_from_log
 
     return check_trace(trace_from_log(run), only=only)
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from protocol.config import Scenario, replace_in, scenario_to_dict, scenario_from_dict
-from world import figures
-from world.lockstep import run_lockstep, summary
-from world.topology import voronoi_graph
-from world.truth import Truth, compute_truth
+from world.analysis import figures
+from world.sim.lockstep import run_lockstep, summary
+from world.sim.topology import voronoi_graph
+from world.sim.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
 

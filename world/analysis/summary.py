@@ -1,6 +1,6 @@
 """``rac inspect``: what happened in a recorded run, as data, as text that fits a terminal, and as JSON.
 
-``summarize(run)`` builds a :class:`Summary` from a :class:`world.logs.RunLog`; ``render`` turns it into
+``summarize(run)`` builds a :class:`Summary` from a :class:`world.analysis.runlog.RunLog`; ``render`` turns it into
 text and ``Summary.as_json()`` into plain JSON types. Counts, bytes and rates come from the records'
 headers (no payload is decoded for them); only the few messages a section needs are decoded: the last
 truth sample and status, each robot's first and last state, the events and the fault batches.
@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from world.logs import MODE_NAMES, RunLog, read_run, sender_of
+from world.analysis.runlog import MODE_NAMES, RunLog, read_run, sender_of
 
 CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
 TOP_LINKS = 8  # links shown in the terminal's fault table
 WIDTH = 100  # longer lines are wrapped
 MAX_COUNTEREXAMPLES = 10  # per verdict in the summary (their count is kept)
 WARNING_LEVEL = 3  # foxglove.Log: 3 warning, 4 error, 5 fatal
-LAYOUT = Path(__file__).resolve().parent / "foxglove" / "layout.json"  # the Foxglove layout shipped with us
+LAYOUT = Path(__file__).resolve().parents[1] / "foxglove" / "layout.json"  # the Foxglove layout shipped with us
 
 
 @dataclass
@@ -245,13 +245,13 @@ def _metrics_section(run: RunLog) -> dict[str, Any]:
 
 
 def _checkers_section(run: RunLog) -> dict[str, Any]:
-    """The checkers' verdicts when ``world.checkers`` exists; a clear note otherwise."""
+    """The checkers' verdicts when ``world.analysis.checkers`` exists; a clear note otherwise."""
     try:
-        checkers = importlib.import_module("world.checkers")
+        checkers = importlib.import_module("world.analysis.checkers")
     except ModuleNotFoundError as exc:
-        if exc.name == "world.checkers":
+        if exc.name == "world.analysis.checkers":
             return {"available": False, "verdicts": [], "error": None}
-        return {"available": False, "verdicts": [], "error": f"importing world.checkers: {type(exc).__name__}: {exc}"}
+        return {"available": False, "verdicts": [], "error": f"importing world.analysis.checkers: {type(exc).__name__}: {exc}"}
     try:
         verdicts = checkers.run_checks(run)
     except Exception as exc:  # a checker's bug must not hide the rest of the summary; it is shown instead

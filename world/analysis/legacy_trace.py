@@ -82,7 +82,7 @@ def _centre_ids(scenario: Scenario) -> set[int]:
 
 
 def trace_from_lockstep(result, truth) -> Trace:
-    """From a ``world.lockstep.RunResult`` (its scenario is the resolved one)."""
+    """From a ``world.sim.lockstep.RunResult`` (its scenario is the resolved one)."""
     s = result.scenario
     dt = s.run.dt
     events = [{"robot": e.msg.robot, "t": e.t, "tick": e.msg.data.get("tick", round(e.t / dt)),
@@ -121,7 +121,7 @@ def fault_decisions(run) -> list[dict]:
 
 
 def trace_from_log(run) -> Trace:
-    """From a ``world.logs.RunLog``."""
+    """From a ``world.analysis.runlog.RunLog``."""
     s = run.scenario
     if s is None:
         raise ValueError("the log holds no scenario metadata")

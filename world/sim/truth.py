@@ -23,7 +23,7 @@ from agents.basis import GaussianBasis
 from agents.core import Geometry, make_geometry
 from agents.geometry import Region
 from protocol.config import Scenario
-from world.fields import Field, build_field
+from world.sim.fields import Field, build_field
 
 log = logging.getLogger(__name__)
 

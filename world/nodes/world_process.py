@@ -30,9 +30,9 @@ from protocol.keys import Keys
 from protocol.lifecycle import configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.messages import CommandMsg, Limits, RobotStateMsg
 from protocol.transport import AsyncInbox, Envelope, Transport, wall_ns
-from world.model import Sample, WorldModel
-from world.resolve import resolve_scenario
-from world.truth import Truth, compute_truth
+from world.sim.model import Sample, WorldModel
+from world.sim.resolve import resolve_scenario
+from world.sim.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
 

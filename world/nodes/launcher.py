@@ -30,8 +30,8 @@ from protocol.errors import RuntimeFailure
 from protocol.keys import Keys
 from protocol.transport import AsyncInbox, Envelope
 from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
-from world.resolve import resolve_scenario
-from world.truth import compute_truth
+from world.sim.resolve import resolve_scenario
+from world.sim.truth import compute_truth
 
 log = logging.getLogger(__name__)
 
@@ -243,14 +243,14 @@ class Launcher:
                 check_endpoint(endpoint, what="network.connect")
             else:
                 endpoint = free_loopback_endpoint()
-                self.spawn("router", ["-m", "world.router", "--listen", endpoint, "--parent-pid", str(os.getpid())])
+                self.spawn("router", ["-m", "world.nodes.router", "--listen", endpoint, "--parent-pid", str(os.getpid())])
                 if not wait_for_port(endpoint, 20.0):
                     raise RuntimeFailure(f"the router did not come up on {endpoint}")
             transport = ZenohTransport(endpoint)
             self.endpoint = endpoint
             common = ["--connect", endpoint, "--run-id", self.run_id, "--parent-pid", str(os.getpid())]
-            self.spawn("world", ["-m", "world.process", *common, "--scenario", str(scenario_file)])
-            self.spawn("recorder", ["-m", "world.recorder", *common, "--out", str(self.mcap_path)])
+            self.spawn("world", ["-m", "world.nodes.world_process", *common, "--scenario", str(scenario_file)])
+            self.spawn("recorder", ["-m", "world.nodes.recorder", *common, "--out", str(self.mcap_path)])
             for i in range(self.scenario.robots.count):
                 self.spawn(f"robot{i}", ["-m", "agents", *common, "--robot", str(i),
                                          *self.extra_robot_args.get(i, [])])

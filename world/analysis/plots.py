@@ -1,6 +1,6 @@
 """``rac plot``: the figures of a recorded run, from its MCAP log alone.
 
-Each figure is drawn from a :class:`world.logs.RunLog`; a figure whose data the log lacks is skipped
+Each figure is drawn from a :class:`world.analysis.runlog.RunLog`; a figure whose data the log lacks is skipped
 with the reason, never guessed. The numbers behind the figures are pure functions of the log
 (``flood_latencies``, ``clock_offsets``, ``link_losses``, ``sender_losses``, ``fault_periods``), so a
 notebook can use them without drawing anything.
@@ -24,9 +24,9 @@ from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from agents.geometry import make_region  # noqa: E402
-from world.figures import field_panels, trajectory_panels  # noqa: E402
-from world.logs import LOST_REASONS, RunLog, sender_of  # noqa: E402
-from world.topology import voronoi_graph  # noqa: E402
+from world.analysis.figures import field_panels, trajectory_panels  # noqa: E402
+from world.analysis.runlog import LOST_REASONS, RunLog, sender_of  # noqa: E402
+from world.sim.topology import voronoi_graph  # noqa: E402
 
 PHASE_COLOURS = {"partition": (0.55, 0.55, 0.55), "stopped": (0.99, 0.85, 0.55), "wait": (0.97, 0.72, 0.3),
                  "tour": (0.93, 0.55, 0.1), "cover": (0.15, 0.7, 0.3)}
@@ -70,9 +70,9 @@ class FloodLatency:
 
 def flood_latencies(run: RunLog) -> FloodLatency:
     """Per robot: true time of its tour event minus the true time the last robot entered explore
-    (``world.checkers.latencies_from_events``, the checker's definition). Event times are tick * dt of the
+    (``world.analysis.checkers.latencies_from_events``, the checker's definition). Event times are tick * dt of the
     observation the robot acted on (``RunLog.event_records``)."""
-    from world.checkers import latencies_from_events
+    from world.analysis.checkers import latencies_from_events
 
     s = run.scenario
     n_T = s.robots.count * s.control.tdma_period if s is not None else float("nan")

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from protocol.config import Scenario, replace_in
-from world.lockstep import run_lockstep
-from world.truth import compute_truth
+from world.sim.lockstep import run_lockstep
+from world.sim.truth import compute_truth
 
 
 def reference_cholesky_ms(m: int = 225, repeats: int = 200) -> float:
@@ -71,7 +71,7 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), 
     """The default scenario as real processes at several team sizes: wall time, CPU and memory per robot
     process, message rate, recorder completeness and missed world ticks; for the sizes in
     ``fidelity_for``, the final true cost and L2 error against a lockstep run of the same scenario."""
-    from world.launcher import Launcher
+    from world.nodes.launcher import Launcher
 
     speedups = speedups or DEFAULT_SPEEDUPS
     out = []

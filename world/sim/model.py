@@ -16,8 +16,8 @@ from agents.core import PHASE_MODE
 from agents.estimator import trapezoid_weights
 from protocol.config import Scenario
 from protocol.messages import CommandMsg, Observation, RobotStateMsg
-from world.topology import voronoi_graph
-from world.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
+from world.sim.topology import voronoi_graph
+from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
 

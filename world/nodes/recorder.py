@@ -40,7 +40,7 @@ def write_context(writer: RunLogWriter, scenario_toml: str) -> None:
     attachments (computed here from the scenario: the LP comes from the cache the world filled)."""
     import tomllib
 
-    from world.truth import compute_truth
+    from world.sim.truth import compute_truth
 
     scenario = scenario_from_dict(tomllib.loads(scenario_toml))
     writer.metadata("scenario", {"toml": scenario_to_toml(scenario, with_docs=False),

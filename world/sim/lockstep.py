@@ -25,9 +25,9 @@ from protocol.config import Scenario
 from protocol.faults import CollisionWindow, FaultModel
 from protocol.messages import CommandMsg, EventMsg, FloodMsg, RobotStateMsg
 from protocol.zenoh_transport import LEASE_MS
-from world.model import Sample, WorldModel
-from world.resolve import resolve_scenario
-from world.truth import Truth
+from world.sim.model import Sample, WorldModel
+from world.sim.resolve import resolve_scenario
+from world.sim.truth import Truth
 
 _TIMER, _TICK, _DELIVER = 0, 1, 2
 LEASE_S = LEASE_MS / 1000  # a paused process longer than this loses its session, as over Zenoh

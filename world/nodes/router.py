@@ -1,4 +1,4 @@
-"""The Zenoh router of a run: ``python -m world.router --listen tcp/127.0.0.1:PORT``.
+"""The Zenoh router of a run: ``python -m world.nodes.router --listen tcp/127.0.0.1:PORT``.
 
 Every robot, the world and the recorder connect to it as clients. It listens on loopback only; to
 join robots on other hosts, forward this port (for example over SSH), and put TLS and access control
