@@ -1,7 +1,8 @@
-"""A robot process: ``python -m agents --connect tcp/127.0.0.1:PORT --run-id ID --robot I``.
+"""A robot process: ``python -m agents --connect tcp/127.0.0.1:PORT --run-id ID --robot I`` (or ``rac robot``).
 
 It asks the world for the resolved scenario (or reads ``--scenario``), then runs the asyncio agent
-around the same sans-IO core the lockstep runner uses.
+around the same sans-IO core the lockstep runner uses. Exit status: 0 stopped, 1 a failure (no router,
+no scenario served, an unusable scenario on the wire), 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -12,56 +13,63 @@ from protocol.lifecycle import pin_blas
 
 pin_blas()  # before numpy is imported
 
-import argparse  # noqa: E402
+import argparse  # noqa: E402  (BLAS threads are set before numpy loads)
 import asyncio  # noqa: E402
 import logging  # noqa: E402
-import tomllib  # noqa: E402
 
 log = logging.getLogger("agents")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agents", description="One robot of a run.")
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rac robot", description="One robot of a run.")
     p.add_argument("--connect", required=True, help="router endpoint (tcp/127.0.0.1:PORT or unixsock-stream/PATH)")
     p.add_argument("--run-id", required=True)
     p.add_argument("--robot", type=int, required=True, help="this robot's id, 0 .. n-1")
     p.add_argument("--scenario", help="resolved scenario TOML (default: ask the world)")
     p.add_argument("--scenario-timeout", type=float, default=60.0)
     p.add_argument("--parent-pid", type=int, help="stop when this process (the launcher) dies")
-    args = p.parse_args(argv)
+    return p
 
-    from protocol.lifecycle import configure_logging
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    from protocol.lifecycle import ExitStatus, configure_logging
 
     configure_logging(f"robot{args.robot}")
     from agents.core import make_params
     from agents.runtime import RobotAgent
-    from protocol.config import load_scenario, scenario_from_dict
-    from protocol.errors import ConfigError, RuntimeFailure
+    from protocol.clock import clock_models
+    from protocol.config import decode_scenario, load_scenario
+    from protocol.errors import ConfigError, RuntimeFailure, WireError
+    from protocol.faults import FaultModel
     from protocol.keys import Keys
     from protocol.transport import fetch_when_served
+    from protocol.wire import Limits
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
 
+    name = f"robot {args.robot}"
     try:
         check_endpoint(args.connect, what="--connect")
         keys = Keys(args.run_id)
-    except (ConfigError, ValueError) as exc:
-        print(f"robot: error: {exc}", file=sys.stderr)
-        return 2
+    except ConfigError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return ExitStatus.USAGE
     try:
         transport = ZenohTransport(args.connect)
     except RuntimeFailure as exc:
-        print(f"robot {args.robot}: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return ExitStatus.FAILED
     try:
         if args.scenario:
             scenario = load_scenario(args.scenario)
         else:
             reply = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
             if reply is None:
-                print(f"robot {args.robot}: error: no scenario on {keys.scenario} within {args.scenario_timeout} s",
+                print(f"{name}: error: no scenario on {keys.scenario} within {args.scenario_timeout} s",
                       file=sys.stderr)
-                return 1
-            scenario = scenario_from_dict(tomllib.loads(reply.decode()))
+                return ExitStatus.FAILED
+            scenario = decode_scenario(reply)
         if not 0 <= args.robot < scenario.robots.count:
             raise ConfigError("--robot", f"an id in [0, {scenario.robots.count})", args.robot)
         eps = scenario.estimator.phi_eps_max
@@ -71,19 +79,19 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("run.algorithm", "robust or standard (a clairvoyant robot would need the truth)",
                               scenario.run.algorithm)
         params = make_params(scenario, args.robot, eps)
-        from protocol.clock import clock_models
-        from protocol.faults import FaultModel
-
         clock = clock_models(scenario.clocks, scenario.robots.count, scenario.run.seed)[args.robot]
-        agent = RobotAgent(params, transport, keys, clock_model=clock, parent_pid=args.parent_pid,
-                           faults=FaultModel(scenario.faults, scenario.run.seed))
+        agent = RobotAgent(params, transport, keys, limits=Limits.of(scenario), clock_model=clock,
+                           parent_pid=args.parent_pid, faults=FaultModel(scenario.faults, scenario.run.seed))
         asyncio.run(agent.run())
     except ConfigError as exc:
-        print(f"robot {args.robot}: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return ExitStatus.USAGE
+    except WireError as exc:
+        print(f"{name}: error: the world served an unusable scenario ({exc})", file=sys.stderr)
+        return ExitStatus.FAILED
     finally:
         transport.close()
-    return 0
+    return ExitStatus.OK
 
 
 if __name__ == "__main__":

@@ -21,13 +21,41 @@ import numpy as np
 
 from agents import estimator as est
 from agents.basis import GaussianBasis, make_basis
-from agents.geometry import (Cell, CellMoments, CellWindow, IntegrationGrid, Region, estimated_moments, field_moments,
-                             make_grid, make_region, voronoi_cell)
+from agents.geometry import (
+    Cell,
+    CellMoments,
+    CellWindow,
+    IntegrationGrid,
+    Region,
+    estimated_moments,
+    field_moments,
+    make_grid,
+    make_region,
+    voronoi_cell,
+)
 from agents.tour import plan_tour
-from protocol.config import Scenario
-from protocol.flooding import (FloodState, Mode, broadcast_due, initial_flood, mark_broadcast, merge,
-                               next_broadcast_time, set_own_mode)
-from protocol.messages import CommandMsg, EventMsg, FloodMsg, Observation, RobotStateMsg
+from protocol.flooding import (
+    FloodState,
+    Mode,
+    broadcast_due,
+    initial_flood,
+    mark_broadcast,
+    merge,
+    next_broadcast_time,
+    set_own_mode,
+)
+from protocol.records import (
+    CommandMsg,
+    EventMsg,
+    FloodMsg,
+    ModeEvent,
+    Observation,
+    PhaseEvent,
+    RejectedEvent,
+    RobotStateMsg,
+    TourEvent,
+)
+from protocol.scenario import Scenario
 
 Algorithm = Literal["robust", "standard", "clairvoyant"]
 Outgoing = RobotStateMsg | FloodMsg | CommandMsg | EventMsg
@@ -85,7 +113,8 @@ def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry:
             dead_zone=(algorithm == "robust" and e.dead_zone == "verbatim"), phi_eps_max=phi_eps_max,
             courant=e.substep_courant, max_substeps=e.max_substeps),
         gain=scenario.control.gain, v_max=scenario.control.v_max, eps_partition=scenario.control.eps_partition,
-        tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt, tour_centres=centres,
+        tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt,
+        tour_centres=centres,
         known_field=known_field)
 
 
@@ -173,7 +202,6 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
                     known=known, a_hat=a_hat, last_time=obs.stamp)
 
     state, velocity, events = _control(params, state, cell, moments, now)
-    events = [(name, {**data, "tick": obs.tick}) for name, data in events]
     seqs = dict(state.seq)
     out: list[Outgoing] = []
 
@@ -181,23 +209,25 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
         seqs[kind] = seqs.get(kind, 0) + 1
         return seqs[kind] - 1
 
-    for name, data in events:
-        out.append(EventMsg(robot=params.robot, seq=seq(EventMsg.KIND), stamp=now, event=name, data=data))
-    out.append(RobotStateMsg(robot=params.robot, seq=seq(RobotStateMsg.KIND), stamp=now, tick=obs.tick,
+    for cls, data in events:
+        out.append(cls(robot=params.robot, seq=seq("event"), stamp=now, tick=obs.tick, **data))
+    out.append(RobotStateMsg(robot=params.robot, seq=seq("state"), stamp=now, tick=obs.tick,
                              position=position, a_hat=a_hat, mode=int(state.flood.own), phase=state.phase,
                              used=used, centroid=moments.centroid, lam_max=info.lam_max, lam_min=info.lam_min,
                              beta_norm=info.beta_norm, mass=moments.mass))
-    out.append(CommandMsg(robot=params.robot, seq=seq(CommandMsg.KIND), stamp=now, tick=obs.tick,
-                          velocity=velocity))
+    out.append(CommandMsg(robot=params.robot, seq=seq("command"), stamp=now, tick=obs.tick, velocity=velocity))
     return replace(state, seq=seqs), out
 
 
+Happening = tuple[type[EventMsg], dict]  # an event's record type and its own fields
+
+
 def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMoments,
-             now: float) -> tuple[RobotState, np.ndarray, list[tuple[str, dict]]]:
+             now: float) -> tuple[RobotState, np.ndarray, list[Happening]]:
     """Algorithm 1: the phase machine and the velocity for this step."""
     p = state.position
     assert p is not None  # the caller has just set it
-    events: list[tuple[str, dict]] = []
+    events: list[Happening] = []
     zero = np.zeros(2)
 
     if state.phase == "partition":
@@ -208,7 +238,7 @@ def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMo
             target = mine.mean(axis=0)
         if float(np.linalg.norm(target - p)) < params.eps_partition and len(mine) > 0:
             state = replace(state, phase="stopped", flood=set_own_mode(state.flood, Mode.EXPLORE))
-            events.append(("mode", {"mode": "explore", "phase": "stopped"}))
+            events.append((ModeEvent, {"mode": "explore", "phase": "stopped"}))
         else:
             return state, _saturate(params.gain * (target - p), params.v_max), events
 
@@ -221,14 +251,14 @@ def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMo
         wait_until = now + params.n * params.tdma_period
         state = replace(state, phase="wait", tour=tour, tour_index=0, wait_until=wait_until)
         centre_ids = _centre_ids(params, tour)
-        events.append(("tour", {"waypoints": tour.tolist(), "centres": centre_ids, "start": p.tolist(),
-                                "wait_until": wait_until, "modes": list(state.flood.modes)}))
+        events.append((TourEvent, {"waypoints": tour, "centres": tuple(centre_ids), "start": p,
+                                   "wait_until": wait_until, "modes": state.flood.modes}))
 
     if state.phase == "wait":
         if now < state.wait_until:
             return state, zero, events
         state = replace(state, phase="tour")
-        events.append(("phase", {"phase": "tour"}))
+        events.append((PhaseEvent, {"phase": "tour"}))
 
     if state.phase == "tour":
         index = state.tour_index
@@ -241,7 +271,7 @@ def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMo
             speed = min(params.v_max, dist / params.dt)
             return state, delta * (speed / dist), events
         state = replace(state, phase="cover", flood=set_own_mode(state.flood, Mode.COVER))
-        events.append(("mode", {"mode": "cover", "phase": "cover"}))
+        events.append((ModeEvent, {"mode": "cover", "phase": "cover"}))
 
     # cover: eq 14, unsaturated
     return state, params.gain * (moments.centroid - p), events
@@ -281,15 +311,17 @@ def on_timer(params: RobotParams, state: RobotState, now: float) -> tuple[RobotS
     """Algorithm 2's broadcast, if our TDMA slot is open and we have not broadcast this period."""
     if not broadcast_due(state.flood, now):
         return state, []
-    seq, seqs = _next_seq(state, FloodMsg.KIND)
+    seq, seqs = _next_seq(state, "flood")
     msg = FloodMsg(robot=params.robot, seq=seq, stamp=now, modes=state.flood.modes)
     return replace(state, flood=mark_broadcast(state.flood, now), seq=seqs), [msg]
 
 
-def event(params: RobotParams, state: RobotState, name: str, data: dict, now: float) -> tuple[RobotState, EventMsg]:
-    """An event for the log (e.g. a rejected message), numbered in the robot's event sequence."""
-    seq, seqs = _next_seq(state, EventMsg.KIND)
-    return replace(state, seq=seqs), EventMsg(robot=params.robot, seq=seq, stamp=now, event=name, data=data)
+def rejected(params: RobotParams, state: RobotState, *, key: str, reason: str, count: int,
+             now: float) -> tuple[RobotState, RejectedEvent]:
+    """The log's note of a rejected message, numbered in the robot's event sequence."""
+    seq, seqs = _next_seq(state, "event")
+    return replace(state, seq=seqs), RejectedEvent(robot=params.robot, seq=seq, stamp=now, key=key[:400],
+                                                   reason=reason[:400], count=count)
 
 
 def next_deadline(params: RobotParams, state: RobotState, now: float) -> float:

@@ -1,64 +1,53 @@
 """The robot process's asyncio runtime: it moves messages and time to and from the sans-IO core.
 
 It computes nothing of the algorithm. It subscribes to its own observations and to its current
-neighbours' keys only (re-subscribing as the graph changes), drops anything else, feeds the core, and
-publishes what the core returns. TDMA broadcasts are timed by the robot's own clock model.
+neighbours' keys only (re-subscribing as the graph changes), decodes every payload once, strictly, at
+its one entry (``_handle``), drops anything else with a counted reason, feeds the core, and publishes
+what the core returns. TDMA broadcasts are timed by the robot's own clock model; the network faults of
+the scenario act at this receiver through the shared fault layer.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from agents import core
 from protocol.clock import ClockModel, RunClock
 from protocol.errors import WireError
-from protocol.faults import CollisionWindow, FaultModel
+from protocol.faults import FaultModel, ReceiverFaults
 from protocol.keys import Keys
 from protocol.lifecycle import on_stop_signals, parent_gone
-from protocol.messages import FloodMsg, Limits, Observation, RobotStateMsg
+from protocol.records import CommandMsg, EventMsg, FaultBatch, FloodMsg, Observation, RobotStateMsg, StartMsg, StopMsg
 from protocol.transport import AsyncInbox, Envelope, Handle, Transport, wall_ns
+from protocol.wire import Limits, decode, encode
 
 log = logging.getLogger(__name__)
 
-KIND_KEY = {"state": "state", "flood": "flood", "command": "cmd", "event": "event"}
+KEY_KIND = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}  # events: "event"
 _STOP = object()
+_RELEASE = object()  # the fault layer holds messages due now
+DECISION_BATCH_S = 0.5  # wall seconds between fault-decision batches
 
 
-@dataclass(frozen=True)
-class StartSignal:
-    start_unix_ns: int
-    speedup: float
-
-
-def parse_start(payload: bytes) -> StartSignal:
-    try:
-        obj = json.loads(payload)
-        start, speedup = obj["start_unix_ns"], obj["speedup"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise WireError(f"control.start: expected start_unix_ns and speedup ({exc})") from None
-    if isinstance(start, bool) or not isinstance(start, int) or start <= 0:
-        raise WireError(f"control.start.start_unix_ns: expected a positive integer, got {start!r}")
-    if isinstance(speedup, bool) or not isinstance(speedup, (int, float)) or not 0 < speedup <= 100:
-        raise WireError(f"control.start.speedup: expected a number in (0, 100], got {speedup!r}")
-    return StartSignal(start_unix_ns=start, speedup=float(speedup))
+def _key_kind(msg: core.Outgoing) -> str:
+    """The last chunk of the key a robot publishes ``msg`` on."""
+    return "event" if isinstance(msg, EventMsg) else KEY_KIND[type(msg)]
 
 
 class RobotAgent:
-    def __init__(self, params: core.RobotParams, transport: Transport, keys: Keys, *,
-                 clock_model: ClockModel = ClockModel(), wall: Callable[[], int] = wall_ns,
+    def __init__(self, params: core.RobotParams, transport: Transport, keys: Keys, *, limits: Limits,
+                 clock_model: ClockModel | None = None, wall: Callable[[], int] = wall_ns,
                  parent_pid: int | None = None, faults: FaultModel | None = None) -> None:
         self.params = params
         self.transport = transport
         self.keys = keys
-        self.model = clock_model
+        self.clock_model = clock_model or ClockModel()
         self.wall = wall
         self.parent_pid = parent_pid
-        self.limits = Limits(n=params.n, m=params.geometry.basis.m)
+        self.limits = limits
         self.state = core.initial_state(params)
         self.clock: RunClock | None = None
         self.subscriptions: dict[int, list[Handle]] = {}
@@ -67,16 +56,15 @@ class RobotAgent:
         self._inbox: AsyncInbox | None = None
         self._started = asyncio.Event()
         self._last_state: tuple[bytes, int, int] | None = None  # served to new neighbours (Zenoh thread)
-        self.faults = faults if faults is not None and faults.active else None
-        self.radio = CollisionWindow(faults.faults.airtime) if self.faults and faults.faults.airtime > 0 else None
-        self.decisions: list[list] = []  # fault decisions not yet published
+        self.faults = ReceiverFaults(faults, params.robot) if faults is not None and faults.active else None
+        self._release_timer: asyncio.TimerHandle | None = None
         self._fault_seq = 0
 
     # -- clocks
 
     def local_now(self) -> float:
         assert self.clock is not None
-        return self.model.local(self.clock.true_now())
+        return self.clock_model.local(self.clock.true_now())
 
     def stamp_ns(self, local: float) -> int:
         assert self.clock is not None
@@ -85,7 +73,7 @@ class RobotAgent:
     # -- the process
 
     async def run(self) -> None:
-        """Until a stop message, SIGTERM/SIGINT, or the parent process's death."""
+        """Until a valid stop message, SIGTERM/SIGINT, or the parent process's death."""
         inbox = AsyncInbox()
         self._inbox = inbox
         i = self.params.robot
@@ -93,7 +81,7 @@ class RobotAgent:
                    self.transport.subscribe(self.keys.control("*"), inbox.deliver)]
         on_stop_signals(lambda: inbox.deliver(_STOP))
         self.transport.fetch(self.keys.control("start"), inbox.deliver)  # if the run has begun (a restart)
-        for kind in KIND_KEY.values():
+        for kind in ("state", "flood", "cmd", "event"):
             self.transport.advertise(self.keys.robot(i, kind))
         handles.append(self.transport.serve(self.keys.robot(i, "state"), lambda: self._last_state))
         handles.append(self.transport.declare_token(self.keys.alive("robot", i)))
@@ -108,6 +96,8 @@ class RobotAgent:
         except* _Stopped:
             pass
         finally:
+            if self._release_timer is not None:
+                self._release_timer.cancel()
             for subs in self.subscriptions.values():
                 for h in subs:
                     h.close()
@@ -127,8 +117,8 @@ class RobotAgent:
             item = await inbox.get()
             if item is _STOP:
                 raise _Stopped()
-            if isinstance(item, tuple):  # a message the fault layer held back, now due
-                self._hand_over(item[1])
+            if item is _RELEASE:
+                self._release_due()
                 continue
             assert isinstance(item, Envelope)
             self._handle(item)
@@ -139,13 +129,13 @@ class RobotAgent:
         while True:
             local = self.local_now()
             deadline = core.next_deadline(self.params, self.state, local)
-            await asyncio.sleep(self.clock.wall_delay(self.model.true_at(deadline)))
+            await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
             self.state, out = core.on_timer(self.params, self.state, self.local_now())
             self._publish(out)
             if not out:  # a noisy clock read "not yet": look again shortly rather than spin
                 await asyncio.sleep(0.0005)
 
-    # -- messages
+    # -- messages: the one place this process reads untrusted bytes
 
     def _handle(self, env: Envelope) -> None:
         keys, i = self.keys, self.params.robot
@@ -153,13 +143,19 @@ class RobotAgent:
             self._on_start(env)
             return
         if env.key == keys.control("stop"):
+            try:
+                stop = decode(StopMsg, env.payload, self.limits)
+            except WireError as exc:
+                self._reject(env.key, str(exc))
+                return
+            log.info("robot %d: stop (%s)", i, stop.reason)
             raise _Stopped()
         if self.clock is None:
             self._reject(env.key, "before start")
             return
         if env.key == keys.observation(i):
             try:
-                obs = Observation.decode(env.payload, self.limits)
+                obs = decode(Observation, env.payload, self.limits)
             except WireError as exc:
                 self._reject(env.key, str(exc))
                 return
@@ -167,7 +163,7 @@ class RobotAgent:
                 self._reject(env.key, f"observation for robot {obs.robot}")
                 return
             # the control step happens at the observation's instant, by this robot's clock
-            self.state, out = core.on_observation(self.params, self.state, obs, self.model.local(obs.stamp))
+            self.state, out = core.on_observation(self.params, self.state, obs, self.clock_model.local(obs.stamp))
             self._publish(out)
             self._follow_neighbours()
             return
@@ -180,7 +176,7 @@ class RobotAgent:
             self._reject(env.key, "not a neighbour")
             return
         try:
-            msg = (RobotStateMsg if kind == "state" else FloodMsg).decode(env.payload, self.limits)
+            msg = decode(RobotStateMsg if kind == "state" else FloodMsg, env.payload, self.limits)
         except WireError as exc:
             self._reject(env.key, str(exc))
             return
@@ -188,7 +184,11 @@ class RobotAgent:
             self._reject(env.key, f"claims to be robot {msg.robot}")
             return
         if self.faults is not None and self.faults.applies_to(kind):
-            self._through_faults(kind, msg)
+            assert self.clock is not None
+            t = self.clock.true_now()
+            for now in self.faults.receive(kind, msg, t):
+                self._hand_over(now)
+            self._arm_release()
             return
         self._hand_over(msg)
 
@@ -197,50 +197,43 @@ class RobotAgent:
             self.counts["dropped:no longer a neighbour"] += 1
             return
         self.state, verdict = core.on_message(self.params, self.state, msg)
-        self.counts[f"{msg.KIND}:{verdict}"] += 1
+        self.counts[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
 
-    # -- faults at the receiver
+    # -- the fault layer's timing
 
-    def _through_faults(self, kind: str, msg: RobotStateMsg | FloodMsg) -> None:
+    def _arm_release(self) -> None:
+        """Wake the inbox when the fault layer's next held message is due."""
         assert self.faults is not None and self.clock is not None and self._inbox is not None
-        t = self.clock.true_now()
-        decision = self.faults.decide(kind, msg.robot, self.params.robot, msg.seq, t)
-        self.decisions.append([t, kind, msg.robot, msg.seq, decision.reason, list(decision.delays)])
-        loop = asyncio.get_running_loop()
-        for delay in decision.delays:
-            if self.radio is not None and kind == "flood" and t < self.faults.faults.active_until:
-                loop.call_later(delay / self.clock.speedup, self._on_air, msg)
-            elif delay > 0:
-                loop.call_later(delay / self.clock.speedup, self._inbox.deliver, ("late", msg))
-            else:
-                self._hand_over(msg)
+        due = self.faults.next_due()
+        if self._release_timer is not None:
+            self._release_timer.cancel()
+            self._release_timer = None
+        if due is not None:
+            inbox = self._inbox
+            self._release_timer = asyncio.get_running_loop().call_later(
+                self.clock.wall_delay(due), inbox.deliver, _RELEASE)
 
-    def _on_air(self, msg: FloodMsg) -> None:
-        """A broadcast reaches our radio: hold it for the airtime, then deliver it unless another collided."""
-        assert self.radio is not None and self.clock is not None
-        self.radio.offer(msg.robot, msg.seq, self.clock.true_now(), msg)
-        asyncio.get_running_loop().call_later(self.radio.airtime / self.clock.speedup, self._release_radio)
-
-    def _release_radio(self) -> None:
-        assert self.radio is not None and self.clock is not None
-        for sender, seq, msg, lost in self.radio.release(self.clock.true_now() + 1e-9):
-            if lost:
-                self.decisions.append([self.clock.true_now(), "flood", sender, seq, "collision", []])
-            else:
-                self._hand_over(msg)
+    def _release_due(self) -> None:
+        assert self.faults is not None and self.clock is not None
+        self._release_timer = None
+        for msg in self.faults.release(self.clock.true_now()):
+            self._hand_over(msg)
+        self._arm_release()
 
     async def _publish_decisions(self) -> None:
         while True:
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(DECISION_BATCH_S)
             self._flush_decisions()
 
     def _flush_decisions(self) -> None:
         """Every fault decision goes to the log, in batches on faults/<receiver>."""
-        if not self.decisions or self.clock is None:
+        if self.faults is None or self.clock is None:
             return
-        batch, self.decisions = self.decisions, []
-        payload = json.dumps({"receiver": self.params.robot, "decisions": batch}).encode()
-        self.transport.publish(f"{self.keys.prefix}/faults/{self.params.robot}", payload, seq=self._fault_seq,
+        batch = self.faults.drain()
+        if not batch:
+            return
+        record = FaultBatch(receiver=self.params.robot, decisions=tuple(batch))
+        self.transport.publish(self.keys.faults(self.params.robot), encode(record), seq=self._fault_seq,
                                stamp_ns=self.stamp_ns(self.local_now()))
         self._fault_seq += 1
 
@@ -248,7 +241,7 @@ class RobotAgent:
         if self.clock is not None:
             return
         try:
-            start = parse_start(env.payload)
+            start = decode(StartMsg, env.payload, self.limits)
         except WireError as exc:
             self._reject(env.key, str(exc))
             return
@@ -272,12 +265,12 @@ class RobotAgent:
 
     def _publish(self, out: list[core.Outgoing]) -> None:
         for msg in out:
-            key = self.keys.robot(self.params.robot, KIND_KEY[msg.KIND])
-            payload, stamp = msg.encode(), self.stamp_ns(msg.stamp)
-            self.transport.publish(key, payload, seq=msg.seq, stamp_ns=stamp)
-            if msg.KIND == "state":
+            kind = _key_kind(msg)
+            payload, stamp = encode(msg), self.stamp_ns(msg.stamp)
+            self.transport.publish(self.keys.robot(self.params.robot, kind), payload, seq=msg.seq, stamp_ns=stamp)
+            if kind == "state":
                 self._last_state = (payload, msg.seq, stamp)
-            self.counts[f"sent:{msg.KIND}"] += 1
+            self.counts[f"sent:{kind}"] += 1
 
     def _reject(self, key: str, reason: str) -> None:
         """Count it, and tell the log the first time and then every hundredth time."""
@@ -286,10 +279,11 @@ class RobotAgent:
         self._reported[short] += 1
         n = self._reported[short]
         if n == 1 or n % 100 == 0:
-            log.warning("robot %d rejected a message on %s: %s (%d so far)", self.params.robot, key, reason, n)
+            log.warning("robot %d rejected a message on %s: %s (%d so far)", self.params.robot, key[:200],
+                        reason[:300], n)
             if self.clock is not None:
-                self.state, ev = core.event(self.params, self.state, "rejected",
-                                            {"key": key, "reason": reason[:200], "count": n}, self.local_now())
+                self.state, ev = core.rejected(self.params, self.state, key=key, reason=reason, count=n,
+                                               now=self.local_now())
                 self._publish([ev])
 
 

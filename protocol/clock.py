@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.config import ClocksConfig
+from protocol.scenario import ClocksConfig
 
 
 @dataclass(frozen=True)

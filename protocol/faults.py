@@ -13,16 +13,24 @@ the lockstep runner and in processes, whatever order they arrive in. Models:
 - partitions on a schedule: the ``members`` of a partition are cut off from everyone else;
 - TDMA collisions: two neighbours' broadcasts reaching a robot within ``airtime`` of each other are both
   lost (``CollisionWindow``), so clock skew beyond the slot's guard time costs messages.
+
+``ReceiverFaults`` is the one fault layer both runtimes put in front of a receiver, sans-IO: hand it a
+message and the true time, deliver what it gives back now, ask it for the next due time, release what is
+due then, and drain its decisions into the log.
 """
 
 from __future__ import annotations
 
 import hashlib
+import heapq
+import itertools
 import math
 import struct
 from dataclasses import dataclass, field
+from typing import Any
 
-from protocol.config import FaultsConfig
+from protocol.records import FaultDecision
+from protocol.scenario import FaultsConfig
 
 KINDS = ("flood", "state")
 
@@ -161,3 +169,73 @@ class CollisionWindow:
         done = [h for h in self.held if h.t + self.airtime <= now]
         self.held = [h for h in self.held if h.t + self.airtime > now]
         return [(h.sender, h.seq, h.payload, h.collided) for h in done]
+
+
+class ReceiverFaults:
+    """One receiver's network faults as a sans-IO layer.
+
+    ``receive(kind, msg, t)`` decides the message's fate at true time t and returns the copies to deliver
+    at once; delayed copies, and broadcasts held on the radio for their airtime, wait inside until
+    ``release(t)`` returns them (``next_due()`` says when). Every decision, a collision included, is kept
+    as a :class:`FaultDecision` until ``drain()``. Messages carry ``robot`` (the sender) and ``seq``.
+    """
+
+    def __init__(self, model: FaultModel, receiver: int) -> None:
+        self.model = model
+        self.receiver = receiver
+        airtime = model.faults.airtime
+        self.radio = CollisionWindow(airtime) if airtime > 0 else None
+        self._pending: list[tuple[float, int, str, Any]] = []  # (due, order, what, message)
+        self._order = itertools.count()
+        self._decisions: list[FaultDecision] = []
+
+    def applies_to(self, kind: str) -> bool:
+        return self.model.active and self.model.applies_to(kind)
+
+    def receive(self, kind: str, msg: Any, t: float) -> list[Any]:
+        decision = self.model.decide(kind, msg.robot, self.receiver, msg.seq, t)
+        self._decisions.append(FaultDecision(t=t, kind=kind, sender=msg.robot, receiver=self.receiver, seq=msg.seq,
+                                             reason=decision.reason, delays=decision.delays))
+        now = []
+        for delay in decision.delays:
+            if self.radio is not None and kind == "flood" and t < self.model.faults.active_until:
+                self._push(t + delay, "air", msg)
+            elif delay > 0:
+                self._push(t + delay, "late", msg)
+            else:
+                now.append(msg)
+        return now
+
+    def _push(self, due: float, what: str, msg: Any) -> None:
+        heapq.heappush(self._pending, (due, next(self._order), what, msg))
+
+    def next_due(self) -> float | None:
+        """The true time of the next held message's release, if any."""
+        return self._pending[0][0] if self._pending else None
+
+    def release(self, t: float) -> list[Any]:
+        """Every held message due by ``t``, in due order; a broadcast that collided is dropped (and logged)."""
+        out = []
+        while self._pending and self._pending[0][0] <= t:
+            due, _, what, msg = heapq.heappop(self._pending)
+            if what == "late":
+                out.append(msg)
+            elif what == "air":
+                assert self.radio is not None
+                self.radio.offer(msg.robot, msg.seq, due, msg)
+                self._push(due + self.radio.airtime, "window", None)
+            else:  # a radio window closes
+                assert self.radio is not None
+                for sender, seq, held, lost in self.radio.release(due + 1e-12):
+                    if lost:
+                        self._decisions.append(FaultDecision(t=due, kind="flood", sender=sender,
+                                                             receiver=self.receiver, seq=seq, reason="collision",
+                                                             delays=()))
+                    else:
+                        out.append(held)
+        return out
+
+    def drain(self) -> list[FaultDecision]:
+        """The decisions made since the last drain, in order."""
+        out, self._decisions = self._decisions, []
+        return out

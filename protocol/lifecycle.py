@@ -3,16 +3,38 @@
 from __future__ import annotations
 
 import asyncio
+import enum
 import logging
 import os
 import signal
 from collections.abc import Callable
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+LEASE_S = 1.0  # a Zenoh session's lease: a hung process is seen gone in about a second
+
+
+class ExitStatus(enum.IntEnum):
+    """Exit status of every command and process of the project."""
+
+    OK = 0  # done; for runs: converged; for rac check: every property holds
+    FAILED = 1  # a run, a process or a property failed
+    USAGE = 2  # bad input: scenario, files, arguments (rac check: some property undecided)
+    NOT_CONVERGED = 3  # a run reached its time limit without converging
+    INTERRUPTED = 130  # Ctrl-C or SIGTERM
+
 
 def pin_blas() -> None:
     """One BLAS thread per process: many processes share two cores. Call before numpy is imported."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    for var in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(var, "1")
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child process: one BLAS thread, unbuffered output."""
+    env = dict(os.environ)
+    env.update({var: "1" for var in BLAS_THREAD_VARIABLES})
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
 
 
 def configure_logging(role: str, *, verbose: bool = False) -> None:

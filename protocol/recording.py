@@ -1,94 +1,46 @@
-"""The MCAP recording format of a run.
+"""The MCAP recording format of a run, and its writer (``protocol.reading`` reads it back).
 
-- One channel per key, topic = the key relative to ``rac/<run-id>`` (``/robot/3/state``), JSON with a
-  jsonschema; Foxglove types use their ``foxglove.*`` schema names.
+- One channel per key, topic = the key relative to ``rac/<run-id>`` (``/robot/3/state``), JSON whose
+  jsonschema is generated from the record the topic carries (``protocol.keys.TOPICS``); Foxglove types
+  keep their ``foxglove.*`` schema names.
 - ``log_time`` = the recorder's receive time (Unix ns); ``publish_time`` = the sender's own clock
   (Unix ns, from the message header); ``sequence`` = the sender's sequence number on that key.
-- Payloads that are not JSON, or carry no valid header, are kept whole on ``/_recorder/rejected``
-  (base64) with the reason; nothing is dropped.
-- Metadata ``run`` (run id, the recorder's start), ``scenario`` (resolved TOML and JSON) and, at the
-  end, ``recorder`` (counts, per-sender sequence gaps). Attachments: the true field and the optimal
-  reconstruction on the integration grid (``.npy``), and the basis (JSON).
+- Every payload is decoded with the record's strict decoder before it is written as received; one
+  that does not decode, carries no valid header or lies outside the run is kept whole on
+  ``/_recorder/rejected`` with the reason. Nothing is dropped.
+- Metadata ``run`` (run id, the recorder's start), ``scenario`` (resolved TOML and JSON), ``stop``
+  and, at the end, ``recorder`` (a RecorderSummary: counts, per-sender sequence gaps). Attachments: the
+  true field and the optimal reconstruction on the integration grid (``.npy``), and ``basis.json``.
+- Chunks and the data section carry CRCs; the summary section its own (the footer's).
+
+A lockstep run can be written in the same format: its true time 0 is ``LOCKSTEP_EPOCH_NS``.
 """
 
 from __future__ import annotations
 
-import base64
-import json
+import io
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
+import msgspec
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from protocol.keys import Keys
+from protocol.errors import WireError
+from protocol.keys import REJECTED_TOPIC, Keys, decode_topic, schema_name, topic_of
+from protocol.records import RecorderSummary, RejectedPayload, RunContext, SequenceCounts
 from protocol.transport import Envelope
+from protocol.wire import Limits, encode, json_schema
 
 PROFILE = "rac"
-REJECTED_TOPIC = "/_recorder/rejected"
+LOCKSTEP_EPOCH_NS = 946_684_800 * 10**9  # 2000-01-01T00:00:00Z: true time 0 of a lockstep run's log
 
 
-def _obj(props: dict[str, Any], required: list[str] | None = None) -> dict:
-    return {"type": "object", "properties": props, "required": required or list(props)}
+class LogSink(Protocol):
+    """Where a run's records go: an MCAP file, an in-memory analysis, or both."""
 
-
-_NUM = {"type": "number"}
-_INT = {"type": "integer"}
-_STR = {"type": "string"}
-_VEC = {"type": "array", "items": _NUM}
-_IDS = {"type": "array", "items": _INT}
-
-SCHEMAS: dict[str, dict] = {
-    "rac.Observation": _obj({"robot": _INT, "seq": _INT, "stamp": _NUM, "tick": _INT, "position": _VEC,
-                             "samples": {"type": "array", "items": _VEC}, "neighbours": _IDS}),
-    "rac.RobotState": _obj({"robot": _INT, "seq": _INT, "stamp": _NUM, "tick": _INT, "position": _VEC,
-                            "a_hat": {"type": "string", "contentEncoding": "base64",
-                                      "description": "little-endian float64 parameters a_hat_i (m)"}, "mode": _INT, "phase": _STR, "used": _IDS, "centroid": _VEC,
-                            "lam_max": _NUM, "lam_min": _NUM, "beta_norm": _NUM, "mass": _NUM}),
-    "rac.Flood": _obj({"robot": _INT, "seq": _INT, "stamp": _NUM, "modes": _IDS}),
-    "rac.Command": _obj({"robot": _INT, "seq": _INT, "stamp": _NUM, "tick": _INT, "velocity": _VEC}),
-    "rac.Event": _obj({"robot": _INT, "seq": _INT, "stamp": _NUM, "event": _STR, "data": {"type": "object"}}),
-    "rac.Truth": _obj({"t": _NUM, "tick": _INT, "cost": _NUM, "positions": {"type": "array"}},
-                      ["t", "tick", "cost"]),
-    "rac.Status": _obj({"status": _STR, "t": _NUM}, ["status"]),
-    "rac.Control": {"type": "object"},
-    "rac.FaultDecisions": _obj({"receiver": _INT, "decisions": {
-        "type": "array", "description": "[true time, kind, sender, seq, decision, delays] per message",
-        "items": {"type": "array"}}}),
-    "rac.ProcessFault": _obj({"kind": _STR, "robot": _INT, "t": _NUM}),
-    "rac.Rejected": _obj({"key": _STR, "reason": _STR, "payload_base64": _STR}),
-    "rac.Unknown": {"type": "object"},
-    "foxglove.SceneUpdate": _obj({"deletions": {"type": "array"}, "entities": {"type": "array"}}),
-    "foxglove.Grid": _obj({"timestamp": {"type": "object"}, "frame_id": _STR, "pose": {"type": "object"},
-                           "column_count": _INT, "cell_size": {"type": "object"}, "row_stride": _INT,
-                           "cell_stride": _INT, "fields": {"type": "array"},
-                           "data": {"type": "string", "contentEncoding": "base64"}}),
-    "foxglove.Log": _obj({"timestamp": {"type": "object"}, "level": _INT, "message": _STR, "name": _STR,
-                          "file": _STR, "line": _INT}),
-}
-
-
-def schema_for(topic: str) -> str:
-    """The schema name of a topic (``/robot/3/state`` -> ``rac.RobotState``)."""
-    parts = topic.strip("/").split("/")
-    if parts[0] == "robot" and len(parts) == 3:
-        return {"state": "rac.RobotState", "flood": "rac.Flood", "cmd": "rac.Command",
-                "event": "rac.Event"}.get(parts[2], "rac.Unknown")
-    if parts[0] == "world" and len(parts) >= 2:
-        return {"obs": "rac.Observation", "truth": "rac.Truth", "status": "rac.Status",
-                "log": "foxglove.Log"}.get(parts[1], "rac.Unknown")
-    if parts[0] == "viz" and len(parts) == 2:
-        return "foxglove.SceneUpdate" if parts[1] == "scene" else "foxglove.Grid"
-    if parts[0] == "control":
-        return "rac.Control"
-    if parts[0] == "faults":
-        return "rac.ProcessFault" if parts[-1] == "processes" else "rac.FaultDecisions"
-    return "rac.Unknown"
-
-
-def topic_of(keys: Keys, key: str) -> str | None:
-    prefix = keys.prefix + "/"
-    return "/" + key[len(prefix):] if key.startswith(prefix) else None
+    def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None: ...
 
 
 @dataclass
@@ -96,11 +48,11 @@ class SequenceTracker:
     """Per-topic sequence bookkeeping: gaps (missing numbers), duplicates and reorderings."""
 
     last: dict[str, int] = field(default_factory=dict)
-    before_join: dict[str, int] = field(default_factory=dict)  # sent before we subscribed: not a loss
+    before_join: dict[str, int] = field(default_factory=dict)
     gaps: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     duplicates: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     reordered: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    restarts: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # a sender's numbering began again
+    restarts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
     def see(self, topic: str, seq: int) -> None:
         last = self.last.get(topic)
@@ -122,20 +74,34 @@ class SequenceTracker:
             self.reordered[topic] += 1
             self.gaps[topic] = max(0, self.gaps[topic] - 1)  # it was counted missing; it came late
 
-    def summary(self) -> dict[str, Any]:
-        return {"gaps": {k: v for k, v in self.gaps.items() if v}, "total_gaps": sum(self.gaps.values()),
-                "before_join": dict(self.before_join),
-                "duplicates": {k: v for k, v in self.duplicates.items() if v},
-                "reordered": {k: v for k, v in self.reordered.items() if v},
-                "restarts": {k: v for k, v in self.restarts.items() if v}}
+    def counts(self) -> SequenceCounts:
+        return SequenceCounts(last=dict(self.last), gaps={k: v for k, v in self.gaps.items() if v},
+                              total_gaps=sum(self.gaps.values()),
+                              before_join=dict(self.before_join),
+                              duplicates={k: v for k, v in self.duplicates.items() if v},
+                              reordered={k: v for k, v in self.reordered.items() if v},
+                              restarts={k: v for k, v in self.restarts.items() if v})
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array, dtype="<f8"), allow_pickle=False)
+    return buf.getvalue()
 
 
 class RunLogWriter:
-    """Writes one run's traffic into an MCAP file (zstd chunks, CRCs on)."""
+    """Writes one run's traffic into an MCAP file (zstd chunks; chunk, data and summary CRCs on).
 
-    def __init__(self, stream: IO[bytes], keys: Keys, *, chunk_size: int = 512 * 1024) -> None:
-        self.keys = keys
-        self.writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=True)
+    Write errors (a full disk, EIO) propagate as OSError from whichever call met them; the caller
+    decides what the run does about it. ``flushed_until_ns`` is the log_time up to which everything
+    written is on disk (as far as the OS is concerned) after the last successful ``flush``.
+    """
+
+    def __init__(self, stream: IO[bytes], *, limits: Limits | None = None, chunk_size: int = 512 * 1024,
+                 compression: CompressionType = CompressionType.ZSTD) -> None:
+        self.limits = limits
+        self.writer = Writer(stream, chunk_size=chunk_size, compression=compression, enable_crcs=True,
+                             enable_data_crcs=True)
         self.writer.start(profile=PROFILE, library="rac")
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
@@ -143,49 +109,69 @@ class RunLogWriter:
         self.counts: dict[str, int] = defaultdict(int)
         self.bytes = 0
         self.rejected = 0
+        self.last_log_time: int | None = None
+        self.flushed_until_ns: int | None = None
         self._finished = False
 
-    def _channel(self, topic: str, schema: str) -> int:
+    def _channel(self, topic: str, kind: Any) -> int:
         channel = self.channels.get(topic)
         if channel is None:
-            sid = self.schemas.get(schema)
+            name = schema_name(kind)
+            sid = self.schemas.get(name)
             if sid is None:
-                sid = self.writer.register_schema(name=schema, encoding="jsonschema",
-                                                  data=json.dumps(SCHEMAS[schema]).encode())
-                self.schemas[schema] = sid
+                sid = self.writer.register_schema(name=name, encoding="jsonschema",
+                                                  data=msgspec.json.encode(json_schema(kind)))
+                self.schemas[name] = sid
             channel = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self.channels[topic] = channel
         return channel
 
-    def write(self, env: Envelope) -> None:
-        topic = topic_of(self.keys, env.key)
+    def write(self, env: Envelope, keys: Keys) -> None:
+        """A received message: decoded with its topic's record to check it, then written as received."""
+        topic = keys.topic(env.key)
         reason = None
-        if topic is None:
-            reason = "key outside the run"
-        elif env.seq is None or env.stamp_ns is None or env.seq < 0 or env.stamp_ns < 0:
+        if topic is None or topic_of(topic) is None or topic == REJECTED_TOPIC:
+            reason = "not a topic of this run"
+        elif env.seq is None or env.stamp_ns is None or env.seq < 0 or env.stamp_ns <= 0:
             reason = "no valid header (sequence number and stamp)"
+        elif self.limits is None:
+            reason = "received before the recorder knew the run's limits"
         else:
             try:
-                json.loads(env.payload)
-            except (UnicodeDecodeError, ValueError, RecursionError):
-                reason = "payload is not JSON"
+                decode_topic(topic, env.payload, self.limits)
+            except WireError as exc:
+                reason = str(exc)
         if reason is not None:
             self.reject(env, reason)
             return
         assert topic is not None and env.seq is not None and env.stamp_ns is not None
-        self.writer.add_message(channel_id=self._channel(topic, schema_for(topic)), log_time=env.received_ns,
-                                data=env.payload, publish_time=env.stamp_ns, sequence=env.seq & 0xFFFFFFFF)
-        self.sequences.see(topic, env.seq)
+        found = topic_of(topic)
+        assert found is not None
+        self._add(topic, found[0].kind, env.payload, log_time=env.received_ns, publish_time=env.stamp_ns,
+                  sequence=env.seq)
+
+    def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
+        """A record of our own making (a lockstep run's, for one): encoded and written."""
+        found = topic_of(topic)
+        if found is None:
+            raise ValueError(f"{topic} is not a topic of a run")
+        self._add(topic, found[0].kind, encode(record), log_time=log_time, publish_time=publish_time,
+                  sequence=sequence)
+
+    def _add(self, topic: str, kind: Any, payload: bytes, *, log_time: int, publish_time: int, sequence: int) -> None:
+        self.writer.add_message(channel_id=self._channel(topic, kind), log_time=log_time, data=payload,
+                                publish_time=publish_time, sequence=sequence & 0xFFFFFFFF)
+        self.sequences.see(topic, sequence)
         self.counts[topic] += 1
-        self.bytes += len(env.payload)
+        self.bytes += len(payload)
+        self.last_log_time = log_time
 
     def reject(self, env: Envelope, reason: str) -> None:
         self.rejected += 1
-        record = {"key": env.key, "reason": reason, "payload_base64": base64.b64encode(env.payload).decode(),
-                  "seq": env.seq, "stamp_ns": env.stamp_ns}
-        self.writer.add_message(channel_id=self._channel(REJECTED_TOPIC, "rac.Rejected"),
-                                log_time=env.received_ns, publish_time=env.received_ns, sequence=self.rejected,
-                                data=json.dumps(record).encode())
+        record = RejectedPayload(key=env.key[:4096], reason=reason[:1000], payload=env.payload, seq=env.seq,
+                                 stamp_ns=env.stamp_ns)
+        self.writer.add_message(channel_id=self._channel(REJECTED_TOPIC, RejectedPayload), log_time=env.received_ns,
+                                publish_time=env.received_ns, sequence=self.rejected, data=encode(record))
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.writer.add_metadata(name, data)
@@ -194,16 +180,42 @@ class RunLogWriter:
         self.writer.add_attachment(create_time=unix_ns, log_time=unix_ns, name=name, media_type=media_type,
                                    data=data)
 
+    def context(self, scenario_toml: str, scenario_json: str, context: RunContext, *, unix_ns: int) -> None:
+        """The resolved scenario as metadata; the true field, the optimal reconstruction and the basis as
+        attachments."""
+        self.metadata("scenario", {"toml": scenario_toml, "json": scenario_json})
+        self.attachment("phi.npy", "application/x-npy", npy_bytes(context.phi.array), unix_ns=unix_ns)
+        self.attachment("phi_optimal.npy", "application/x-npy", npy_bytes(context.phi_optimal.array), unix_ns=unix_ns)
+        self.attachment("basis.json", "application/json", encode(context.basis), unix_ns=unix_ns)
+
     def flush(self) -> None:
         """Close the chunk in progress and flush the file: a SIGKILL after this loses nothing before it."""
         self.writer.flush()
+        self.flushed_until_ns = self.last_log_time
 
-    def summary(self) -> dict[str, Any]:
-        return {"messages": sum(self.counts.values()), "bytes": self.bytes, "rejected": self.rejected,
-                "per_topic": dict(self.counts), **self.sequences.summary()}
+    def summary(self, status: str = "recording", *, error: str | None = None, path: str | None = None
+                ) -> RecorderSummary:
+        return RecorderSummary(status=status, messages=sum(self.counts.values()), bytes=self.bytes,
+                               rejected=self.rejected, per_topic=dict(self.counts), sequences=self.sequences.counts(),
+                               error=error, flushed_until_ns=self.flushed_until_ns, path=path)
 
-    def finish(self) -> None:
+    def finish(self, *, path: str | None = None) -> RecorderSummary:
+        """The summary metadata, the index and the footer. Raises OSError if the disk refuses them."""
+        summary = self.summary("finished", path=path)
         if not self._finished:
             self._finished = True
-            self.writer.add_metadata("recorder", {"summary": json.dumps(self.summary())})
+            self.writer.add_metadata("recorder", {"summary": encode(summary).decode()})
             self.writer.finish()
+        return summary
+
+
+class Tee:
+    """A sink that hands every record to several sinks."""
+
+    def __init__(self, *sinks: LogSink) -> None:
+        self.sinks = sinks
+
+    def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
+        for sink in self.sinks:
+            sink.add(topic, record, log_time=log_time, publish_time=publish_time, sequence=sequence)
+

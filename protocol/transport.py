@@ -61,7 +61,7 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     def publish(self, key: str, payload: bytes, *, seq: int, stamp_ns: int) -> None: ...
 
-    def advertise(self, key: str) -> None:
+    def advertise(self, key: str) -> None:  # noqa: B027 - optional, and doing nothing is a valid answer
         """Optional: prepare to publish on ``key`` (so the first publication pays no declaration)."""
 
     @abc.abstractmethod

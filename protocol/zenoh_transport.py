@@ -20,13 +20,23 @@ from typing import Any
 import zenoh
 
 from protocol.errors import ConfigError, RuntimeFailure
-from protocol.transport import (Answer, Deliver, Envelope, Handle, TokenChange, Transport, pack_header,
-                                unpack_header, wall_ns)
+from protocol.lifecycle import LEASE_S
+from protocol.transport import (
+    Answer,
+    Deliver,
+    Envelope,
+    Handle,
+    TokenChange,
+    Transport,
+    pack_header,
+    unpack_header,
+    wall_ns,
+)
 
 log = logging.getLogger(__name__)
 
 _LOOPBACK = re.compile(r"^(tcp|tls|quic|udp)/127\.0\.0\.1:\d{1,5}$|^unixsock-stream/\S+$")
-LEASE_MS = 1000  # a hung process is seen gone in about a second
+LEASE_MS = round(LEASE_S * 1000)
 
 
 def check_endpoint(endpoint: str, *, what: str = "endpoint") -> str:

@@ -1,4 +1,5 @@
-"""Shared fixtures: small scenarios that run in seconds, and a persistent cache for the LP."""
+"""Shared fixtures: small scenarios that run in seconds, one cache of ground truth per session, the
+Hypothesis profiles, and the one small real run that the tests reading a log share."""
 
 from __future__ import annotations
 
@@ -6,11 +7,21 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from protocol.config import Scenario, load_scenario  # noqa: E402
+from protocol.config import load_scenario  # noqa: E402 (BLAS threads first)
+from protocol.scenario import Scenario  # noqa: E402
+
+# Hypothesis: the same examples on every run unless asked to explore (pytest --hypothesis-profile=explore).
+# Examples an exploration finds are pinned with @example in the tests.
+settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("explore", max_examples=2000, deadline=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -33,9 +44,10 @@ def small_scenario(*overrides: str) -> Scenario:
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _truth_cache(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config) -> None:
-    """LP and k-means results persist between test sessions in .pytest_cache, never in ~/.cache."""
-    os.environ["RAC_CACHE_DIR"] = str(pytestconfig.cache.mkdir("rac-truth"))
+def _truth_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """LP and k-means results go to this session's temporary folder, never to ~/.cache (child
+    processes inherit it)."""
+    os.environ["RAC_CACHE_DIR"] = str(tmp_path_factory.mktemp("rac-truth"))
 
 
 @pytest.fixture
@@ -45,7 +57,7 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-REAL_RUN = [*SMALL, "run.duration=30.0"]
+REAL_RUN = [*SMALL, "run.duration=30.0", "network.speedup=2"]
 
 
 @pytest.fixture(scope="session")
@@ -66,3 +78,15 @@ def real_run(tmp_path_factory):
     finally:
         spawned.reap()
     return code, tmp, pids, tmp / "clean.mcap", (tmp / "launcher.log").read_text()
+
+
+@pytest.fixture(scope="session")
+def lockstep_log(tmp_path_factory) -> Path:
+    """A small robust run in lockstep, written as a log in the recorder's format (seconds, no processes)."""
+    from world.experiments.runs import lockstep_to_mcap
+    from world.sim.truth import compute_truth
+
+    scenario = small_scenario("run.duration=30.0")
+    path = tmp_path_factory.mktemp("lockstep-log") / "lockstep.mcap"
+    lockstep_to_mcap(scenario, compute_truth(scenario), path)
+    return path

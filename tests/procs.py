@@ -1,4 +1,5 @@
-"""Helpers for tests that spawn real processes: every process is tracked and reaped by pid."""
+"""Helpers for tests that spawn real processes: every process is tracked and reaped by pid, and a test's
+own Zenoh client waits for messages in the order they came."""
 
 from __future__ import annotations
 
@@ -9,14 +10,19 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections import defaultdict, deque
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-from protocol.keys import Keys
+from protocol.errors import WireError
+from protocol.keys import Keys, decode_topic
+from protocol.lifecycle import child_env
 from protocol.transport import Envelope
+from protocol.wire import Limits
 from protocol.zenoh_transport import ZenohTransport, free_loopback_endpoint
-from world.nodes.launcher import child_env, wait_for_port
+from world.nodes.launcher import wait_for_port
 
 
 class Spawned:
@@ -25,11 +31,12 @@ class Spawned:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args: list[str], *, log: Path) -> subprocess.Popen:
+    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
         handle = log.open("wb")
         try:
             proc = subprocess.Popen([sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True)
+                                    stdin=subprocess.DEVNULL, env={**child_env(), **(env or {})},
+                                    start_new_session=True)
         finally:
             handle.close()
         self.procs.append(proc)
@@ -51,35 +58,44 @@ def router(spawned: Spawned, tmp_path: Path) -> Iterator[str]:
 
 
 class Watcher:
-    """A test's own Zenoh client on a run: keeps the latest message per key, and lets a test wait for one."""
+    """A test's own Zenoh client on a run. Every message of the run, decoded with its topic's record, goes
+    to a queue per key in arrival order; ``wait_for`` takes them in order until one satisfies a condition.
+    A payload that does not decode (an attack the test itself sent) is kept as ``None``."""
 
-    def __init__(self, endpoint: str, run_id: str) -> None:
+    def __init__(self, endpoint: str, run_id: str, limits: Limits | None = None) -> None:
         self.keys = Keys(run_id)
+        self.limits = limits or Limits(n=10_000, m=-1)
         self.transport = ZenohTransport(endpoint)
-        self.latest: dict[str, dict] = {}
+        self.queues: dict[str, deque[Any]] = defaultdict(deque)
         self.changed = threading.Condition()
         self.handle = self.transport.subscribe(self.keys.everything, self._on)
 
     def _on(self, env: Envelope) -> None:
+        topic = self.keys.topic(env.key)
         try:
-            obj = json.loads(env.payload)
-        except ValueError:
-            return
+            record = decode_topic(topic, env.payload, self.limits) if topic is not None else None
+        except WireError:
+            record = None
         with self.changed:
-            self.latest[env.key] = obj
+            self.queues[env.key].append(record)
             self.changed.notify_all()
 
-    def wait_for(self, key: str, test, timeout: float) -> dict:
+    def wait_for(self, key: str, test: Callable[[Any], bool], timeout: float) -> Any:
+        """The first message on ``key`` from now on (in arrival order) that is a record and passes ``test``."""
         deadline = time.monotonic() + timeout
+        skipped: list[str] = []
         with self.changed:
             while True:
-                obj = self.latest.get(key)
-                if obj is not None and test(obj):
-                    return obj
+                queue = self.queues[key]
+                while queue:
+                    record = queue.popleft()
+                    if record is not None and test(record):
+                        return record
+                    skipped.append(str(record)[:120])
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise TimeoutError(f"no message on {key} satisfied the condition within {timeout} s "
-                                       f"(latest: {str(obj)[:200]})")
+                                       f"(passed over {len(skipped)}: {skipped[-3:]})")
                 self.changed.wait(remaining)
 
     def close(self) -> None:

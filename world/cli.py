@@ -1,22 +1,24 @@
-"""``rac``: the command line. Every subcommand reads a scenario (file and ``--set key=value``).
+"""``rac``: the command line. Every subcommand that runs reads a scenario (file and ``--set key=value``).
 
-Exit status: 0 done (and converged, for runs), 1 a run or process failed, 2 bad input (scenario,
-files, arguments), 3 a run reached its time limit without converging, 130 interrupted.
+Exit status (``protocol.lifecycle.ExitStatus``): 0 done (and converged, for runs), 1 a run or process
+failed, 2 bad input (scenario, files, arguments), 3 a run reached its time limit without converging,
+130 interrupted. ``rac robot``, ``rac world``, ``rac recorder`` and ``rac router`` become that process
+(``python -m ...``) with the arguments as given.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 import time
 from pathlib import Path
 
-from protocol.lifecycle import configure_logging, pin_blas
+from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+NODES = {"robot": ("agents", "one robot process"), "world": ("world.nodes.world_process", "the world process of a run"),
+         "recorder": ("world.nodes.recorder", "the recorder of a run"),
+         "router": ("world.nodes.router", "a loopback Zenoh router")}
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -37,60 +39,78 @@ def _base_dir(args: argparse.Namespace) -> Path | None:
 
 def _parse_seeds(text: str) -> list[int]:
     out: list[int] = []
-    for part in text.split(","):
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            out.append(int(part))
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = part.split("-", 1)
+                out.extend(range(int(lo), int(hi) + 1))
+            elif part:
+                out.append(int(part))
+    except ValueError:
+        out = []
     if not out or min(out) < 0:
         raise argparse.ArgumentTypeError(f"expected seeds like 0-4 or 0,2,5, got {text!r}")
     return out
 
 
-# ----------------------------------------------------------------------------- subcommands
+def _write(text: str) -> None:
+    """Print, quietly accepting a reader that has gone (``rac inspect LOG | head``)."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _print_figures(title: str, figures: dict) -> None:
+    width = max(len(k) for k in figures)
+    print(title)
+    for k, v in figures.items():
+        print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+
+
+# ----------------------------------------------------------------------------- running
 
 
 def cmd_config(args: argparse.Namespace) -> int:
     from protocol.config import scenario_to_toml
 
     sys.stdout.write(scenario_to_toml(_load(args), with_docs=not args.bare))
-    return EXIT_OK
+    return ExitStatus.OK
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from world.nodes.launcher import Launcher, print_report
 
-    scenario = _load(args)
-    launcher = Launcher(scenario, logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
+    launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
     report = launcher.run()
     print_report(report)
     return report.exit_code
 
 
-def _exec_module(module: str, argv: list[str]) -> int:
-    """Become ``python -m module argv``: the process's own entry point, with nothing of ours around it."""
-    os.execv(sys.executable, [sys.executable, "-m", module, *argv])
-    return EXIT_FAILED  # not reached
-
-
 def cmd_lockstep(args: argparse.Namespace) -> int:
+    from protocol.wire import dumps
     from world.sim.lockstep import run_lockstep, summary
     from world.sim.truth import compute_truth
 
     scenario = _load(args)
     truth = compute_truth(scenario, base_dir=_base_dir(args))
-    last = [-math.inf]
+    last = [-float("inf")]
 
     def progress(world, states) -> None:
         if world.t - last[0] >= 5.0 - 1e-9:
             last[0] = world.t
-            phases = " ".join(s.phase[:2] for s in states)
-            print(f"t={world.t:6.2f}s  {phases}", flush=True)
+            print(f"t={world.t:6.2f}s  {' '.join(s.phase[:2] for s in states)}", flush=True)
 
-    result = run_lockstep(scenario, truth, on_tick=progress)
-    print(json.dumps(summary(result, truth), indent=1))
-    return EXIT_OK if result.converged or not scenario.run.stop_on_convergence else EXIT_NOT_CONVERGED
+    if args.log:
+        from world.experiments.runs import lockstep_to_mcap
+
+        result = lockstep_to_mcap(scenario, truth, Path(args.log), on_tick=progress)
+        print(f"wrote {args.log}")
+    else:
+        result = run_lockstep(scenario, truth, on_tick=progress)
+    print(dumps(summary(result, truth), indent=1))
+    return ExitStatus.OK if result.converged or not scenario.run.stop_on_convergence else ExitStatus.NOT_CONVERGED
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -108,27 +128,40 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"[{'ok' if c.holds else 'NO'}] {c.text}: {c.value}")
     print(f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote " +
           ", ".join(str(p) for p in paths.values()))
-    return EXIT_OK if all(c.holds for c in found) else EXIT_FAILED
+    return ExitStatus.OK if all(c.holds for c in found) else ExitStatus.FAILED
 
 
-def _print_figures(title: str, figures: dict) -> None:
-    width = max(len(k) for k in figures)
-    print(title)
-    for k, v in figures.items():
-        print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from world.experiments.sweeps import parse_axis, run_sweep, write_sweep
+
+    scenario = _load(args)
+    axes = [parse_axis(text) for text in args.param]
+    out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
+    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs")
+    result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
+    print(result["table"])
+    print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
+    return ExitStatus.OK
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from world.experiments.study import run_study
+
+    out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = run_study(out, seeds=args.seeds, workers=args.workers)
+    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
+    return ExitStatus.OK
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from world.experiments.bench import bench_core, bench_processes
+    from world.experiments.bench import bench_core, bench_inspect, bench_processes
 
     if args.suite == "inspect":
-        from world.analysis.summary import bench_inspect
-
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
-            return EXIT_USAGE
+            return ExitStatus.USAGE
         _print_figures(f"inspect: rac inspect on {args.scenario}", bench_inspect(args.scenario))
-        return EXIT_OK
+        return ExitStatus.OK
     scenario = _load(args)
     if args.suite in ("core", "all"):
         _print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
@@ -138,53 +171,65 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for row in bench_processes(scenario, counts, logs_dir=Path(args.logs)):
             _print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
             sys.stdout.flush()
-    return EXIT_OK
+    return ExitStatus.OK
+
+
+# ----------------------------------------------------------------------------- reading logs
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from protocol.wire import dumps
+    from world.analysis.runlog import read_run
+    from world.analysis.summary import render, summarize
+
+    summary = summarize(read_run(args.log))
+    _write(dumps(summary.as_json(), indent=1) + "\n" if args.json else render(summary, everything=args.all))
+    return ExitStatus.OK
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from world.analysis.checkers import check_trace, exit_status
+    from protocol.wire import dumps
+    from world.analysis.checkers import CHECKS, exit_status, run_checks
     from world.analysis.runlog import read_run
-    from world.analysis.legacy_trace import trace_from_log
 
+    only = args.only.split(",") if args.only else None
+    unknown = sorted(set(only or ()) - set(CHECKS))
+    if unknown:
+        print(f"rac: error: --only: expected names among {', '.join(CHECKS)}, got {', '.join(unknown)}",
+              file=sys.stderr)
+        return ExitStatus.USAGE
     run = read_run(args.log)
-    if run.scenario is None:
-        from protocol.errors import LogReadError
-        raise LogReadError(f"{args.log}: expected a run's scenario in the log's metadata, found none")
-    verdicts = check_trace(trace_from_log(run), only=args.only.split(",") if args.only else None)
+    verdicts = run_checks(run, only=only)
     if args.json:
-        print(json.dumps({"log": str(args.log), "damage": run.damage.describe(),
-                          "verdicts": [v.as_dict() for v in verdicts]}, default=float))
+        _write(dumps({"log": str(args.log), "damage": run.damage.describe(),
+                      "verdicts": [v.as_dict() for v in verdicts]}) + "\n")
     else:
-        print(f"{args.log}: {run.damage.describe()}")
+        lines = [f"{args.log}: {run.damage.describe()}"]
         width = max(len(v.name) for v in verdicts)
         for v in verdicts:
-            print(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")
-            for example in v.counterexamples[:3]:
-                print(f"          {' ' * width}  e.g. {example}")
+            lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")
+            lines += [f"          {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
+        _write("\n".join(lines) + "\n")
     return exit_status(verdicts)
 
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    from world.experiments.sweeps import parse_axis, run_sweep, write_sweep
+def cmd_plot(args: argparse.Namespace) -> int:
+    from world.analysis.plots import plot_all
+    from world.analysis.runlog import read_run
 
-    scenario = _load(args)
-    axes = [parse_axis(text) for text in args.param]
-    out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
-    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers,
-                     logs_dir=out / "runs")
-    result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
-    print(result["table"])
-    print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
-    return EXIT_OK
+    run = read_run(args.log)
+    out = Path(args.out) if args.out else Path(args.log).with_suffix("").with_name(Path(args.log).stem + "-plots")
+    if not run.damage.ok:
+        print(f"note: {run.damage.describe()}", file=sys.stderr)
+    for figure in plot_all(run, out, robot=args.robot):
+        if figure.path is not None:
+            print(figure.path)
+        else:
+            print(f"skipped {figure.name}: {figure.skipped}", file=sys.stderr)
+    return ExitStatus.OK
 
 
-def cmd_study(args: argparse.Namespace) -> int:
-    from world.experiments.study import run_study
-
-    out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
-    result = run_study(out, seeds=args.seeds, workers=args.workers)
-    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
-    return EXIT_OK
+# ----------------------------------------------------------------------------- the parser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -203,16 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", help="run id (default: time and a random suffix)")
     p.set_defaults(func=cmd_run)
 
-    for name, module, text in (("robot", "agents", "one robot process (python -m agents)"),
-                               ("world", "world.nodes.world_process", "the world process of a run"),
-                               ("recorder", "world.nodes.recorder", "the recorder of a run"),
-                               ("router", "world.nodes.router", "a loopback Zenoh router")):
-        p = sub.add_parser(name, help=text, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=lambda a, m=module: _exec_module(m, a.rest))
+    for name, (_module, text) in NODES.items():  # handled before parsing (see main); listed for --help
+        sub.add_parser(name, help=f"{text} (rac {name} -h for its options)", add_help=False)
 
     p = sub.add_parser("lockstep", help="run a scenario in one process, in simulated time")
     _scenario_args(p)
+    p.add_argument("--log", metavar="MCAP", help="also write the run's records as a log that rac inspect, check "
+                                                 "and plot read")
     p.set_defaults(func=cmd_lockstep)
 
     p = sub.add_parser("compare", help="the paper's comparison: robust, standard, clairvoyant over seeds")
@@ -221,12 +263,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
     p.set_defaults(func=cmd_compare)
-
-    p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
-    p.add_argument("log", help="a run's MCAP file")
-    p.add_argument("--json", action="store_true", help="verdicts as JSON")
-    p.add_argument("--only", help="comma-separated checker names")
-    p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
     _scenario_args(p)
@@ -244,9 +280,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default logs/study-<time>)")
     p.set_defaults(func=cmd_study)
 
-    from world import log_commands
+    p = sub.add_parser("inspect", help="summarise a recorded run (MCAP log)")
+    p.add_argument("log", metavar="LOG", help="the run's .mcap file")
+    p.add_argument("--json", action="store_true", help="the same summary as JSON")
+    p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
+    p.set_defaults(func=cmd_inspect)
 
-    log_commands.add_commands(sub)
+    p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
+    p.add_argument("log", help="a run's MCAP file")
+    p.add_argument("--json", action="store_true", help="verdicts as JSON")
+    p.add_argument("--only", help="comma-separated checker names")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")
+    p.add_argument("log", metavar="LOG", help="the run's .mcap file")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: LOG without .mcap, plus -plots)")
+    p.add_argument("--robot", type=int, help="whose phi_hat Fig. 3 shows (default: the first with a state)")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
@@ -259,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in NODES:  # become that process: ``rac router --listen ...`` is ``python -m ...``
+        os.execv(sys.executable, [sys.executable, "-m", NODES[argv[0]][0], *argv[1:]])
     pin_blas()
     from protocol.errors import ConfigError, FieldDataError, LogReadError, RuntimeFailure
 
@@ -268,13 +321,13 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (ConfigError, FieldDataError, LogReadError) as exc:
         print(f"rac: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return ExitStatus.USAGE
     except RuntimeFailure as exc:
         print(f"rac: error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        return ExitStatus.FAILED
     except KeyboardInterrupt:
         print("rac: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return ExitStatus.INTERRUPTED
 
 
 if __name__ == "__main__":

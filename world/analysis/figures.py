@@ -6,15 +6,20 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from agents.geometry import Cell, Region  # noqa: E402
+from agents.geometry import Cell, Region
 
 
-def _outline(ax: plt.Axes, region: Region) -> None:
+def panels_figure(count: int, size: float) -> tuple[Figure, np.ndarray]:
+    """A row of ``count`` square panels, on a figure of its own (no pyplot: no backend is switched)."""
+    fig = Figure(figsize=(size * count, size), layout="constrained")
+    return fig, np.atleast_1d(fig.subplots(1, count))
+
+
+def _outline(ax: Axes, region: Region) -> None:
     v = np.vstack([region.vertices, region.vertices[:1]])
     ax.plot(v[:, 0], v[:, 1], color="black", lw=1)
 
@@ -25,8 +30,7 @@ def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: R
     xmin, xmax, ymin, ymax = region.bounds
     vmax = max(float(np.nanmax(g)) for _, g in panels)
     vmin = min(0.0, min(float(np.nanmin(g)) for _, g in panels))
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.6), constrained_layout=True)
-    axes = np.atleast_1d(axes)
+    fig, axes = panels_figure(len(panels), 3.6)
     image = None
     for ax, (name, grid) in zip(axes, panels):
         image = ax.imshow(grid, origin="lower", extent=(xmin, xmax, ymin, ymax), vmin=vmin, vmax=vmax,
@@ -40,16 +44,14 @@ def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: R
     if title:
         fig.suptitle(title, fontsize=11)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def trajectory_panels(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequence[Cell]]], region: Region,
                       *, centres: np.ndarray | None = None, title: str = "") -> Path:
     """Fig. 4: each robot's path (ticks, n, 2), start circles, end crosses, and the final Voronoi cells."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.2), constrained_layout=True)
-    axes = np.atleast_1d(axes)
-    colours = plt.get_cmap("tab10")
+    fig, axes = panels_figure(len(panels), 4.2)
+    colours = matplotlib.colormaps["tab10"]
     for ax, (name, traj, cells) in zip(axes, panels):
         _outline(ax, region)
         for cell in cells:
@@ -72,5 +74,4 @@ def trajectory_panels(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequen
     if title:
         fig.suptitle(title, fontsize=11)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -16,17 +16,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-
-from agents.geometry import make_region  # noqa: E402
-from world.analysis.figures import field_panels, trajectory_panels  # noqa: E402
-from world.analysis.runlog import LOST_REASONS, RunLog, sender_of  # noqa: E402
-from world.sim.topology import voronoi_graph  # noqa: E402
+from agents.geometry import make_region
+from protocol.records import LOST_REASONS
+from world.analysis.checkers import flood_latencies as latencies_from_events
+from world.analysis.figures import field_panels, trajectory_panels
+from world.analysis.runlog import RunLog, sender_of
+from world.sim.topology import voronoi_graph
 
 PHASE_COLOURS = {"partition": (0.55, 0.55, 0.55), "stopped": (0.99, 0.85, 0.55), "wait": (0.97, 0.72, 0.3),
                  "tour": (0.93, 0.55, 0.1), "cover": (0.15, 0.7, 0.3)}
@@ -68,17 +68,13 @@ class FloodLatency:
     source: str  # where the times come from
 
 
-def flood_latencies(run: RunLog) -> FloodLatency:
-    """Per robot: true time of its tour event minus the true time the last robot entered explore
-    (``world.analysis.checkers.latencies_from_events``, the checker's definition). Event times are tick * dt of the
-    observation the robot acted on (``RunLog.event_records``)."""
-    from world.analysis.checkers import latencies_from_events
-
+def flood_latency(run: RunLog) -> FloodLatency:
+    """Per robot: true time of its tour event minus the true time the last robot entered explore (the
+    checker's definition, ``world.analysis.checkers.flood_latencies``). Event times are tick * dt of the
+    observation the robot acted on."""
     s = run.scenario
     n_T = s.robots.count * s.control.tdma_period if s is not None else float("nan")
-    events = [{"robot": i, "t": t, "event": e.get("event"), "data": e.get("data") or {}}
-              for i in range(run.n) for t, _received, e in run.event_records(i)]
-    last, latencies, _ = latencies_from_events(events)
+    last, latencies, _ = latencies_from_events(run)
     return FloodLatency(last, latencies, n_T, "tour events (tick * dt)")
 
 
@@ -86,12 +82,11 @@ def clock_offsets(run: RunLog, robot: int) -> tuple[np.ndarray, np.ndarray]:
     """(t (S,), offset (S,)) of a robot's state messages: t is the run time of the recorder's receive
     time, offset = (publish_time - start) / 1e9 - t, the robot's clock reading minus the recorder's, in
     run seconds. Delivery latency (and the robot's own step time) makes it more negative."""
-    records = run.topic(f"/robot/{robot}/state")
+    on = run.states.of(robot)
     start = run.start_unix_ns
-    if not records or start is None:
+    if not on.any() or start is None:
         return np.zeros(0), np.zeros(0)
-    log_time = np.array([r.log_time for r in records], dtype=np.int64)
-    publish = np.array([r.publish_time for r in records], dtype=np.int64)
+    log_time, publish = run.states.log_time[on], run.states.publish_time[on]
     t = run.run_time(log_time)
     return t, (publish - start) / 1e9 - t
 
@@ -113,7 +108,7 @@ def link_losses(run: RunLog) -> list[LinkLoss]:
 
     Only decisions the loss model applies to are counted: kinds within ``faults.scope`` and true times
     before ``faults.active_until``."""
-    table = run.fault_table()
+    table = run.faults
     s = run.scenario
     if not len(table):
         return []
@@ -138,16 +133,14 @@ def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
     """Per sender: (messages missing at the recorder by sequence gaps, messages received), from the
     recorder summary, else recomputed from the records."""
     summary = run.recorder_summary
-    gaps = (summary or {}).get("gaps")
-    if gaps is None:
-        gaps = run.recount_sequences()["gaps"]
+    gaps = (summary.sequences if summary is not None else run.sequences).gaps
     out: dict[str, list[int]] = {}
-    for topic in run.topics:
+    for topic, stats in run.channels.items():
         if topic.startswith("/_recorder"):
             continue
         entry = out.setdefault(sender_of(topic), [0, 0])
         entry[0] += int(gaps.get(topic, 0))
-        entry[1] += len(run.topic(topic))
+        entry[1] += stats.count
     return {k: (v[0], v[1]) for k, v in out.items()}
 
 
@@ -158,7 +151,7 @@ def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
     end = float(known.max()) if known.size else 0.0
     out: dict[int, list[tuple[float, float, str]]] = {i: [] for i in range(run.n)}
     opened: dict[tuple[int, str], float] = {}
-    for p in run.process_faults():
+    for p in run.process_faults:
         if p.kind in ("pause", "crash"):
             opened[(p.robot, p.kind)] = p.t
         elif p.kind in ("resume", "restart"):
@@ -192,16 +185,21 @@ def _runs(mask: np.ndarray, t: np.ndarray, end: float) -> list[tuple[float, floa
 # ----------------------------------------------------------------------------- figures
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _figure(figsize: tuple[float, float], ncols: int = 1) -> tuple[Figure, object]:
+    """A figure of its own (no pyplot: nobody's interactive backend is touched) and its axes."""
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(1, ncols)
+
+
+def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
     return path
 
 
 def _region(run: RunLog):
-    if run.basis is None or not run.basis.get("region"):
+    if run.basis is None:
         raise Skip("no basis.json attachment (region and grid)")
-    return make_region(run.basis["region"])
+    return make_region(np.asarray(run.basis.region))
 
 
 def _robot_for_fig3(run: RunLog, robot: int | None) -> int:
@@ -249,7 +247,7 @@ def _filled(traj: np.ndarray) -> np.ndarray:
 def plot_trajectories(run: RunLog, path: Path) -> Path:
     """Fig. 4: trajectories from the observations, start circles, end crosses, the final Voronoi cells."""
     region = _region(run)
-    tr = run.trajectories()
+    tr = run.trajectories
     if not tr.tick.size:
         raise Skip("no observation messages in the log")
     traj = _filled(tr.positions)
@@ -272,7 +270,7 @@ def plot_cost(run: RunLog, path: Path) -> Path:
     tr = run.truth
     if not tr.t.size:
         raise Skip("no ground-truth samples (/world/truth)")
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    fig, ax = _figure((6.4, 3.8))
     ax.plot(tr.t, tr.cost, label="H (true phi)", color="C0")
     if np.isfinite(tr.cost_model).any():
         ax.plot(tr.t, tr.cost_model, label="H under K^T a_hat", color="C1", lw=0.9, ls="--")
@@ -306,7 +304,7 @@ def plot_convergence(run: RunLog, path: Path) -> Path:
               ("max |p_i - C_hat_i|", _finite_max(np.where(alive, tr.centroid_error, np.nan), 1), "C1", "-"),
               ("max |a_hat_i - a|", _finite_max(np.where(alive, tr.param_error, np.nan), 1), "C2", "-"),
               ("bound (17)", tr.bound, "k", "--")]
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    fig, ax = _figure((6.4, 3.8))
     drawn = 0
     for label, values, colour, style in series:
         v = _positive(values)
@@ -314,7 +312,6 @@ def plot_convergence(run: RunLog, path: Path) -> Path:
             ax.plot(tr.t, v, label=label, color=colour, ls=style)
             drawn += 1
     if not drawn:
-        plt.close(fig)
         raise Skip("the truth samples hold no positive consensus, centroid or parameter errors")
     ax.set_yscale("log")
     ax.set_xlabel("true time (s)")
@@ -329,14 +326,14 @@ def plot_modes(run: RunLog, path: Path) -> Path:
     if not any(rows.values()):
         raise Skip("no robot state messages in the log")
     periods = fault_periods(run)
-    table = run.fault_table()
+    table = run.faults
     n = run.n
-    fig, ax = plt.subplots(figsize=(7.5, max(2.5, 0.28 * n + 1.4)), constrained_layout=True)
+    fig, ax = _figure((7.5, max(2.5, 0.28 * n + 1.4)))
     for i, intervals in rows.items():
         for start, end, phase in intervals:
             ax.barh(i, end - start, left=start, height=0.7, color=PHASE_COLOURS.get(phase, (0.3, 0.3, 0.9)),
                     edgecolor="none")
-        for start, end, what in periods.get(i, []):
+        for start, end, _what in periods.get(i, []):
             ax.barh(i, end - start, left=start, height=0.9, color=(0.85, 0.1, 0.1, 0.25), hatch="//",
                     edgecolor=(0.7, 0.0, 0.0, 0.6), lw=0)
         if len(table):
@@ -358,11 +355,11 @@ def plot_modes(run: RunLog, path: Path) -> Path:
 
 def plot_flood_latency(run: RunLog, path: Path) -> Path:
     """The distribution of flood latencies (see ``flood_latencies``) against n T."""
-    fl = flood_latencies(run)
+    fl = flood_latency(run)
     if not fl.latencies:
         raise Skip("no robot entered explore and planned a tour in the log (no flood to measure)")
     values = np.array(list(fl.latencies.values()))
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    fig, ax = _figure((6.4, 3.6))
     bins = int(np.clip(len(values) // 2, 5, 30))
     ax.hist(values, bins=bins, color="C0", alpha=0.8, label=f"{len(values)} robots")
     ax.plot(values, np.zeros_like(values), "|", color="k", ms=12)
@@ -384,8 +381,8 @@ def plot_clock_offsets(run: RunLog, path: Path) -> Path:
     curves = {i: c for i, c in curves.items() if c[0].size}
     if not curves:
         raise Skip("no robot state messages in the log")
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
-    cmap = plt.get_cmap("tab10" if len(curves) <= 10 else "viridis")
+    fig, ax = _figure((6.4, 3.8))
+    cmap = matplotlib.colormaps["tab10" if len(curves) <= 10 else "viridis"]
     for k, (i, (t, offset)) in enumerate(curves.items()):
         colour = cmap(k % 10) if len(curves) <= 10 else cmap(k / max(1, len(curves) - 1))
         started = t >= 0  # before the start, robots have no run clock to stamp with
@@ -409,7 +406,7 @@ def plot_loss(run: RunLog, path: Path) -> Path:
     senders = sender_losses(run)
     if not links and not senders:
         raise Skip("no messages in the log")
-    fig, axes = plt.subplots(1, 2 if links else 1, figsize=(10.5 if links else 6.4, 3.8), constrained_layout=True)
+    fig, axes = _figure((10.5 if links else 6.4, 3.8), 2 if links else 1)
     axes = np.atleast_1d(axes)
     if links:
         ax = axes[0]

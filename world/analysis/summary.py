@@ -8,19 +8,19 @@ truth sample and status, each robot's first and last state, the events and the f
 
 from __future__ import annotations
 
-import importlib
 import math
 import re
 import statistics
 import textwrap
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from world.analysis.runlog import MODE_NAMES, RunLog, read_run, sender_of
+from protocol.wire import MODE_NAMES, to_builtins
+from world.analysis.checkers import run_checks
+from world.analysis.runlog import RunLog, sender_of
 
 CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
 TOP_LINKS = 8  # links shown in the terminal's fault table
@@ -47,23 +47,7 @@ class Summary:
 
     def as_json(self) -> dict[str, Any]:
         """The summary with only JSON types (non-finite numbers become null)."""
-        return _jsonable(asdict(self))
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if x is None or isinstance(x, str):
-        return x
-    return str(x)
+        return to_builtins(asdict(self))
 
 
 def channel_group(topic: str) -> str:
@@ -76,10 +60,10 @@ def channel_group(topic: str) -> str:
 
 def _run_section(run: RunLog) -> dict[str, Any]:
     s = run.scenario
-    lt = run.messages.log_time
-    span = float((lt.max() - lt.min()) / 1e9) if lt.size else 0.0
-    last_truth = run.last_json("/world/truth")
-    final = run.final_status()
+    firsts = [c.first_ns for c in run.channels.values()]
+    lasts = [c.last_ns for c in run.channels.values()]
+    span = float((max(lasts) - min(firsts)) / 1e9) if firsts else 0.0
+    final = run.final_status
     scenario = None
     if s is not None:
         scenario = {"name": s.run.name, "seed": s.run.seed, "robots": s.robots.count,
@@ -87,10 +71,10 @@ def _run_section(run: RunLog) -> dict[str, Any]:
                     "dt": s.run.dt, "tdma_period_s": s.control.tdma_period, "speedup": s.network.speedup,
                     "faults": describe_configured_faults(run)}
     return {"run_id": run.run_id, "path": str(run.path), "file_bytes": run.file_bytes,
-            "messages": len(run.records), "scenario": scenario,
-            "log_span_s": span, "run_time_s": None if last_truth is None else last_truth.get("t"),
-            "outcome": None if final is None else (final.get("reason") or final.get("status")),
-            "status": None if final is None else final.get("status")}
+            "messages": sum(c.count for c in run.channels.values()), "scenario": scenario, "log_span_s": span,
+            "run_time_s": None if run.last_truth is None else run.last_truth.t,
+            "outcome": None if final is None else (final.reason or final.status),
+            "status": None if final is None else final.status}
 
 
 def describe_configured_faults(run: RunLog) -> str:
@@ -125,27 +109,24 @@ def describe_configured_faults(run: RunLog) -> str:
 
 
 def _robots_section(run: RunLog) -> list[dict[str, Any]]:
-    last = run.last_json("/world/truth") or {}
-    modes = last.get("modes") or []
-    alive = last.get("alive") or []
+    last = run.last_truth
+    modes = last.modes.tolist() if last is not None else []
+    alive = last.alive.tolist() if last is not None else []
     out = []
-    for i, state in enumerate(run.final_states()):
-        mode = modes[i] if i < len(modes) and isinstance(modes[i], int) and 0 <= modes[i] < len(MODE_NAMES) else None
+    for i, state in enumerate(run.final_states):
+        mode = modes[i] if i < len(modes) and 0 <= modes[i] < len(MODE_NAMES) else None
         if mode is None and state is not None:  # a dead robot: the world no longer knows; its last state does
-            mode = state.get("mode") if state.get("mode") in range(len(MODE_NAMES)) else None
+            mode = state.mode
+        stats = run.channels.get(f"/robot/{i}/state")
         out.append({"robot": i, "mode": MODE_NAMES[mode] if mode is not None else "unknown",
-                    "phase": state.get("phase") if state else None,
-                    "alive": bool(alive[i]) if i < len(alive) else None,
-                    "states": len(run.topic(f"/robot/{i}/state"))})
+                    "phase": state.phase if state else None, "alive": bool(alive[i]) if i < len(alive) else None,
+                    "states": stats.count if stats else 0})
     return out
 
 
 def _channels_section(run: RunLog, span_s: float) -> list[dict[str, Any]]:
-    out = []
-    for topic, c in run.channel_stats().items():
-        out.append({"topic": topic, "schema": c.schema, "count": c.count, "bytes": c.bytes,
-                    "rate_hz": c.count / span_s if span_s > 0 else None})
-    return out
+    return [{"topic": topic, "schema": c.schema, "count": c.count, "bytes": c.bytes,
+             "rate_hz": c.count / span_s if span_s > 0 else None} for topic, c in run.channels.items()]
 
 
 _SEQUENCE_KEYS = ("gaps", "total_gaps", "before_join", "duplicates", "reordered", "restarts")
@@ -161,26 +142,24 @@ def _per_sender(gaps: dict[str, int]) -> dict[str, dict[str, Any]]:
 
 
 def _sequences_section(run: RunLog) -> dict[str, Any]:
-    recomputed = run.recount_sequences()
+    recomputed = to_builtins(run.sequences)
     recorded = run.recorder_summary
     if recorded is not None:
-        base = {k: recorded.get(k, {} if k != "total_gaps" else 0) for k in _SEQUENCE_KEYS}
+        base = to_builtins(recorded.sequences)
         source = "recorder summary"
-        agrees = all(base[k] == recomputed.get(k, base[k]) for k in ("gaps", "duplicates", "reordered")
-                     if k in recorded)
+        agrees = all(base[k] == recomputed[k] for k in ("gaps", "duplicates", "reordered"))
     else:
-        base = {k: recomputed.get(k, {} if k != "total_gaps" else 0) for k in _SEQUENCE_KEYS}
+        base = recomputed
         source = "recomputed from the records (no recorder summary)"
         agrees = None
-    return {"source": source, **base, "per_sender": _per_sender(base["gaps"]),
-            "records_agree": agrees,
-            "recomputed": {k: recomputed.get(k) for k in _SEQUENCE_KEYS},
-            "rejected": len(run.topic("/_recorder/rejected"))}
+    return {"source": source, **{k: base[k] for k in _SEQUENCE_KEYS}, "per_sender": _per_sender(base["gaps"]),
+            "records_agree": agrees, "recomputed": {k: recomputed[k] for k in _SEQUENCE_KEYS},
+            "rejected": run.rejected}
 
 
 def _faults_section(run: RunLog) -> dict[str, Any]:
-    table = run.fault_table()
-    processes = [asdict(p) for p in run.process_faults()]
+    table = run.faults
+    processes = [{"kind": p.kind, "robot": p.robot, "t": p.t} for p in run.process_faults]
     configured = describe_configured_faults(run)
     if not len(table) and not processes:
         return {"injected": False, "configured": configured, "decisions": 0, "lost": 0, "by_reason": {},
@@ -189,8 +168,7 @@ def _faults_section(run: RunLog) -> dict[str, Any]:
     for reason in table.reason[table.lost]:
         by_reason[str(reason)] = by_reason.get(str(reason), 0) + 1
     links = []
-    pairs = sorted({(int(s), int(r)) for s, r in zip(table.sender, table.receiver)})
-    for s, r in pairs:
+    for s, r in sorted({(int(s), int(r)) for s, r in zip(table.sender, table.receiver)}):
         on = (table.sender == s) & (table.receiver == r)
         lost = on & table.lost
         reasons: dict[str, int] = {}
@@ -207,54 +185,48 @@ def _timelines_section(run: RunLog) -> list[dict[str, Any]]:
             for i in range(run.n)]
 
 
-def _finite_max(values: Any) -> float | None:
-    a = np.array([np.nan if v is None else v for v in (values or [])], dtype=float)
+def _finite_max(values: np.ndarray) -> float | None:
+    a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     return float(a.max()) if a.size else None
 
 
-def _finite_mean(values: Any) -> float | None:
-    a = np.array([np.nan if v is None else v for v in (values or [])], dtype=float)
+def _finite_mean(values: np.ndarray) -> float | None:
+    a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     return float(a.mean()) if a.size else None
 
 
 def _metrics_section(run: RunLog) -> dict[str, Any]:
-    last = run.last_json("/world/truth")
-    final = run.final_status()
+    last = run.last_truth
+    final = run.final_status
     kmeans = run.kmeans_cost
+    basis = run.basis
     out: dict[str, Any] = {"t": None, "kmeans_cost": kmeans}
     if last is not None:
-        errors = last.get("errors") or {}
-        cost = last.get("cost")
-        out.update(t=last.get("t"), cost=cost, cost_model=last.get("cost_model"),
-                   cost_over_kmeans=cost / kmeans if isinstance(cost, (int, float)) and kmeans else None,
-                   lyapunov=last.get("lyapunov"), consensus=last.get("consensus"),
-                   max_centroid_error=_finite_max(last.get("centroid_error")),
-                   max_param_error=_finite_max(last.get("param_error")), bound=last.get("bound"),
-                   min_eig_sum=last.get("min_eig_sum"), l2_mean=_finite_mean(errors.get("l2")),
-                   linf_max=_finite_max(errors.get("linf")), l2_optimal=(run.basis or {}).get("optimal_l2"),
-                   phi_eps_max=(run.basis or {}).get("phi_eps_max"), converged=last.get("converged"),
-                   missed_ticks=last.get("missed_ticks"),
-                   alive=sum(1 for a in last.get("alive") or [] if a))
-    if final is not None:
-        world = final.get("summary") or {}
-        out["final_status"] = {k: world.get(k) for k in ("outcome", "t", "ticks", "missed_ticks", "worst_lateness_s",
-                                                         "zeroed_commands", "alive") if k in world}
+        cost = last.cost
+        out.update(t=last.t, cost=cost, cost_model=last.cost_model,
+                   cost_over_kmeans=cost / kmeans if cost is not None and kmeans else None,
+                   lyapunov=last.lyapunov, consensus=last.consensus,
+                   max_centroid_error=_finite_max(last.centroid_error),
+                   max_param_error=_finite_max(last.param_error), bound=last.bound, min_eig_sum=last.min_eig_sum,
+                   l2_mean=_finite_mean(last.errors.l2), linf_max=_finite_max(last.errors.linf),
+                   l2_optimal=None if basis is None else basis.optimal_l2,
+                   phi_eps_max=None if basis is None else basis.phi_eps_max, converged=last.converged,
+                   missed_ticks=last.missed_ticks, alive=int(last.alive.sum()))
+    if final is not None and final.summary is not None:
+        w = final.summary
+        out["final_status"] = {"outcome": w.outcome, "t": w.t, "ticks": w.ticks, "missed_ticks": w.missed_ticks,
+                               "worst_lateness_s": w.worst_lateness_s, "zeroed_commands": w.zeroed_commands,
+                               "alive": w.alive}
     return out
 
 
-def _checkers_section(run: RunLog) -> dict[str, Any]:
-    """The checkers' verdicts when ``world.analysis.checkers`` exists; a clear note otherwise."""
+def checkers_section(run: RunLog) -> dict[str, Any]:
+    """The checkers' verdicts; a checker's failure is shown in their place, never hiding the summary."""
     try:
-        checkers = importlib.import_module("world.analysis.checkers")
-    except ModuleNotFoundError as exc:
-        if exc.name == "world.analysis.checkers":
-            return {"available": False, "verdicts": [], "error": None}
-        return {"available": False, "verdicts": [], "error": f"importing world.analysis.checkers: {type(exc).__name__}: {exc}"}
-    try:
-        verdicts = checkers.run_checks(run)
-    except Exception as exc:  # a checker's bug must not hide the rest of the summary; it is shown instead
+        verdicts = run_checks(run)
+    except Exception as exc:  # noqa: BLE001 - a checker's bug must not hide the rest of the summary
         return {"available": True, "verdicts": [], "error": f"run_checks: {type(exc).__name__}: {exc}"}
     out = []
     for v in verdicts:
@@ -267,13 +239,14 @@ def _checkers_section(run: RunLog) -> dict[str, Any]:
 def _damage_section(run: RunLog) -> dict[str, Any]:
     d = run.damage
     return {"ok": d.ok, "description": d.describe(), "truncated": d.truncated, "corrupt_chunks": list(d.corrupt_chunks),
-            "corrupt_attachments": list(d.corrupt_attachments), "error": d.error, "chunks_read": d.chunks_read,
-            "unknown_channel_messages": d.unknown_channel_messages, "missing": run.missing()}
+            "corrupt_attachments": list(d.corrupt_attachments), "section_crcs": list(d.section_crcs),
+            "error": d.error, "chunks_read": d.chunks_read, "unknown_channel_messages": d.unknown_channel_messages,
+            "undecodable": dict(d.undecodable), "undecodable_examples": list(d.undecodable_examples),
+            "missing": run.missing()}
 
 
 def _warnings(run: RunLog) -> list[str]:
-    return [str(line.get("message", "")) for line in run.world_log()
-            if isinstance(line.get("level"), int) and line["level"] >= WARNING_LEVEL]
+    return [line.message for line in run.world_log if line.level >= WARNING_LEVEL]
 
 
 def summarize(run: RunLog, *, with_checks: bool = True) -> Summary:
@@ -282,7 +255,7 @@ def summarize(run: RunLog, *, with_checks: bool = True) -> Summary:
     return Summary(run=run_section, robots=_robots_section(run),
                    channels=_channels_section(run, run_section["log_span_s"]), sequences=_sequences_section(run),
                    faults=_faults_section(run), timelines=_timelines_section(run), metrics=_metrics_section(run),
-                   checkers=_checkers_section(run) if with_checks else {"available": False, "verdicts": [],
+                   checkers=checkers_section(run) if with_checks else {"available": False, "verdicts": [],
                                                                           "error": "not run"},
                    damage=_damage_section(run), warnings=_warnings(run))
 
@@ -481,27 +454,3 @@ def _wrapped(lines: list[str]) -> list[str]:
         indent = " " * (len(line) - len(line.lstrip()) + 4)
         out += textwrap.wrap(line, width=WIDTH, subsequent_indent=indent, break_on_hyphens=False)
     return out
-
-
-# ----------------------------------------------------------------------------- benchmark
-
-
-def bench_inspect(path: str | Path) -> dict[str, Any]:
-    """How long ``rac inspect`` takes on one log: reading, summarising (with the checkers), rendering."""
-    started = time.perf_counter()
-    run = read_run(path)
-    read_s = time.perf_counter() - started
-    t = time.perf_counter()
-    summary = summarize(run, with_checks=False)
-    summary_s = time.perf_counter() - t
-    t = time.perf_counter()
-    summary.checkers = _checkers_section(run)
-    checks_s = time.perf_counter() - t
-    t = time.perf_counter()
-    render(summary)
-    render_s = time.perf_counter() - t
-    return {"path": str(path), "file_bytes": run.file_bytes, "file_mb": run.file_bytes / 1e6,
-            "messages": len(run.records), "robots": run.n, "chunks": run.damage.chunks_read,
-            "inspect_s": time.perf_counter() - started, "read_s": read_s, "summary_s": summary_s,
-            "checkers_s": checks_s, "render_s": render_s,
-            "checkers": "available" if summary.checkers["available"] else "not available"}

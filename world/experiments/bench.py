@@ -10,10 +10,12 @@ import os
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from protocol.config import Scenario, replace_in
+from protocol.config import replace_in
+from protocol.scenario import Scenario
 from world.sim.lockstep import run_lockstep
 from world.sim.truth import compute_truth
 
@@ -81,9 +83,10 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), 
         report = Launcher(s, logs_dir=logs_dir, progress=None).run()
         w, r = report.world, report.recorder
         robots = [u for name, u in report.usage.items() if name.startswith("robot")]
-        run_wall = w.get("t", 0.0) / speedup
+        sim_s = w.t if w is not None else None
+        run_wall = (sim_s or 0.0) / speedup
         row = {
-            "robots": n, "speedup": speedup, "outcome": report.outcome, "simulated_s": w.get("t"),
+            "robots": n, "speedup": speedup, "outcome": report.outcome, "simulated_s": sim_s,
             "wall_s": report.wall_s,
             "cpu_per_robot_s": statistics.fmean(u.cpu_s for u in robots) if robots else None,
             "cpu_per_robot_pct": (100 * statistics.fmean(u.cpu_s for u in robots) / report.wall_s
@@ -92,19 +95,48 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), 
             "peak_rss_per_robot_mb": max(u.peak_rss_mb for u in robots) if robots else None,
             "world_cpu_s": report.usage["world"].cpu_s if "world" in report.usage else None,
             "recorder_cpu_s": report.usage["recorder"].cpu_s if "recorder" in report.usage else None,
-            "messages": r.get("messages"), "messages_per_s": (r.get("messages") or 0) / run_wall if run_wall else None,
-            "recorder_gaps": r.get("total_gaps"), "rejected": r.get("rejected"),
-            "world_ticks": w.get("ticks"), "missed_ticks": w.get("missed_ticks"),
-            "zeroed_commands": w.get("zeroed_commands"), "cost_ratio": w.get("cost_ratio"), "l2": w.get("l2"),
-            "log": str(report.log_path),
+            "messages": r.messages if r else None,
+            "messages_per_s": (r.messages if r else 0) / run_wall if run_wall else None,
+            "recorder_gaps": r.sequences.total_gaps if r else None, "rejected": r.rejected if r else None,
+            "world_ticks": w.ticks if w else None, "missed_ticks": w.missed_ticks if w else None,
+            "zeroed_commands": w.zeroed_commands if w else None, "cost_ratio": w.cost_ratio if w else None,
+            "l2": w.l2 if w else None, "log": str(report.log_path), "log_problem": report.log_problem,
         }
-        if n in fidelity_for and w.get("cost") is not None:
+        if n in fidelity_for and w is not None and w.cost is not None:
             truth = compute_truth(s)
             lock = run_lockstep(s, truth)
-            alive = lock.final.alive
-            lock_l2 = float(np.nanmean(lock.final.errors["l2"][alive]))
-            row.update(lockstep_cost=lock.final.cost, lockstep_l2=lock_l2,
-                       fidelity_cost_rel=abs(w["cost"] - lock.final.cost) / lock.final.cost,
-                       fidelity_l2_rel=abs(w["l2"] - lock_l2) / lock_l2 if w.get("l2") else None)
+            lock_cost = lock.final.cost
+            lock_l2 = float(np.nanmean(lock.final.errors.l2[lock.final.alive]))
+            row.update(lockstep_cost=lock_cost, lockstep_l2=lock_l2,
+                       fidelity_cost_rel=abs(w.cost - lock_cost) / lock_cost,
+                       fidelity_l2_rel=abs(w.l2 - lock_l2) / lock_l2 if w.l2 is not None else None)
         out.append(row)
     return out
+
+
+def bench_inspect(path: str | Path) -> dict[str, Any]:
+    """How long ``rac inspect`` takes on one log, and its peak memory: reading, summarising (with the
+    checkers), rendering."""
+    import resource
+
+    from world.analysis.runlog import read_run
+    from world.analysis.summary import checkers_section, render, summarize
+
+    started = time.perf_counter()
+    run = read_run(path)
+    read_s = time.perf_counter() - started
+    t = time.perf_counter()
+    summary = summarize(run, with_checks=False)
+    summary_s = time.perf_counter() - t
+    t = time.perf_counter()
+    summary.checkers = checkers_section(run)
+    checks_s = time.perf_counter() - t
+    t = time.perf_counter()
+    render(summary)
+    render_s = time.perf_counter() - t
+    total = time.perf_counter() - started
+    return {"path": str(path), "file_bytes": run.file_bytes, "file_mb": run.file_bytes / 1e6,
+            "messages": run.records, "robots": run.n, "chunks": run.damage.chunks_read,
+            "inspect_s": total, "s_per_gb": total / (run.file_bytes / 1e9) if run.file_bytes else None,
+            "read_s": read_s, "summary_s": summary_s, "checkers_s": checks_s, "render_s": render_s,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

@@ -7,7 +7,6 @@ k-means) is computed once up front and read from the on-disk cache by the worker
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 import multiprocessing
@@ -18,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.config import Scenario, replace_in, scenario_to_dict, scenario_from_dict
+from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
+from protocol.scenario import Scenario
+from protocol.wire import dumps
 from world.analysis import figures
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.topology import voronoi_graph
@@ -47,7 +48,7 @@ def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
     result = run_lockstep(scenario, truth)
     m = truth.geometry.basis.m
     counts = np.zeros(m, dtype=int)
-    for ids in result.tours().values():
+    for ids in result.tours.values():
         for c in ids:
             counts[c] += 1
     metrics = summary(result, truth)
@@ -147,19 +148,6 @@ def metrics_table(truth: Truth, outcomes: list[RunOutcome]) -> str:
     return "\n".join(lines)
 
 
-def jsonable(obj: object) -> object:
-    """NaN and infinities become null and numpy scalars Python ones, so the file is strict JSON."""
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    return obj
-
-
 def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     g = truth.geometry
@@ -190,11 +178,11 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
         writer.writerow(["algorithm", "seed", *keys])
         for o in outcomes:
             writer.writerow([o.algorithm, o.seed, *(o.metrics[k] for k in keys)])
-    (out_dir / "metrics.json").write_text(json.dumps(jsonable({
+    (out_dir / "metrics.json").write_text(dumps({
         "scenario": scenario_to_dict(scenario),
         "optimal": {"phi_eps_max": truth.optimal.phi_eps_max, "eps_lp": truth.optimal.eps_lp,
                     "l2": truth.optimal.l2, "kmeans_cost": truth.kmeans_cost},
         "runs": [{"algorithm": o.algorithm, "seed": o.seed, "metrics": o.metrics} for o in outcomes],
-        "claims": [c.__dict__ for c in found]}), indent=1, allow_nan=False))
+        "claims": [c.__dict__ for c in found]}, indent=1))
     paths.update(table=out_dir / "metrics.md", csv=out_dir / "metrics.csv", json=out_dir / "metrics.json")
     return paths

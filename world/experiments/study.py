@@ -15,7 +15,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.config import Scenario, load_scenario
+from protocol.config import load_scenario
+from protocol.scenario import Scenario
 from world.experiments.sweeps import Axis, run_sweep, write_sweep
 
 STUDY_SCENARIO = ["basis.per_side=10", "integration.resolution=100", "truth.metrics_interval=1.0",

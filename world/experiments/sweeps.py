@@ -2,7 +2,7 @@
 
 Runs go to the lockstep backend (deterministic, in a pool of spawned workers, one per core) or to real
 processes (one run at a time: a run already uses every core). Every run's verdicts and figures are
-kept; a grid point's P(valid) per property comes with a Wilson 95% interval.
+kept; a grid point's P(valid) per property comes with a Wilson 95% interval. Progress is a tqdm bar.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import itertools
 import json
 import math
 import multiprocessing
-import sys
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -21,10 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
+from tqdm import tqdm
 
-from protocol.config import Scenario, parse_override, replace_in, scenario_from_dict, scenario_to_dict
+from protocol.config import parse_override, replace_in, scenario_from_dict, scenario_to_dict
 from protocol.errors import ConfigError
-from world.experiments.compare import jsonable
+from protocol.scenario import Scenario
+from protocol.wire import dumps
+from world.experiments.sweep_figures import sweep_figures
 
 
 @dataclass(frozen=True)
@@ -61,26 +65,16 @@ def wilson(successes: int, trials: int, z: float = 1.959964) -> tuple[float, flo
     return lo, hi
 
 
-def flood_miss_probability(p: float, n_periods: int, hops: int) -> float:
-    """Independent loss p per broadcast: the chance a flood has not crossed ``hops`` hops after ``n_periods``
-    periods, each period advancing it one hop when its broadcast gets through: P(Bin(k, 1 - p) < D)."""
-    from scipy.stats import binom
-
-    return float(binom.cdf(hops - 1, n_periods, 1 - p))
-
-
-def graph_diameter(adj: dict[int, tuple[int, ...]]) -> int:
-    best = 0
-    for s in adj:
-        seen, frontier, depth = {s}, [s], 0
-        while frontier:
-            nxt = [w for v in frontier for w in adj.get(v, ()) if w not in seen]
-            seen.update(nxt)
-            frontier = list(dict.fromkeys(nxt))
-            if frontier:
-                depth += 1
-        best = max(best, depth)
-    return best
+def graph_diameter(adj: dict[int, tuple[int, ...]]) -> int | None:
+    """Hops across an undirected graph (None when it is not connected), by scipy's shortest paths."""
+    nodes = sorted(adj)
+    if not nodes:
+        return 0
+    index = {v: k for k, v in enumerate(nodes)}
+    rows, cols = zip(*[(index[v], index[w]) for v in nodes for w in adj[v] if w in index]) or ((), ())
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(nodes), len(nodes)))
+    hops = shortest_path(graph, directed=False, unweighted=True)
+    return None if np.isinf(hops).any() else int(hops.max())
 
 
 # ----------------------------------------------------------------------------- one run
@@ -88,69 +82,50 @@ def graph_diameter(adj: dict[int, tuple[int, ...]]) -> int:
 
 def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, logs_dir: str) -> dict:
     """One run of a grid point (in a worker): its verdicts and figures, as a flat row."""
-    from world.analysis.checkers import check_trace
-    from world.analysis.checkers import flood_latencies
-    from world.analysis.legacy_trace import trace_from_lockstep, trace_from_log
+    from world.analysis.checkers import flood_latencies, run_checks
     from world.sim.truth import compute_truth
 
     scenario = replace_in(scenario_from_dict(table), **{**overrides, "run.seed": seed})
     truth = compute_truth(scenario)
     started = time.perf_counter()
     if backend == "lockstep":
-        from world.sim.lockstep import run_lockstep
+        from world.experiments.runs import lockstep_run
 
-        result = run_lockstep(scenario, truth)
-        trace = trace_from_lockstep(result, truth)
+        _, run = lockstep_run(scenario, truth)
     else:
-        from world.nodes.launcher import Launcher
         from world.analysis.runlog import read_run
+        from world.nodes.launcher import Launcher
 
         report = Launcher(scenario, logs_dir=Path(logs_dir), progress=None).run()
         if report.log_path is None:
             return {"seed": seed, **overrides, "error": f"no log ({report.outcome})"}
-        trace = trace_from_log(read_run(report.log_path))
+        run = read_run(report.log_path)
     wall = time.perf_counter() - started
-    verdicts = check_trace(trace)
-    last, latencies = flood_latencies(trace)
+    verdicts = run_checks(run)
+    last, latencies, _ = flood_latencies(run)
     hops = None
     if last is not None:
         tick = int(round(last / scenario.run.dt))
-        adj = {i: trace.neighbours.get((i, tick), ()) for i in range(scenario.robots.count)}
+        adj = {i: run.neighbours_at(i, tick) or () for i in range(scenario.robots.count)}
         hops = graph_diameter(adj) if all(adj.values()) else None
-    alive = trace.alive[-1] if len(trace.alive) else np.ones(scenario.robots.count, bool)
-    row = {"seed": seed, **overrides, "wall_s": wall, "end_time": trace.end_time,
-           "cost": float(trace.cost[-1]) if len(trace.cost) else math.nan,
-           "cost_ratio_kmeans": float(trace.cost[-1] / truth.kmeans_cost) if len(trace.cost) else math.nan,
-           "consensus": float(trace.consensus[-1]) if len(trace.consensus) else math.nan,
+    tr = run.truth
+    final = run.last_truth
+    l2 = final.errors.l2[final.alive] if final is not None else np.zeros(0)
+    l2 = l2[np.isfinite(l2)]
+    row = {"seed": seed, **overrides, "wall_s": wall, "end_time": run.end_time,
+           "cost": float(tr.cost[-1]) if len(tr.cost) else math.nan,
+           "cost_ratio_kmeans": float(tr.cost[-1] / truth.kmeans_cost) if len(tr.cost) else math.nan,
+           "consensus": float(tr.consensus[-1]) if len(tr.consensus) else math.nan,
+           "l2": float(l2.mean()) if l2.size else math.nan,
            "max_flood_latency": max(latencies.values()) if latencies else math.nan,
-           "diameter": hops, "n_T": scenario.robots.count * scenario.control.tdma_period}
-    if backend == "lockstep":
-        errors = result.final.errors["l2"][alive]
-        row["l2"] = float(np.nanmean(errors)) if np.isfinite(errors).any() else math.nan
-        decisions = result.faults
-    else:
-        row["l2"] = math.nan
-        decisions = []
-    row["messages_faulted"] = len(decisions)
-    row["messages_lost"] = sum(1 for d in decisions if not d["delays"])
+           "diameter": hops, "n_T": scenario.robots.count * scenario.control.tdma_period,
+           "messages_faulted": len(run.faults), "messages_lost": int(run.faults.lost.sum())}
     for v in verdicts:
         row[f"check:{v.name}"] = v.status
     return row
 
 
 # ----------------------------------------------------------------------------- the sweep
-
-
-def _progress(done: int, total: int, started: float) -> None:
-    width = 30
-    filled = int(width * done / total) if total else width
-    elapsed = time.perf_counter() - started
-    eta = elapsed / done * (total - done) if done else math.nan
-    sys.stderr.write(f"\r[{'#' * filled}{'-' * (width - filled)}] {done}/{total} runs, {elapsed:.0f} s"
-                     + (f", about {eta:.0f} s left " if done and done < total else " "))
-    sys.stderr.flush()
-    if done == total:
-        sys.stderr.write("\n")
 
 
 def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend: str = "lockstep",
@@ -165,22 +140,18 @@ def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend
     jobs = [(point, seed) for point in points for seed in seeds]
     table = scenario_to_dict(scenario)
     rows: list[dict] = []
-    started = time.perf_counter()
-    if show_progress:
-        _progress(0, len(jobs), started)
-    if backend == "processes" or workers <= 1:
-        for point, seed in jobs:
-            rows.append(run_point(table, point, seed, backend, str(logs_dir)))
-            if show_progress:
-                _progress(len(rows), len(jobs), started)
-        return rows
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(run_point, table, point, seed, backend, str(logs_dir)) for point, seed in jobs]
-        for future in as_completed(futures):
-            rows.append(future.result())
-            if show_progress:
-                _progress(len(rows), len(jobs), started)
+    with tqdm(total=len(jobs), unit="run", disable=not show_progress, desc="sweep") as bar:
+        if backend == "processes" or workers <= 1:
+            for point, seed in jobs:
+                rows.append(run_point(table, point, seed, backend, str(logs_dir)))
+                bar.update()
+            return rows
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(run_point, table, point, seed, backend, str(logs_dir)) for point, seed in jobs]
+            for future in as_completed(futures):
+                rows.append(future.result())
+                bar.update()
     return sorted(rows, key=lambda r: (tuple(_order(r.get(a.key)) for a in axes), r["seed"]))
 
 
@@ -249,90 +220,9 @@ def write_sweep(out: Path, name: str, rows: list[dict], keys: list[str], *, n_pe
         writer.writeheader()
         for r in rows:
             writer.writerow({k: label(r.get(k, "")) for k in columns})
-    (out / f"{name}.json").write_text(json.dumps(jsonable({"runs": rows, "summary": summary}), indent=1))
+    (out / f"{name}.json").write_text(dumps({"runs": rows, "summary": summary}, indent=1))
     table = markdown(summary, keys)
     (out / f"{name}.md").write_text(f"# {name}\n\n{table}\n")
     paths = {"csv": out / f"{name}.csv", "json": out / f"{name}.json", "md": out / f"{name}.md"}
-    paths.update(_figures(out, name, rows, summary, keys, n_periods=n_periods))
+    paths.update(sweep_figures(out, name, rows, summary, keys, n_periods=n_periods))
     return {"summary": summary, "table": table, "paths": paths}
-
-
-def _figures(out: Path, name: str, rows: list[dict], summary: list[dict], keys: list[str], *,
-             n_periods: int | None) -> dict[str, Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths: dict[str, Path] = {}
-    checks = sorted({k for s in summary for k in s if k.startswith("check:")})
-    if not keys or not checks:
-        return paths
-    numeric = [k for k in keys if all(isinstance(s[k], (int, float)) and not isinstance(s[k], bool) for s in summary)]
-    if len(keys) == 2:  # a heat map per property
-        xs = sorted({s[keys[0]] for s in summary})
-        ys = sorted({s[keys[1]] for s in summary})
-        cols = 4
-        rows_n = math.ceil(len(checks) / cols)
-        fig, axes = plt.subplots(rows_n, cols, figsize=(3.4 * cols, 2.9 * rows_n), constrained_layout=True)
-        for ax, c in zip(np.atleast_1d(axes).ravel(), checks):
-            img = np.full((len(ys), len(xs)), np.nan)
-            for s in summary:
-                img[ys.index(s[keys[1]]), xs.index(s[keys[0]])] = s[c]["p"]
-            im = ax.imshow(img, origin="lower", vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
-            ax.set_xticks(range(len(xs)), [str(x) for x in xs], fontsize=7)
-            ax.set_yticks(range(len(ys)), [str(y) for y in ys], fontsize=7)
-            ax.set_title(c.removeprefix("check:"), fontsize=9)
-        for ax in np.atleast_1d(axes).ravel()[len(checks):]:
-            ax.axis("off")
-        fig.colorbar(im, ax=np.atleast_1d(axes).ravel().tolist(), shrink=0.6, label="P(valid)")
-        fig.suptitle(f"{name}: P(valid) over {keys[0]} (x) and {keys[1]} (y)", fontsize=10)
-        paths["heatmap"] = out / f"{name}_pvalid.png"
-        fig.savefig(paths["heatmap"], dpi=100)
-        plt.close(fig)
-    elif len(numeric) == 1:  # one axis: P(valid) with intervals, the flood against n T, and the figures
-        key = numeric[0]
-        order = sorted(summary, key=lambda s: s[key])
-        x = np.array([s[key] for s in order], dtype=float)
-        fig, (a1, a2, a3, a4) = plt.subplots(1, 4, figsize=(18, 3.8), constrained_layout=True)
-        for c in checks:
-            p = np.array([s[c]["p"] for s in order])
-            if np.all(p == 1) or np.all(np.isnan(p)):
-                continue
-            a1.plot(x, p, marker="o", label=c.removeprefix("check:"))
-            a1.fill_between(x, [s[c]["lo"] for s in order], [s[c]["hi"] for s in order], alpha=0.15)
-        a1.set_title("properties that did not always hold", fontsize=9)
-        a1.set_xlabel(key)
-        a1.set_ylabel("P(valid), Wilson 95%")
-        a1.set_ylim(-0.02, 1.02)
-        if a1.lines:
-            a1.legend(fontsize=7)
-        flood = "check:flood-latency"
-        if flood in order[0]:
-            a2.plot(x, [1 - s[flood]["p"] for s in order], marker="o", label="measured P(flood misses n T)")
-            a2.fill_between(x, [1 - s[flood]["hi"] for s in order], [1 - s[flood]["lo"] for s in order], alpha=0.15)
-            hops = [r["diameter"] for r in rows if r.get("diameter")]
-            if key == "faults.loss_rate" and n_periods is not None and hops:
-                d = int(np.median(hops))
-                gx = np.linspace(0.0, max(float(x.max()), 0.01), 100)
-                a2.plot(gx, [flood_miss_probability(p, n_periods, d) for p in gx], "k--",
-                        label=f"analytic, independent loss: P(Bin({n_periods}, 1-p) < D = {d})")
-            a2.set_ylim(-0.02, 1.02)
-            a2.set_xlabel(key)
-            a2.set_ylabel("P(miss)")
-            a2.legend(fontsize=7, loc="upper left")
-            twin = a2.twinx()
-            twin.plot(x, [s["max_flood_latency"] for s in order], color="tab:red", marker="s", lw=0.8)
-            twin.set_ylabel("largest flood latency, mean of runs (s)", color="tab:red", fontsize=8)
-            a2.set_title(f"the flood against the n T = {order[0].get('n_T')} s wait", fontsize=9)
-        a3.plot(x, [s["cost_ratio_kmeans"] for s in order], marker="o")
-        a3.set_xlabel(key)
-        a3.set_ylabel("final cost / k-means optimum")
-        a4.plot(x, [s["l2"] for s in order], marker="o")
-        a4.set_xlabel(key)
-        a4.set_ylabel("L2(phi_hat - phi)")
-        fig.suptitle(name, fontsize=10)
-        paths["curves"] = out / f"{name}_curves.png"
-        fig.savefig(paths["curves"], dpi=100)
-        plt.close(fig)
-    return paths

@@ -13,15 +13,19 @@ import signal
 import sys
 import threading
 
-from protocol.lifecycle import configure_logging
+from protocol.lifecycle import ExitStatus, configure_logging
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rac router", description="A loopback Zenoh router for runs.")
     p.add_argument("--listen", required=True, help="tcp/127.0.0.1:PORT or unixsock-stream/PATH")
     p.add_argument("--extra", help="JSON file with extra router configuration (tls, access_control)")
     p.add_argument("--parent-pid", type=int, help="stop when this process (the launcher) dies")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     configure_logging("router")
     from protocol.errors import ConfigError, RuntimeFailure
     from protocol.zenoh_transport import load_extra_config, open_router
@@ -31,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
         session = open_router(args.listen, extra=extra)
     except (ConfigError, RuntimeFailure) as exc:
         print(f"rac router: error: {exc}", file=sys.stderr)
-        return 2
+        return ExitStatus.USAGE
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -42,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
                 break  # the launcher is gone
     finally:
         session.close()
-    return 0
+    return ExitStatus.OK
 
 
 if __name__ == "__main__":

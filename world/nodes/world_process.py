@@ -1,38 +1,41 @@
 """The world process: it steps the dynamics at a fixed tick, tells each robot what it observes, and
 publishes the ground truth, while the robots run in their own processes.
 
-It serves the resolved scenario, waits on a liveliness barrier until every robot and the recorder are
-connected, publishes the start time, and then ticks: it applies each robot's latest command (zeroed
-after ``network.command_timeout``), reads the sensors, recomputes the Voronoi graph, sends one
-observation per live robot, and notices a robot's process dying from its liveliness token. It reports
-ticks it could not keep to time.
+It serves the resolved scenario and the run's context (the true field and the basis, for the log's
+attachments), waits on a liveliness barrier until every robot and the recorder are connected, publishes
+the start time, and then ticks: it applies each robot's latest command (zeroed after
+``network.command_timeout``), reads the sensors, recomputes the Voronoi graph, sends one observation per
+live robot, and notices a robot's process dying from its liveliness token. It reports ticks it could not
+keep to time. Every payload it receives is decoded once, strictly, in ``_handle``; losing every robot
+ends the run with a final status that says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
-import math
 import sys
 from collections import Counter, deque
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from agents.core import PHASE_MODE
 from protocol import foxglove
 from protocol.clock import RunClock
-from protocol.config import Scenario, load_scenario, scenario_to_toml
+from protocol.config import load_scenario, scenario_to_toml
 from protocol.errors import WireError
 from protocol.keys import Keys
-from protocol.lifecycle import configure_logging, on_stop_signals, parent_gone, pin_blas
-from protocol.messages import CommandMsg, Limits, RobotStateMsg
+from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
+from protocol.records import CommandMsg, RobotStateMsg, StartMsg, StatusMsg, StopMsg, TruthMsg, WorldSummary
+from protocol.scenario import Scenario
 from protocol.transport import AsyncInbox, Envelope, Transport, wall_ns
-from world.sim.model import Sample, WorldModel
+from protocol.wire import Limits, decode, encode
+from world.sim.model import WorldModel
 from world.sim.resolve import resolve_scenario
-from world.sim.truth import Truth, compute_truth
+from world.sim.truth import Truth, compute_truth, run_context
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +55,7 @@ class WorldProcess:
         self.parent_pid = parent_pid
         self.model = WorldModel(self.scenario, truth)
         self.n = self.scenario.robots.count
-        self.limits = Limits(n=self.n, m=truth.geometry.basis.m)
+        self.limits = Limits.of(self.scenario)
         self.clock: RunClock | None = None
         self.seq: Counter = Counter()
         self.counts: Counter = Counter()
@@ -60,7 +63,7 @@ class WorldProcess:
         self.missed_ticks = 0
         self.worst_lateness = 0.0
         self.trails = [deque(maxlen=TRAIL_POINTS) for _ in range(self.n)]
-        self.last_sample: Sample | None = None
+        self.last_sample: TruthMsg | None = None
         self.outcome = "running"
 
     # -- publishing
@@ -69,9 +72,9 @@ class WorldProcess:
         assert self.clock is not None
         return self.clock.unix_ns(t)
 
-    def publish(self, key: str, obj: dict | bytes, *, stamp_ns: int | None = None) -> None:
+    def publish(self, key: str, record: msgspec.Struct, *, stamp_ns: int | None = None) -> None:
         """Stamped by the world's clock: the run's true time once it has started, the wall clock before."""
-        payload = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
+        payload = encode(record)
         seq = self.seq[key]
         self.seq[key] += 1
         if stamp_ns is None:
@@ -79,7 +82,7 @@ class WorldProcess:
         self.transport.publish(key, payload, seq=seq, stamp_ns=stamp_ns)
 
     def status(self, status: str, **extra) -> None:
-        self.publish(self.keys.world("status"), {"status": status, "t": self.model.t, **extra})
+        self.publish(self.keys.world("status"), StatusMsg(status=status, t=self.model.t, **extra))
 
     def log_line(self, level: str, message: str) -> None:
         getattr(log, level if level != "fatal" else "critical")(message)
@@ -92,8 +95,10 @@ class WorldProcess:
         inbox = AsyncInbox()
         on_stop_signals(lambda: inbox.deliver(_STOP))
         toml = scenario_to_toml(self.scenario, with_docs=False).encode()
+        context = encode(run_context(self.truth))
         handles = [
             self.transport.serve(self.keys.scenario, lambda: (toml, 0, wall_ns())),
+            self.transport.serve(self.keys.context, lambda: (context, 0, wall_ns())),
             self.transport.subscribe(self.keys.robots("cmd"), inbox.deliver),
             self.transport.subscribe(self.keys.robots("state"), inbox.deliver),
             self.transport.subscribe(self.keys.control("stop"), inbox.deliver),
@@ -111,17 +116,20 @@ class WorldProcess:
                 return self.summary()
             start_ns = wall_ns() + int(START_MARGIN_S * 1e9)
             self.clock = RunClock(start_ns, self.scenario.network.speedup)
-            start = json.dumps({"start_unix_ns": start_ns, "speedup": self.scenario.network.speedup,
-                                "run_id": self.keys.run_id}).encode()
+            start = StartMsg(start_unix_ns=start_ns, speedup=self.scenario.network.speedup, run_id=self.keys.run_id)
+            start_bytes = encode(start)
             # a robot restarted mid-run asks for the start: served from now on
-            handles.append(self.transport.serve(self.keys.control("start"), lambda: (start, 0, start_ns)))
+            handles.append(self.transport.serve(self.keys.control("start"), lambda: (start_bytes, 0, start_ns)))
             self.publish(self.keys.control("start"), start)
             self.status("running", start_unix_ns=start_ns)
             for i in range(self.n):
                 self.transport.advertise(self.keys.observation(i))
             await self._ticks(inbox)
-            self.status("done", reason=self.outcome, summary=self.summary())
-            self.publish(self.keys.control("stop"), {"reason": self.outcome})
+            final = "done" if self.outcome in ("converged", "time limit", "stopped") else "failed"
+            if final == "failed":
+                self.log_line("error", self.outcome)
+            self.status(final, reason=self.outcome, summary=self.summary())
+            self.publish(self.keys.control("stop"), StopMsg(reason=self.outcome))
             return self.summary()
         finally:
             if watcher is not None:
@@ -130,7 +138,17 @@ class WorldProcess:
                 h.close()
 
     def _is_stop(self, item: object) -> bool:
-        return item is _STOP or (isinstance(item, Envelope) and item.key == self.keys.control("stop"))
+        """SIGTERM, the launcher's death, or a stop message that decodes (garbage on the key changes nothing)."""
+        if item is _STOP:
+            return True
+        if not isinstance(item, Envelope) or item.key != self.keys.control("stop"):
+            return False
+        try:
+            decode(StopMsg, item.payload, self.limits)
+        except WireError as exc:
+            self._reject(item.key, str(exc))
+            return False
+        return True
 
     def _expected(self) -> set[tuple[str, int | None]]:
         want = {("robot", i) for i in range(self.n)}
@@ -185,18 +203,16 @@ class WorldProcess:
             t = self.model.t
             if not converged:
                 for obs in self.model.observations():
-                    self.publish(self.keys.observation(obs.robot), obs.encode(), stamp_ns=self._stamp(t))
+                    self.publish(self.keys.observation(obs.robot), obs, stamp_ns=self._stamp(t))
             done = converged or self.model.tick >= total or not self.model.alive.any()
             if self.model.tick % sample_every == 0 or done:
-                self.last_sample = self.model.sample()
-                self.publish(self.keys.world("truth"), {**self.last_sample.as_dict(), "converged": converged,
-                                                        "missed_ticks": self.missed_ticks},
-                             stamp_ns=self._stamp(t))
+                self.last_sample = self.model.sample(converged=converged, missed_ticks=self.missed_ticks)
+                self.publish(self.keys.world("truth"), self.last_sample, stamp_ns=self._stamp(t))
             if self.model.tick % viz_every == 0 or done:
                 self._viz(t)
             if done:
                 self.outcome = ("converged" if converged else "time limit" if self.model.tick >= total
-                                else "no robots left")
+                                else f"every robot is gone at t = {self.model.t:.2f} s")
                 return
             tick += 1
 
@@ -224,8 +240,11 @@ class WorldProcess:
             self._reject(item.key, "unknown robot id")
             return
         robot, kind = parsed
+        if kind not in ("cmd", "state"):
+            self._reject(item.key, "not a key the world reads")
+            return
         try:
-            msg = (CommandMsg if kind == "cmd" else RobotStateMsg).decode(item.payload, self.limits)
+            msg = decode(CommandMsg if kind == "cmd" else RobotStateMsg, item.payload, self.limits)
         except WireError as exc:
             self._reject(item.key, str(exc))
             return
@@ -261,7 +280,7 @@ class WorldProcess:
         self.counts[f"rejected:{short}"] += 1
         n = self.counts[f"rejected:{short}"]
         if n == 1 or n % 100 == 0:
-            self.log_line("warning", f"rejected a message on {key}: {reason} ({n} so far)")
+            self.log_line("warning", f"rejected a message on {key[:200]}: {reason[:300]} ({n} so far)")
 
     # -- Foxglove
 
@@ -286,27 +305,25 @@ class WorldProcess:
             self.publish(self.keys.viz("phi_hat"), foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell,
                                                                  name="phi_hat"), stamp_ns=stamp)
 
-    def summary(self) -> dict:
+    def summary(self) -> WorldSummary:
         s = self.last_sample
-        out = {"outcome": self.outcome, "t": self.model.t, "ticks": self.model.tick,
-               "missed_ticks": self.missed_ticks, "worst_lateness_s": self.worst_lateness,
-               "zeroed_commands": self.model.zeroed_commands, "received": dict(self.counts),
-               "alive": int(self.model.alive.sum())}
+        extra: dict[str, float | None] = {}
         if s is not None:
             alive = s.alive
-            l2 = s.errors["l2"][alive]
-            out.update(cost=s.cost, cost_ratio=s.cost / self.truth.kmeans_cost if self.truth.kmeans_cost > 0
-                       else None, l2=float(np.nanmean(l2)) if np.isfinite(l2).any() else None,
-                       consensus=s.consensus if math.isfinite(s.consensus) else None,
-                       max_centroid_error=float(np.nanmax(s.centroid_error[alive]))
-                       if np.isfinite(s.centroid_error[alive]).any() else None)
-        return out
+            l2, errors = s.errors.l2[alive], s.centroid_error[alive]
+            kmeans = self.truth.kmeans_cost
+            extra = {"cost": s.cost, "cost_ratio": s.cost / kmeans if s.cost is not None and kmeans > 0 else None,
+                     "l2": float(l2.mean()) if l2.size and np.isfinite(l2).all() else None,
+                     "consensus": s.consensus,
+                     "max_centroid_error": float(errors.max()) if errors.size and np.isfinite(errors).all()
+                     else None}
+        return WorldSummary(outcome=self.outcome[:400], t=self.model.t, ticks=self.model.tick,
+                            missed_ticks=self.missed_ticks, worst_lateness_s=self.worst_lateness,
+                            zeroed_commands=self.model.zeroed_commands, received=dict(self.counts),
+                            alive=int(self.model.alive.sum()), **extra)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from world.cli import EXIT_FAILED, EXIT_NOT_CONVERGED, EXIT_OK, EXIT_USAGE
-
-    pin_blas()
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rac world", description="The world process of a run.")
     p.add_argument("--connect", required=True, help="router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--run-id", required=True)
@@ -314,7 +331,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-s", "--set", dest="overrides", action="append", default=[])
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     p.add_argument("--parent-pid", type=int)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    pin_blas()
+    args = build_parser().parse_args(argv)
     configure_logging("world")
     from protocol.errors import ConfigError, FieldDataError, RuntimeFailure
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
@@ -325,26 +347,26 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario, args.overrides)
         base = Path(args.scenario).resolve().parent if args.scenario else None
         truth = compute_truth(scenario, base_dir=base)
-    except (ConfigError, FieldDataError, ValueError) as exc:
+    except (ConfigError, FieldDataError) as exc:
         print(f"rac world: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return ExitStatus.USAGE
     try:
         transport = ZenohTransport(args.connect)
     except RuntimeFailure as exc:
         print(f"rac world: error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        return ExitStatus.FAILED
     try:
         world = WorldProcess(scenario, truth, transport, keys, expect_recorder=not args.no_recorder,
                              parent_pid=args.parent_pid)
         summary = asyncio.run(world.run())
     finally:
         transport.close()
-    print(json.dumps(summary))
-    if summary["outcome"] == "converged":
-        return EXIT_OK
-    if summary["outcome"] == "time limit":
-        return EXIT_NOT_CONVERGED
-    return EXIT_FAILED
+    print(encode(summary).decode())
+    if summary.outcome == "converged":
+        return ExitStatus.OK
+    if summary.outcome == "time limit":
+        return ExitStatus.NOT_CONVERGED
+    return ExitStatus.FAILED
 
 
 if __name__ == "__main__":

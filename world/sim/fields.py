@@ -15,8 +15,8 @@ import numpy as np
 from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator, RegularGridInterpolator
 
 from agents.geometry import Region
-from protocol.config import FieldConfig
 from protocol.errors import FieldDataError
+from protocol.scenario import FieldConfig
 
 _NORMALISE_RESOLUTION = 400
 
@@ -183,8 +183,9 @@ def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
                 try:
                     rows.append([float(row[c]) for c in config.columns])
                 except (TypeError, ValueError):
+                    got = [row[c] for c in config.columns]
                     raise FieldDataError(f"{path.name} line {line}: expected numbers in "
-                                         f"{', '.join(config.columns)}, got {[row[c] for c in config.columns]}") from None
+                                         f"{', '.join(config.columns)}, got {got}") from None
     except UnicodeDecodeError as exc:
         raise FieldDataError(f"field.path: {path.name} is not UTF-8 text ({exc.reason})") from None
     data = np.array(rows, dtype=float).reshape(-1, 3)

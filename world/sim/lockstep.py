@@ -1,10 +1,12 @@
 """The in-process lockstep runner: every robot's core and the world model in one process, in simulated
 time, as a small discrete-event simulation.
 
-Events are world ticks, message deliveries and robot timers (TDMA slots by each robot's clock), taken
-in (time, priority, insertion) order, so a run is bit-identical for the same scenario. Messages are
-delivered to the robots subscribed to the sender (its current Voronoi neighbours), exactly as the
-Zenoh runtime routes them.
+Events are world ticks, message sends, releases of the fault layer and robot timers (TDMA slots by each
+robot's clock), taken in (time, priority, insertion) order, so a run is bit-identical for the same
+scenario. Messages reach the robots subscribed to the sender (its current Voronoi neighbours), through
+the same receiver-side fault layer the Zenoh runtime uses. Every message is also handed to a log sink
+as the record the processes would have sent, stamped as the recorder would stamp it (a run's true time
+0 is ``LOCKSTEP_EPOCH_NS``), so the same readers and checkers serve both runtimes.
 """
 
 from __future__ import annotations
@@ -16,275 +18,351 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from agents import core
 from protocol.clock import ClockModel, clock_models
-from protocol.config import Scenario
-from protocol.faults import CollisionWindow, FaultModel
-from protocol.messages import CommandMsg, EventMsg, FloodMsg, RobotStateMsg
-from protocol.zenoh_transport import LEASE_MS
-from world.sim.model import Sample, WorldModel
+from protocol.faults import FaultModel, ReceiverFaults
+from protocol.lifecycle import LEASE_S
+from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink
+from protocol.records import (
+    CommandMsg,
+    EventMsg,
+    FaultBatch,
+    FloodMsg,
+    ProcessFaultMsg,
+    RobotStateMsg,
+    StartMsg,
+    StatusMsg,
+    TourEvent,
+    TruthMsg,
+    WorldSummary,
+)
+from protocol.scenario import Scenario
+from world.sim.model import WorldModel
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth
 
-_TIMER, _TICK, _DELIVER = 0, 1, 2
-LEASE_S = LEASE_MS / 1000  # a paused process longer than this loses its session, as over Zenoh
+TIMER, TICK, DELIVER = 0, 1, 2  # priorities of events at the same instant
 
 
-@dataclass
-class RobotEvent:
-    t: float  # true time
-    msg: EventMsg
+@dataclass(order=True)
+class Event:
+    """Something due at true time ``t``; ties go by priority, then by the order of scheduling."""
+
+    t: float
+    priority: int
+    order: int
+    kind: str = field(compare=False)  # timer, tick, send, release, process
+    robot: int = field(compare=False, default=-1)
+    payload: Any = field(compare=False, default=None)
 
 
 @dataclass
 class RunResult:
-    scenario: Scenario
-    samples: list[Sample]
+    scenario: Scenario  # the resolved one
+    samples: list[TruthMsg]  # the ground truth every ``truth.metrics_interval``
     trajectory: np.ndarray  # (ticks + 1, n, 2) true positions at every tick
-    events: list[RobotEvent]
+    tours: dict[int, list[int]]  # basis centre ids of each robot's (last) tour
     final_states: list[core.RobotState]
     end_time: float
     converged: bool
     stats: Counter = field(default_factory=Counter)
-    faults: list[dict] = field(default_factory=list)  # every fault decision: t, kind, sender, receiver, seq, ...
-    process_events: list[dict] = field(default_factory=list)  # pauses, crashes, restarts as they happened
-    floods: list[dict] = field(default_factory=list)  # every broadcast: robot, t (true), stamp, seq, modes
-    states: list[dict] = field(default_factory=list)  # every state's robot, tick, seq, mode, phase, used
-    neighbours: dict[tuple[int, int], tuple[int, ...]] = field(default_factory=dict)  # (robot, tick) -> ids
 
     @property
-    def final(self) -> Sample:
+    def final(self) -> TruthMsg:
         return self.samples[-1]
 
-    def tours(self) -> dict[int, list[int]]:
-        """Basis centre ids of each robot's tour, from its ``tour`` event."""
-        return {e.msg.robot: list(e.msg.data["centres"]) for e in self.events if e.msg.event == "tour"}
+
+class _Stamps:
+    """What the recorder would have stamped: receive time and the sender's clock as Unix ns, and the
+    world's own sequence numbers per key."""
+
+    def __init__(self, sink: LogSink | None) -> None:
+        self.sink = sink
+        self.world_seq: Counter = Counter()
+
+    def robot(self, topic: str, msg: Any, t: float) -> None:
+        if self.sink is not None:
+            self.sink.add(topic, msg, log_time=_ns(t), publish_time=_ns(msg.stamp), sequence=msg.seq)
+
+    def world(self, topic: str, record: Any, t: float) -> None:
+        if self.sink is not None:
+            seq = self.world_seq[topic]
+            self.world_seq[topic] += 1
+            self.sink.add(topic, record, log_time=_ns(t), publish_time=_ns(t), sequence=seq)
 
 
-def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
-                 sample_interval: float | None = None,
+def _ns(seconds: float) -> int:
+    return LOCKSTEP_EPOCH_NS + int(round(seconds * 1e9))
+
+
+def _topic(msg: Any) -> str:
+    if isinstance(msg, EventMsg):
+        return f"/robot/{msg.robot}/event"
+    kind = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}[type(msg)]
+    return f"/robot/{msg.robot}/{kind}"
+
+
+class Lockstep:
+    """One run of a scenario; ``run()`` goes to its time limit or to convergence."""
+
+    def __init__(self, scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
+                 sample_interval: float | None = None, sink: LogSink | None = None,
                  on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
-                 step_times: list[float] | None = None) -> RunResult:
-    """Run a scenario to its time limit or to convergence, with its clocks and faults.
+                 step_times: list[float] | None = None) -> None:
+        self.scenario = s = resolve_scenario(scenario, truth)
+        self.n = n = s.robots.count
+        self.dt = s.run.dt
+        phi_eps = float(s.estimator.phi_eps_max)
+        known = truth.phi_grid if s.run.algorithm == "clairvoyant" else None
+        self.params = [core.make_params(s, i, phi_eps, geometry=truth.geometry, known_field=known) for i in range(n)]
+        self.states = [core.initial_state(p) for p in self.params]
+        self.clocks = clocks or clock_models(s.clocks, n, s.run.seed)
+        self.world = WorldModel(s, truth)
+        model = FaultModel(s.faults, s.run.seed)
+        self.faults = [ReceiverFaults(model, j) for j in range(n)] if model.active else None
+        self.running = [True] * n  # False while a robot's process is paused or crashed
+        self.stats: Counter = Counter()
+        self.samples: list[TruthMsg] = []
+        self.trajectory = [self.world.positions.copy()]
+        self.tours: dict[int, list[int]] = {}
+        self.stamps = _Stamps(sink)
+        self.on_tick = on_tick
+        self.step_times = step_times
+        self._queue: list[Event] = []
+        self._order = itertools.count()
+        self._timer_version = [0] * n
+        self.ticks = int(round(s.run.duration / self.dt))
+        self.sample_every = max(1, int(round((sample_interval or s.truth.metrics_interval) / self.dt)))
+        self.converged = False
+        self.end_time = 0.0
+        self._done = False
 
-    ``on_tick`` sees the world after each tick; ``step_times``, if given, receives the duration in seconds
-    of every robot control step.
-    """
-    scenario = resolve_scenario(scenario, truth)
-    n = scenario.robots.count
-    dt = scenario.run.dt
-    geometry = truth.geometry
-    phi_eps = float(scenario.estimator.phi_eps_max)
-    known = truth.phi_grid if scenario.run.algorithm == "clairvoyant" else None
-    params = [core.make_params(scenario, i, phi_eps, geometry=geometry, known_field=known) for i in range(n)]
-    states = [core.initial_state(p) for p in params]
-    clocks = clocks or clock_models(scenario.clocks, n, scenario.run.seed)
-    world = WorldModel(scenario, truth)
-    faults = FaultModel(scenario.faults, scenario.run.seed)
-    radios = [CollisionWindow(scenario.faults.airtime) for _ in range(n)] if scenario.faults.airtime > 0 else None
-    running = [True] * n  # False while a robot's process is paused or crashed
-    stats: Counter = Counter()
-    events: list[RobotEvent] = []
-    decisions: list[dict] = []
-    process_events: list[dict] = []
-    flood_log: list[dict] = []
-    state_log: list[dict] = []
-    neighbour_log: dict[tuple[int, int], tuple[int, ...]] = {}
-    samples: list[Sample] = []
-    trajectory = [world.positions.copy()]
+    # -- the event queue
 
-    queue: list[tuple[float, int, int, tuple]] = []
-    order = itertools.count()
-    timer_version = [0] * n
+    def push(self, t: float, priority: int, kind: str, robot: int = -1, payload: Any = None) -> None:
+        heapq.heappush(self._queue, Event(t, priority, next(self._order), kind, robot, payload))
 
-    def push(t: float, priority: int, item: tuple) -> None:
-        heapq.heappush(queue, (t, priority, next(order), item))
-
-    def schedule_timer(i: int, t_true: float, *, after_nothing: bool = False) -> None:
-        timer_version[i] += 1
-        local = clocks[i].local(t_true)
-        due = clocks[i].true_at(core.next_deadline(params[i], states[i], local))
+    def schedule_timer(self, i: int, t: float, *, after_nothing: bool = False) -> None:
+        """Robot i's next TDMA broadcast, by its clock; a previous timer of i is superseded."""
+        self._timer_version[i] += 1
+        due = self.clocks[i].true_at(core.next_deadline(self.params[i], self.states[i], self.clocks[i].local(t)))
         if after_nothing:  # a noisy reading said "not yet": try again a little later, never at the same t
-            due = max(due, t_true + 1e-4)
-        push(max(due, t_true), _TIMER, ("timer", i, timer_version[i]))
+            due = max(due, t + 1e-4)
+        self.push(max(due, t), TIMER, "timer", i, self._timer_version[i])
 
-    def send(t: float, msg: core.Outgoing) -> None:
-        if isinstance(msg, FloodMsg):
-            flood_log.append({"robot": msg.robot, "t": t, "stamp": msg.stamp, "seq": msg.seq, "modes": msg.modes})
-        elif isinstance(msg, RobotStateMsg):
-            state_log.append({"robot": msg.robot, "tick": msg.tick, "seq": msg.seq, "mode": msg.mode,
-                              "phase": msg.phase, "used": msg.used})
-        push(t, _DELIVER, ("msg", msg))
+    def run(self) -> RunResult:
+        s = self.scenario
+        for fault in s.faults.processes:
+            self.push(fault.at, TIMER, "process", fault.robot, (fault.kind, fault.duration))
+        for i in range(self.n):
+            self.schedule_timer(i, 0.0)
+        self.push(0.0, TICK, "tick", payload=0)
+        self.stamps.world("/control/start", StartMsg(start_unix_ns=LOCKSTEP_EPOCH_NS, speedup=1.0,
+                                                     run_id="lockstep"), 0.0)
+        self.stamps.world("/world/status", StatusMsg(status="running", t=0.0, start_unix_ns=LOCKSTEP_EPOCH_NS), 0.0)
+        handlers = {"timer": self.on_timer, "tick": self.on_tick_event, "send": self.on_send,
+                    "release": self.on_release, "process": self.on_process}
+        while self._queue and not self._done:
+            ev = heapq.heappop(self._queue)
+            handlers[ev.kind](ev)
+        self._finish()
+        self.stats["zeroed_commands"] = self.world.zeroed_commands
+        return RunResult(scenario=s, samples=self.samples, trajectory=np.array(self.trajectory), tours=self.tours,
+                         final_states=self.states, end_time=self.end_time, converged=self.converged,
+                         stats=self.stats)
 
-    def hand_over(t: float, j: int, msg: RobotStateMsg | FloodMsg) -> None:
-        if running[j] and world.alive[j] and msg.robot in states[j].neighbours:
-            states[j], verdict = core.on_message(params[j], states[j], msg)
-            stats[f"{msg.KIND}:{verdict}"] += 1
+    # -- handlers
 
-    def deliver(t: float, msg: core.Outgoing) -> None:
+    def on_timer(self, ev: Event) -> None:
+        i = ev.robot
+        if ev.payload != self._timer_version[i] or not self.running[i]:
+            return
+        self.states[i], out = core.on_timer(self.params[i], self.states[i], self.clocks[i].local(ev.t))
+        for msg in out:
+            self.send(ev.t, msg)
+        self.schedule_timer(i, ev.t, after_nothing=not out)
+
+    def on_tick_event(self, ev: Event) -> None:
+        t, tick, world = ev.t, ev.payload, self.world
+        if tick > 0:
+            world.advance()
+            self.trajectory.append(world.positions.copy())
+        for obs in world.observations():
+            i = obs.robot
+            if not self.running[i]:
+                continue
+            self.stamps.world(f"/world/obs/{i}", obs, t)
+            started = time.perf_counter()
+            self.states[i], out = core.on_observation(self.params[i], self.states[i], obs, self.clocks[i].local(t))
+            if self.step_times is not None:
+                self.step_times.append(time.perf_counter() - started)
+            for msg in out:
+                self.send(t, msg)
+        self.end_time = t
+        # states published this tick reach the world before it judges convergence
+        while self._queue and self._queue[0].t <= t and self._queue[0].priority == DELIVER:
+            nxt = heapq.heappop(self._queue)
+            (self.on_send if nxt.kind == "send" else self.on_release)(nxt)
+        done = tick >= self.ticks
+        if self.scenario.run.stop_on_convergence and world.converged():
+            self.converged = done = True
+        if tick % self.sample_every == 0 or done:
+            sample = world.sample(converged=self.converged)
+            self.samples.append(sample)
+            self.stamps.world("/world/truth", sample, t)
+            self._flush_decisions(t)
+        if self.on_tick is not None:
+            self.on_tick(world, self.states)
+        if done:
+            self._done = True
+            return
+        self.push((tick + 1) * self.dt, TICK, "tick", payload=tick + 1)
+
+    def send(self, t: float, msg: core.Outgoing) -> None:
+        self.stamps.robot(_topic(msg), msg, t)
+        if isinstance(msg, TourEvent):
+            self.tours[msg.robot] = list(msg.centres)
+        self.push(t, DELIVER, "send", payload=msg)
+
+    def on_send(self, ev: Event) -> None:
+        """A message reaches its receivers: the world, and the sender's current neighbours."""
+        t, msg, world = ev.t, ev.payload, self.world
         if isinstance(msg, CommandMsg):
-            if running[msg.robot]:
+            if self.running[msg.robot]:
                 world.on_command(msg, now=t)
-                stats["command"] += 1
+                self.stats["command"] += 1
             return
         if isinstance(msg, EventMsg):
-            events.append(RobotEvent(t=t, msg=msg))
             return
         if isinstance(msg, RobotStateMsg):
             world.on_state(msg)
         kind = "flood" if isinstance(msg, FloodMsg) else "state"
-        for j in range(n):
-            if not (running[j] and world.alive[j] and msg.robot in states[j].neighbours):
+        for j in range(self.n):
+            if not self._listening(j, msg):
                 continue
-            if not (faults.active and faults.applies_to(kind)):
-                hand_over(t, j, msg)
+            if self.faults is None or not self.faults[j].applies_to(kind):
+                self.hand_over(j, msg)
                 continue
-            decision = faults.decide(kind, msg.robot, j, msg.seq, t)
-            decisions.append({"t": t, "kind": kind, "sender": msg.robot, "receiver": j, "seq": msg.seq,
-                              "decision": decision.reason, "delays": list(decision.delays)})
-            for delay in decision.delays:
-                if radios is not None and kind == "flood" and t < scenario.faults.active_until:
-                    push(t + delay, _DELIVER, ("radio", j, msg))
-                elif delay > 0:
-                    push(t + delay, _DELIVER, ("late", j, msg))
-                else:
-                    hand_over(t, j, msg)
+            for now in self.faults[j].receive(kind, msg, t):
+                self.hand_over(j, now)
+            due = self.faults[j].next_due()
+            if due is not None:
+                self.push(due, DELIVER, "release", j)
 
-    def release_radio(t: float, j: int) -> None:
-        assert radios is not None
-        for sender, seq, msg, lost in radios[j].release(t):
-            if lost:
-                decisions.append({"t": t, "kind": "flood", "sender": sender, "receiver": j, "seq": seq,
-                                  "decision": "collision", "delays": []})
-            else:
-                hand_over(t, j, msg)
+    def on_release(self, ev: Event) -> None:
+        assert self.faults is not None
+        j = ev.robot
+        for msg in self.faults[j].release(ev.t):
+            self.hand_over(j, msg)
+        due = self.faults[j].next_due()
+        if due is not None and due > ev.t:
+            self.push(due, DELIVER, "release", j)
 
-    def dispatch(t: float, item: tuple) -> None:
-        """Message-like events: a send, a late delivery, a broadcast reaching a radio, a radio's window."""
-        what = item[0]
-        if what == "msg":
-            deliver(t, item[1])
-        elif what == "late":
-            hand_over(t, item[1], item[2])
-        elif what == "radio":
-            _, j, msg = item
-            radios[j].offer(msg.robot, msg.seq, t, msg)
-            push(t + scenario.faults.airtime, _DELIVER, ("release", j))
-        else:
-            release_radio(t, item[1])
+    def _listening(self, j: int, msg: Any) -> bool:
+        return self.running[j] and bool(self.world.alive[j]) and msg.robot in self.states[j].neighbours
 
-    for fault in scenario.faults.processes:
-        push(fault.at, _TIMER, ("process", fault.kind, fault.robot, fault.duration))
+    def hand_over(self, j: int, msg: RobotStateMsg | FloodMsg) -> None:
+        if self._listening(j, msg):
+            self.states[j], verdict = core.on_message(self.params[j], self.states[j], msg)
+            self.stats[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
 
-    ticks = int(round(scenario.run.duration / dt))
-    every = max(1, int(round((sample_interval or scenario.truth.metrics_interval) / dt)))
-    for i in range(n):
-        schedule_timer(i, 0.0)
-    push(0.0, _TICK, ("tick", 0))
-    converged = False
-    end_time = 0.0
-    while queue:
-        t, _, _, item = heapq.heappop(queue)
-        kind = item[0]
-        if kind == "timer":
-            _, i, version = item
-            if version != timer_version[i] or not running[i]:
-                continue
-            states[i], out = core.on_timer(params[i], states[i], clocks[i].local(t))
-            for msg in out:
-                send(t, msg)
-            schedule_timer(i, t, after_nothing=not out)
-        elif kind in ("msg", "late", "radio", "release"):
-            dispatch(t, item)
-        elif kind == "process":
-            _handle_process_fault(item, t, running, world, states, params, schedule_timer, push, process_events)
-        else:
-            tick = item[1]
-            if tick > 0:
-                world.advance()
-                trajectory.append(world.positions.copy())
-            for obs in world.observations():
-                i = obs.robot
-                if not running[i]:
-                    continue
-                neighbour_log[(i, obs.tick)] = obs.neighbours
-                started = time.perf_counter()
-                states[i], out = core.on_observation(params[i], states[i], obs, clocks[i].local(t))
-                if step_times is not None:
-                    step_times.append(time.perf_counter() - started)
-                for msg in out:
-                    send(t, msg)
-            end_time = t
-            # states published this tick reach the world before it judges convergence
-            while queue and queue[0][0] <= t and queue[0][1] == _DELIVER:
-                dispatch(t, heapq.heappop(queue)[3])
-            done = tick >= ticks
-            if scenario.run.stop_on_convergence and world.converged():
-                converged, done = True, True
-            if tick % every == 0 or done:
-                samples.append(world.sample())
-            if on_tick is not None:
-                on_tick(world, states)
-            if done:
-                break
-            push((tick + 1) * dt, _TICK, ("tick", tick + 1))
-    stats["zeroed_commands"] = world.zeroed_commands
-    return RunResult(scenario=scenario, samples=samples, trajectory=np.array(trajectory), events=events,
-                     final_states=states, end_time=end_time, converged=converged, stats=stats, faults=decisions,
-                     process_events=process_events, floods=flood_log, states=state_log, neighbours=neighbour_log)
-
-
-def _handle_process_fault(item: tuple, t: float, running: list[bool], world: WorldModel,
-                          states: list[core.RobotState], params: list[core.RobotParams], schedule_timer,
-                          push, log: list[dict]) -> None:
-    """Pause, crash, resume and restart, as the launcher does them to processes."""
-    _, what, i, duration = item
-    if what == "pause":
-        running[i] = False
-        log.append({"t": t, "robot": i, "event": "pause"})
-        if duration > LEASE_S:  # its session lapses: the world sees it gone, until it resumes
-            push(t + LEASE_S, _TIMER, ("process", "lapse", i, 0.0))
-        push(t + duration, _TIMER, ("process", "resume", i, 0.0))
-    elif what == "lapse":
-        if not running[i] and world.alive[i]:
+    def on_process(self, ev: Event) -> None:
+        """Pause, crash, resume and restart, as the launcher does them to processes."""
+        what, duration = ev.payload
+        t, i, world = ev.t, ev.robot, self.world
+        if what == "pause":
+            self.running[i] = False
+            self._process_fault("pause", i, t)
+            if duration > LEASE_S:  # its session lapses: the world sees it gone, until it resumes
+                self.push(t + LEASE_S, TIMER, "process", i, ("lapse", 0.0))
+            self.push(t + duration, TIMER, "process", i, ("resume", 0.0))
+        elif what == "lapse":
+            if not self.running[i] and world.alive[i]:
+                world.drop_robot(i)
+        elif what == "resume":
+            self.running[i] = True
+            if not world.alive[i]:
+                world.revive_robot(i)
+            self._process_fault("resume", i, t)
+            self.schedule_timer(i, t)
+        elif what == "crash":
+            self.running[i] = False
             world.drop_robot(i)
-    elif what == "resume":
-        running[i] = True
-        if not world.alive[i]:
+            self._process_fault("crash", i, t)
+            if duration > 0:
+                self.push(t + duration, TIMER, "process", i, ("restart", 0.0))
+        elif what == "restart":
+            self.states[i] = core.initial_state(self.params[i])
+            self.running[i] = True
             world.revive_robot(i)
-        log.append({"t": t, "robot": i, "event": "resume"})
-        schedule_timer(i, t)
-    elif what == "crash":
-        running[i] = False
-        world.drop_robot(i)
-        log.append({"t": t, "robot": i, "event": "crash"})
-        if duration > 0:
-            push(t + duration, _TIMER, ("process", "restart", i, 0.0))
-    elif what == "restart":
-        states[i] = core.initial_state(params[i])
-        running[i] = True
-        world.revive_robot(i)
-        log.append({"t": t, "robot": i, "event": "restart"})
-        schedule_timer(i, t)
+            self._process_fault("restart", i, t)
+            self.schedule_timer(i, t)
+
+    # -- the log
+
+    def _process_fault(self, kind: str, robot: int, t: float) -> None:
+        self.stamps.world("/faults/processes", ProcessFaultMsg(kind=kind, robot=robot, t=t), t)
+
+    def _flush_decisions(self, t: float) -> None:
+        if self.faults is None:
+            return
+        for j, layer in enumerate(self.faults):
+            batch = layer.drain()
+            if batch:
+                self.stamps.world(f"/faults/{j}", FaultBatch(receiver=j, decisions=tuple(batch)), t)
+
+    def _finish(self) -> None:
+        t = self.end_time
+        self._flush_decisions(t)
+        final = self.samples[-1] if self.samples else None
+        outcome = "converged" if self.converged else "time limit"
+        summary = WorldSummary(outcome=outcome, t=t, ticks=self.world.tick, missed_ticks=0, worst_lateness_s=0.0,
+                               zeroed_commands=self.world.zeroed_commands, received={},
+                               alive=int(self.world.alive.sum()),
+                               cost=None if final is None else final.cost,
+                               consensus=None if final is None else final.consensus)
+        self.stamps.world("/world/status", StatusMsg(status="done", t=t, reason=outcome, summary=summary), t)
+
+
+def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
+                 sample_interval: float | None = None, sink: LogSink | None = None,
+                 on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
+                 step_times: list[float] | None = None) -> RunResult:
+    """Run a scenario to its time limit or to convergence, with its clocks and faults.
+
+    ``sink`` receives every message as a log record; ``on_tick`` sees the world after each tick;
+    ``step_times``, if given, receives the duration in seconds of every robot control step.
+    """
+    return Lockstep(scenario, truth, clocks=clocks, sample_interval=sample_interval, sink=sink, on_tick=on_tick,
+                    step_times=step_times).run()
 
 
 def summary(result: RunResult, truth: Truth) -> dict[str, float]:
-    """The headline figures of a finished run."""
+    """The headline figures of a finished run (NaN where unknown)."""
     f = result.final
     alive = f.alive
+
+    def finite(values: np.ndarray, reduce) -> float:
+        v = values[alive]
+        v = v[np.isfinite(v)]
+        return float(reduce(v)) if v.size else math.nan
+
+    cost = math.nan if f.cost is None else f.cost
+    l2 = finite(f.errors.l2, np.mean)
     return {
         "end_time": result.end_time,
         "converged": float(result.converged),
-        "cost": f.cost,
-        "cost_ratio": f.cost / truth.kmeans_cost if truth.kmeans_cost > 0 else math.nan,
-        "l2": float(np.nanmean(f.errors["l2"][alive])),
-        "linf": float(np.nanmean(f.errors["linf"][alive])),
-        "l2_over_optimal": float(np.nanmean(f.errors["l2"][alive])) / truth.optimal.l2,
-        "max_centroid_error": float(np.nanmax(f.centroid_error[alive])),
-        "consensus": f.consensus,
-        "max_param_error": float(np.nanmax(f.param_error[alive])),
-        "bound": f.bound,
+        "cost": cost,
+        "cost_ratio": cost / truth.kmeans_cost if truth.kmeans_cost > 0 else math.nan,
+        "l2": l2,
+        "linf": finite(f.errors.linf, np.mean),
+        "l2_over_optimal": l2 / truth.optimal.l2,
+        "max_centroid_error": finite(f.centroid_error, np.max),
+        "consensus": math.nan if f.consensus is None else f.consensus,
+        "max_param_error": finite(f.param_error, np.max),
+        "bound": math.nan if f.bound is None else f.bound,
     }

@@ -8,14 +8,13 @@ observation per live robot. Both the lockstep runner and the world process drive
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from agents.core import PHASE_MODE
 from agents.estimator import trapezoid_weights
-from protocol.config import Scenario
-from protocol.messages import CommandMsg, Observation, RobotStateMsg
+from protocol.records import CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
+from protocol.scenario import Scenario
 from world.sim.topology import voronoi_graph
 from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
@@ -40,43 +39,6 @@ def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
         if region.contains(p[None, :], tol=0.0)[0]:
             out.append(p)
     return np.array(out)
-
-
-@dataclass
-class Sample:
-    """One ground-truth sample of the run (arrays are per robot, NaN where unknown)."""
-
-    t: float
-    tick: int
-    positions: np.ndarray  # (n, 2)
-    cost: float  # H under the true phi
-    cost_model: float  # H under K^T a, the one the Lyapunov function is exact for
-    lyapunov: float  # eq 18 with H under K^T a
-    centroid_error: np.ndarray  # (n,) |p_i - C_hat_i|
-    consensus: float  # max |a_i - a_j|
-    param_error: np.ndarray  # (n,) |a_hat_i - a|
-    bound: float  # right side of (17)
-    min_eig_sum: float  # min eig(sum Lambda_j)
-    errors: dict[str, np.ndarray]  # (n,) each: linf, l2, linf_opt, l2_opt
-    modes: np.ndarray  # (n,) int, -1 unknown
-    alive: np.ndarray  # (n,) bool
-
-    def as_dict(self) -> dict:
-        return {"t": self.t, "tick": self.tick, "positions": self.positions.tolist(),
-                "cost": _finite_or_none(self.cost), "cost_model": _finite_or_none(self.cost_model),
-                "lyapunov": _finite_or_none(self.lyapunov),
-                "centroid_error": _list(self.centroid_error), "consensus": _finite_or_none(self.consensus),
-                "param_error": _list(self.param_error), "bound": _finite_or_none(self.bound),
-                "min_eig_sum": self.min_eig_sum, "errors": {k: _list(v) for k, v in self.errors.items()},
-                "modes": self.modes.tolist(), "alive": self.alive.tolist()}
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _list(a: np.ndarray) -> list:
-    return [float(v) if math.isfinite(v) else None for v in a]
 
 
 class WorldModel:
@@ -214,7 +176,8 @@ class WorldModel:
             self.converged_since = self.t
         return self.t - self.converged_since >= c.hold - 1e-9
 
-    def sample(self, *, with_errors: bool = True) -> Sample:
+    def sample(self, *, converged: bool = False, missed_ticks: int = 0, with_errors: bool = True) -> TruthMsg:
+        """The ground truth now: true and modelled cost, Lyapunov function, each robot's errors, bound (17)."""
         truth, n = self.truth, self.n
         ids = np.flatnonzero(self.alive)
         pos = self.positions[ids]
@@ -244,11 +207,11 @@ class WorldModel:
             arr = lambda name: np.array([getattr(s, name) for s in states.values()])  # noqa: E731
             bound = theorem_bound(arr("lam_max"), arr("lam_min"), arr("beta_norm"), min_eig,
                                   phi_eps_max=self.phi_eps_max, lambda0=e.lambda0, a_max=e.a_max)
-        return Sample(t=self.t, tick=self.tick, positions=self.positions.copy(), cost=cost, cost_model=cost_model,
-                      lyapunov=lyapunov, centroid_error=centroid_error,
-                      consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
-                      param_error=param_error, bound=bound, min_eig_sum=min_eig, errors=errors, modes=modes,
-                      alive=self.alive.copy())
+        return TruthMsg(t=self.t, tick=self.tick, positions=self.positions.copy(), cost=cost, cost_model=cost_model,
+                        lyapunov=lyapunov, centroid_error=centroid_error,
+                        consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
+                        param_error=param_error, bound=bound, min_eig_sum=min_eig, errors=ErrorSet(**errors),
+                        modes=modes, alive=self.alive.copy(), converged=converged, missed_ticks=missed_ticks)
 
     @property
     def phi_eps_max(self) -> float:
@@ -257,10 +220,13 @@ class WorldModel:
 
 
 def _spread(vectors: list[np.ndarray]) -> float:
-    """max_ij |a_i - a_j|."""
+    """max_ij |a_i - a_j| (NaN if any entry is not finite: an unknown spread never counts as small)."""
     if len(vectors) < 2:
         return 0.0
     a = np.array(vectors)
+    if not np.isfinite(a).all():
+        return math.nan
     sq = (a**2).sum(axis=1)
     d2 = sq[:, None] + sq[None, :] - 2 * a @ a.T
-    return float(np.sqrt(max(0.0, d2.max())))
+    worst = float(d2.max())
+    return math.sqrt(worst) if worst > 0.0 else 0.0

@@ -10,7 +10,8 @@ import dataclasses
 
 import numpy as np
 
-from protocol.config import PartitionConfig, Scenario, replace_in, scenario_to_dict, scenario_from_dict
+from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
+from protocol.scenario import PartitionConfig, Scenario
 from world.sim.model import initial_positions
 from world.sim.topology import voronoi_graph
 from world.sim.truth import Truth

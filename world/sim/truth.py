@@ -22,7 +22,8 @@ from scipy.spatial import cKDTree
 from agents.basis import GaussianBasis
 from agents.core import Geometry, make_geometry
 from agents.geometry import Region
-from protocol.config import Scenario
+from protocol.records import BasisInfo, GridF64, RunContext
+from protocol.scenario import Scenario
 from world.sim.fields import Field, build_field
 
 log = logging.getLogger(__name__)
@@ -290,3 +291,14 @@ def theorem_bound(lam_max: np.ndarray, lam_min: np.ndarray, beta_norm: np.ndarra
     """Right side of (17) from each robot's |Lambda^1/2|^2, lambda_min and |Lambda^-1/2 beta| (n,)."""
     numer = np.sum(2.0 * np.sqrt(lam_max) * (beta_norm * phi_eps_max + lambda0 * a_max / np.sqrt(lam_min)))
     return float(numer / min_eig_sum) if min_eig_sum > 0 else math.inf
+
+
+def run_context(truth: Truth) -> RunContext:
+    """What a run's log attaches: the true field and the optimal reconstruction on the integration grid,
+    and the basis with the LP's figures."""
+    g = truth.geometry
+    basis = BasisInfo(cx=g.basis.cx, cy=g.basis.cy, sigma=g.basis.sigma, scale=g.basis.scale, grid_x=g.grid.xs,
+                      grid_y=g.grid.ys, region=g.region.vertices, a_optimal=truth.optimal.a,
+                      phi_eps_max=truth.optimal.phi_eps_max, optimal_l2=truth.optimal.l2,
+                      kmeans_cost=truth.kmeans_cost if math.isfinite(truth.kmeans_cost) else None)
+    return RunContext(basis=basis, phi=GridF64.of(truth.phi_grid), phi_optimal=GridF64.of(truth.model_grid))

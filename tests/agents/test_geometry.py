@@ -7,14 +7,20 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given
 from hypothesis import strategies as st
-from shapely.geometry import Polygon
+from shapely.geometry import MultiPoint, Polygon
 
 from agents.basis import make_basis
-from agents.geometry import (BOUNDARY, estimated_moments, field_moments, make_grid, make_region, polygon_area,
-                             voronoi_cell)
-from world.sim.topology import voronoi_graph
+from agents.geometry import (
+    BOUNDARY,
+    estimated_moments,
+    field_moments,
+    make_grid,
+    make_region,
+    polygon_area,
+    voronoi_cell,
+)
 
 UNIT = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 HEXAGON = make_region([(math.cos(a) + 1, math.sin(a) + 1) for a in np.linspace(0, 2 * math.pi, 7)[:-1]])
@@ -30,7 +36,6 @@ def all_cells(region, pts):
     return [voronoi_cell(region, pts[i], {j: pts[j] for j in range(len(pts)) if j != i}) for i in range(len(pts))]
 
 
-@settings(max_examples=150, deadline=None)
 @given(positions())
 def test_cells_tile_the_square(pts):
     cells = all_cells(UNIT, pts)
@@ -43,7 +48,6 @@ def test_cells_tile_the_square(pts):
             assert shapely.intersection(polys[i], polys[j], grid_size=1e-9).area < 1e-9
 
 
-@settings(max_examples=100, deadline=None)
 @given(positions())
 def test_each_cell_holds_its_robot_and_the_points_nearest_it(pts):
     rng = np.random.default_rng(len(pts))
@@ -55,39 +59,38 @@ def test_each_cell_holds_its_robot_and_the_points_nearest_it(pts):
         assert np.all(nearest[inside] == i)
 
 
-@settings(max_examples=100, deadline=None)
+def shapely_cells(region, pts) -> list[Polygon]:
+    """The oracle: GEOS's Voronoi diagram of the points, each cell clipped to Q, in the points' order."""
+    q = Polygon(region.vertices)
+    return [cell.intersection(q) for cell in shapely.voronoi_polygons(MultiPoint(pts), extend_to=q, ordered=True).geoms]
+
+
 @given(positions(n_min=3))
+@example(np.array([(3, 1), (97, 1), (704, 250), (1, 926), (379, 0), (659, 160), (803, 0)]) / 1000.0)
+@example(np.array([(85, 37), (148, 72), (243, 0), (0, 426), (257, 61), (12, 181), (150, 1)]) / 1000.0)
 def test_shared_edges_are_symmetric_and_match_shapely(pts):
+    """Each cell against GEOS's Voronoi cell clipped to Q; each shared edge against the two GEOS cells'
+    common boundary (an intersection of polygons whose shared vertices are the same floats)."""
     cells = all_cells(UNIT, pts)
-    polys = [Polygon(c.vertices) for c in cells]
+    oracle = shapely_cells(UNIT, pts)
     lengths = [c.edge_lengths() for c in cells]
     for i in range(len(pts)):
+        mine = Polygon(cells[i].vertices)  # (GEOS's overlay is not robust to 1-ulp differences: compare by distance)
+        assert shapely.hausdorff_distance(mine, oracle[i]) < 1e-9 and mine.area == pytest.approx(oracle[i].area,
+                                                                                                   abs=1e-12)
         for j, l_ij in lengths[i].items():
             assert lengths[j].get(i, 0.0) == pytest.approx(l_ij, abs=1e-9)
-            shared = shapely.intersection(polys[i].boundary, polys[j].boundary, grid_size=1e-12)
-            assert shared.length == pytest.approx(l_ij, abs=1e-7)
+            assert oracle[i].intersection(oracle[j]).length == pytest.approx(l_ij, abs=1e-9)
         boundary = sum(math.dist(cells[i].vertices[k], cells[i].vertices[(k + 1) % len(cells[i].vertices)])
                        for k, lab in enumerate(cells[i].labels) if lab == BOUNDARY)
-        assert boundary + sum(lengths[i].values()) == pytest.approx(polys[i].length, abs=1e-9)
+        assert boundary + sum(lengths[i].values()) == pytest.approx(Polygon(cells[i].vertices).length, abs=1e-9)
 
 
-@settings(max_examples=60, deadline=None)
 @given(positions(n_min=2, n_max=12))
 def test_cells_in_a_hexagon_tile_it(pts):
     pts = 0.4 + 1.2 * pts  # inside the hexagon of radius 1 about (1, 1)
     cells = all_cells(HEXAGON, pts)
     assert sum(c.area for c in cells) == pytest.approx(HEXAGON.area, abs=1e-9)
-
-
-@settings(max_examples=60, deadline=None)
-@given(positions(n_min=4, n_max=25))
-def test_world_graph_is_the_shared_edge_graph(pts):
-    neighbours, cells = voronoi_graph(UNIT, pts)
-    for i, cell in enumerate(cells):
-        expected = {j for j, length in cell.edge_lengths().items() if length > 1e-9}
-        assert set(neighbours[i]) == expected
-        for j in neighbours[i]:
-            assert i in neighbours[j]
 
 
 def test_coincident_robots_do_not_break_the_cell():

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from agents import estimator as est
@@ -156,7 +156,6 @@ def test_consensus_term_sums_to_zero_over_the_network():
 # ----------------------------------------------------------------------------- eqs 10-11
 
 
-@settings(max_examples=200, deadline=None)
 @given(seed=st.integers(0, 10_000), duration=st.floats(1e-3, 2.0), zeta=st.floats(0, 50),
        gamma=st.floats(0, 50))
 def test_projection_never_leaves_the_bounds(seed, duration, zeta, gamma):

@@ -10,7 +10,7 @@ from conftest import small_scenario
 
 from agents.core import make_geometry
 from world.sim.fields import build_field
-from world.sim.truth import (coverage_cost, sample_points, solve_linf_lp, theorem_bound, weighted_kmeans)
+from world.sim.truth import coverage_cost, sample_points, solve_linf_lp, theorem_bound, weighted_kmeans
 
 
 @pytest.fixture(scope="module")

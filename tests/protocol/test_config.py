@@ -11,7 +11,7 @@ import pytest
 from protocol.config import load_scenario, replace_in, scenario_to_toml
 from protocol.errors import ConfigError
 
-DEFAULT_FILE = Path(__file__).resolve().parents[1] / "world" / "scenarios" / "default.toml"
+DEFAULT_FILE = Path(__file__).resolve().parents[2] / "world" / "scenarios" / "default.toml"
 
 
 def test_the_shipped_default_file_documents_exactly_the_defaults():
@@ -42,7 +42,7 @@ def test_overrides_parse_as_toml_or_as_bare_strings():
     ("robots.cout=3", "robots.cout: expected one of the keys count, initial, positions, got an unknown key"),
     ("nothing.here=1", "nothing: expected one of the keys"),
     ("run.algorithm=greedy", "run.algorithm: expected one of 'robust', 'standard', 'clairvoyant', got 'greedy'"),
-    ("run.dt=0", "run.dt: expected a value above 0, got 0.0"),
+    ("run.dt=0", "run.dt: expected a value above 0, got 0"),
     ("run.dt=nan", "run.dt: expected a finite number, got nan"),
     ("run.seed=-1", "run.seed: expected a value at least 0, got -1"),
     ("run=3", "run: expected a table, got 3"),
@@ -57,7 +57,7 @@ def test_overrides_parse_as_toml_or_as_bare_strings():
     ("robots.initial=positions", "robots.positions: expected 10 positions (robots.count), got 0"),
     ("field.kind=raster", "field.path: expected a file path when field.kind = 'raster', got ''"),
     ("field.lamps=[]", "field.lamps: expected at least one lamp, got []"),
-    ("field.lamps=[{position=[0.1,0.2],power=-1}]", "field.lamps[0].power: expected a value above 0, got -1.0"),
+    ("field.lamps=[{position=[0.1,0.2],power=-1}]", "field.lamps[0].power: expected a value above 0, got -1"),
     ("field.lamps=[{position=[0.1,0.2],colour=1}]", "field.lamps[0].colour: expected one of the keys"),
     ("field.select=['condition']", "field.select[0]: expected 'column=value', got 'condition'"),
     ("field.extent=[1,0,0,1]", "field.extent: expected empty or (xmin, xmax, ymin, ymax) with min < max"),

@@ -6,14 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from conftest import small_scenario
 
 from protocol.clock import ClockModel, clock_models
 from protocol.config import load_scenario
-from protocol.faults import CollisionWindow, FaultModel, gilbert_rates, network_fault_end, unit
-from world.sim.lockstep import run_lockstep
-from world.sim.resolve import articulation_points, partition_members
-from world.sim.truth import compute_truth
+from protocol.faults import CollisionWindow, FaultModel, ReceiverFaults, gilbert_rates, network_fault_end, unit
 
 
 def model(*overrides: str, seed: int = 0) -> FaultModel:
@@ -105,18 +101,6 @@ def test_partitions_cut_members_off_during_their_window():
     assert not m.decide("flood", 2, 0, 0, 3.0).lost and not m.decide("flood", 2, 0, 0, 0.5).lost
 
 
-def test_partition_members_come_from_the_start_graph():
-    from protocol.config import PartitionConfig
-    path_graph = [(1,), (0, 2), (1, 3), (2,)]
-    pts = np.array([[0.1, 0.5], [0.3, 0.5], [0.6, 0.5], [0.9, 0.5]])
-    assert articulation_points(path_graph) == [1, 2]
-    assert partition_members(PartitionConfig(kind="cut-vertex"), pts, path_graph) == (1,)
-    assert partition_members(PartitionConfig(kind="bisection"), pts, path_graph) == (0, 1)
-    assert partition_members(PartitionConfig(kind="isolate", robot=3), pts, path_graph) == (3,)
-    triangle = [(1, 2), (0, 2), (0, 1)]
-    assert articulation_points(triangle) == []
-
-
 def test_collisions_lose_both_broadcasts_within_the_airtime_only():
     radio = CollisionWindow(0.01)
     radio.offer(1, 0, 1.000, "a")
@@ -139,20 +123,51 @@ def test_clock_models_follow_the_configuration():
     for m in models:
         for t in (0.0, 3.3, 7.7):
             assert m.true_at(m.base(t)) == pytest.approx(t, abs=1e-9)
-    assert clock_models(load_scenario(None, ["robots.count=2", "clocks.offsets=[0.5, 0.25]"]).clocks, 2, 0)[1].offset == 0.25
+    clocks = load_scenario(None, ["robots.count=2", "clocks.offsets=[0.5, 0.25]"]).clocks
+    assert clock_models(clocks, 2, 0)[1].offset == 0.25
     noisy = ClockModel(jitter=0.001, seed=4)
     reads = np.array([noisy.local(k * 0.01) - k * 0.01 for k in range(5000)])
     assert abs(reads.std() - 0.001) < 0.0001 and noisy.local(1.0) == noisy.local(1.0)
 
 
-def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
-    s = small_scenario("faults.loss=gilbert", "faults.loss_rate=0.3", "faults.burst_length=3",
-                       "faults.delay=uniform", "faults.delay_mean=0.02", "faults.delay_jitter=0.01",
-                       "faults.scope=robots", "clocks.offset_max=0.02", "run.duration=15")
-    truth = compute_truth(s)
-    a, b = run_lockstep(s, truth), run_lockstep(s, truth)
-    assert a.faults == b.faults and np.array_equal(a.trajectory, b.trajectory)
-    kinds = {d["kind"] for d in a.faults}
-    assert kinds == {"flood", "state"}
-    lost = np.mean([d["decision"] == "burst-loss" for d in a.faults])
-    assert 0.2 < lost < 0.4
+class _Msg:
+    def __init__(self, robot: int, seq: int) -> None:
+        self.robot, self.seq = robot, seq
+
+    def __repr__(self) -> str:
+        return f"{self.robot}:{self.seq}"
+
+
+def test_the_receiver_layer_delivers_now_holds_late_copies_and_logs_every_decision():
+    faults = load_scenario(None, ["faults.delay=constant", "faults.delay_mean=0.1", "faults.scope=robots"]).faults
+    layer = ReceiverFaults(FaultModel(faults, seed=1), receiver=0)
+    assert layer.receive("state", _Msg(1, 0), t=1.0) == []  # delayed: nothing now
+    assert layer.next_due() == pytest.approx(1.1)
+    assert layer.release(1.05) == []
+    late = layer.release(1.1)
+    assert [(m.robot, m.seq) for m in late] == [(1, 0)] and layer.next_due() is None
+    decisions = layer.drain()
+    assert [(d.sender, d.receiver, d.seq, d.reason, d.delays) for d in decisions] == [(1, 0, 0, "delay", (0.1,))]
+    assert layer.drain() == []
+
+
+def test_the_receiver_layer_passes_what_is_out_of_its_scope():
+    layer = ReceiverFaults(FaultModel(load_scenario(None, ["faults.loss=bernoulli", "faults.loss_rate=1"]).faults,
+                                      seed=0), receiver=2)
+    assert not layer.applies_to("state") and layer.applies_to("flood")
+    assert layer.receive("flood", _Msg(1, 0), t=0.0) == []  # lost
+    assert layer.drain()[0].lost
+
+
+def test_the_receiver_layer_radio_loses_colliding_broadcasts_and_says_so():
+    faults = load_scenario(None, ["faults.airtime=0.01"]).faults
+    layer = ReceiverFaults(FaultModel(faults, seed=0), receiver=0)
+    assert layer.receive("flood", _Msg(1, 0), t=1.0) == []  # on the air first
+    assert layer.receive("flood", _Msg(2, 0), t=1.005) == []
+    assert layer.receive("flood", _Msg(3, 0), t=2.0) == []
+    out = []
+    while layer.next_due() is not None:
+        out += layer.release(layer.next_due())
+    assert [(m.robot, m.seq) for m in out] == [(3, 0)]  # 1 and 2 collided, 3 was alone
+    reasons = [(d.sender, d.reason) for d in layer.drain()]
+    assert reasons.count((1, "collision")) == 1 and reasons.count((2, "collision")) == 1

@@ -7,24 +7,31 @@ import shutil
 import numpy as np
 import pytest
 from matplotlib.image import imread
-from test_logs import START_NS, LogBuilder, chunk_indexes, copy_log
+from test_runlog import START_NS, SYNTHETIC, LogBuilder, _truth, chunk_indexes, copy_log
 
+from protocol.records import FaultBatch, FaultDecision, ProcessFaultMsg, StatusMsg
 from world import cli
+from world.analysis.plots import (
+    FIGURES,
+    _filled,
+    clock_offsets,
+    fault_periods,
+    flood_latency,
+    link_losses,
+    plot_all,
+    sender_losses,
+)
 from world.analysis.runlog import read_run
-from world.analysis.plots import (FIGURES, _filled, clock_offsets, fault_periods, flood_latencies, link_losses, plot_all,
-                         sender_losses)
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def alone(real_run, tmp_path_factory):
-    """The real run's .mcap copied alone into a fresh folder: nothing of the run is reachable beside it."""
-    code, _logs, _pids, mcap, output = real_run
-    assert mcap.is_file(), f"the real run wrote no log (exit {code}):\n{output[-2000:]}"
+def alone(lockstep_log, tmp_path_factory):
+    """A run's .mcap copied alone into a fresh folder: nothing of the run is reachable beside it."""
     folder = tmp_path_factory.mktemp("alone")
     path = folder / "run.mcap"
-    shutil.copyfile(mcap, path)
+    shutil.copyfile(lockstep_log, path)
     return path
 
 
@@ -68,8 +75,8 @@ def test_a_truncated_log_still_plots_and_says_so(alone, tmp_path, capsys):
 
 
 def test_figures_without_their_data_are_skipped_with_the_reason(tmp_path):
-    b = LogBuilder(tmp_path / "bare.mcap")
-    b.publish("world/status", {"status": "waiting", "t": 0.0}, t=0.0)
+    b = LogBuilder(tmp_path / "bare.mcap", with_context=False)
+    b.add("/world/status", StatusMsg(status="waiting", t=0.0), t=0.0)
     done = {p.name: p for p in plot_all(read_run(b.close()), tmp_path / "out")}
     assert set(done) == set(FIGURES)
     assert done["fig3_weighting_functions"].skipped == "no basis.json attachment (region and grid)"
@@ -83,10 +90,9 @@ def test_figures_without_their_data_are_skipped_with_the_reason(tmp_path):
 
 
 def test_cost_without_a_k_means_reference_says_so(tmp_path):
-    b = LogBuilder(tmp_path / "nok.mcap")
+    b = LogBuilder(tmp_path / "nok.mcap", with_context=False)
     for k in range(10):
-        b.publish("world/truth", {"t": 0.5 * k, "tick": 10 * k, "cost": 1.0 / (k + 1), "consensus": 0.1 / (k + 1)},
-                  t=0.5 * k)
+        b.add("/world/truth", _truth(3, 0.5 * k, 1.0 / (k + 1), consensus=0.1 / (k + 1)), t=0.5 * k)
     run = read_run(b.close())
     assert run.kmeans_cost is None
     done = {p.name: p for p in plot_all(run, tmp_path / "out")}
@@ -98,7 +104,7 @@ def test_cost_without_a_k_means_reference_says_so(tmp_path):
 
 def test_flood_latencies_are_within_n_T(alone):
     run = read_run(alone)
-    fl = flood_latencies(run)
+    fl = flood_latency(run)
     assert sorted(fl.latencies) == list(range(run.n))
     dt = run.scenario.run.dt
     assert fl.n_T == pytest.approx(run.n * run.scenario.control.tdma_period)
@@ -109,27 +115,28 @@ def test_flood_latencies_are_within_n_T(alone):
     assert fl.last_explore == max(explore)
 
 
-def test_clock_offsets_are_small_without_clock_faults(alone):
-    run = read_run(alone)
+@pytest.mark.processes
+def test_clock_offsets_are_small_without_clock_faults(real_run):
+    run = read_run(real_run[3])
     for i in range(run.n):
         t, offset = clock_offsets(run, i)
-        assert t.shape == offset.shape == (len(run.topic(f"/robot/{i}/state")),)
+        assert t.shape == offset.shape == (run.channels[f"/robot/{i}/state"].count,)
         assert np.all(np.diff(t) >= 0)
         late = offset[t > 1.0]  # once running, a state is received within a tick or two of its stamp
         assert np.median(np.abs(late)) < 0.25
 
 
 def test_configured_and_measured_loss_per_link(tmp_path):
-    b = LogBuilder(tmp_path / "loss.mcap", overrides=("robots.count=3", "basis.per_side=3", "faults.loss=bernoulli",
-                                                      "faults.loss_rate=0.2", "faults.scope=flood",
-                                                      "faults.active_until=10.0"))
-    flood = [[0.1 * k, "flood", 0, k, "loss" if k % 5 == 0 else "deliver", [] if k % 5 == 0 else [0.0]]
-             for k in range(50)]
-    states = [[0.1 * k, "state", 0, k, "deliver", [0.0]] for k in range(50)]  # out of scope: not counted
-    late = [[11.0 + k, "flood", 0, 100 + k, "deliver", [0.0]] for k in range(5)]  # after active_until
-    b.publish("faults/1", {"receiver": 1, "decisions": flood + states + late}, t=5.0)
-    b.publish("faults/2", {"receiver": 2, "decisions": [[1.0, "flood", 1, 0, "partition", []],
-                                                        [1.1, "flood", 1, 1, "deliver", [0.0]]]}, t=5.0)
+    b = LogBuilder(tmp_path / "loss.mcap", overrides=(*SYNTHETIC, "faults.loss=bernoulli", "faults.loss_rate=0.2",
+                                                      "faults.scope=flood", "faults.active_until=10.0"))
+    flood = [FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 5 == 0 else "deliver",
+                           () if k % 5 == 0 else (0.0,)) for k in range(50)]
+    states = [FaultDecision(0.1 * k, "state", 0, 1, k, "deliver", (0.0,)) for k in range(50)]  # out of scope
+    late = [FaultDecision(11.0 + k, "flood", 0, 1, 100 + k, "deliver", (0.0,)) for k in range(5)]  # after the end
+    b.add("/faults/1", FaultBatch(receiver=1, decisions=tuple(flood + states + late)), t=5.0)
+    b.add("/faults/2", FaultBatch(receiver=2, decisions=(FaultDecision(1.0, "flood", 1, 2, 0, "partition", ()),
+                                                         FaultDecision(1.1, "flood", 1, 2, 1, "deliver", (0.0,)))),
+          t=5.0)
     links = {(x.sender, x.receiver): x for x in link_losses(read_run(b.close()))}
     assert set(links) == {(0, 1), (1, 2)}
     assert links[(0, 1)].decisions == 50 and links[(0, 1)].measured == pytest.approx(0.2)
@@ -141,20 +148,17 @@ def test_sender_losses_come_from_sequence_gaps(alone):
     run = read_run(alone)
     losses = sender_losses(run)
     assert set(losses) == {f"robot {i}" for i in range(run.n)} | {"world"}
-    assert sum(received for _missing, received in losses.values()) == len(run.records)
-    assert sum(missing for missing, _received in losses.values()) == run.recorder_summary["total_gaps"]
+    assert sum(received for _missing, received in losses.values()) == run.records
+    assert sum(missing for missing, _received in losses.values()) == run.recorder_summary.sequences.total_gaps
 
 
 def test_fault_periods_pair_pauses_with_resumes(tmp_path):
-    b = LogBuilder(tmp_path / "p.mcap")
-    b.publish("faults/processes", {"kind": "pause", "robot": 1, "t": 2.0}, t=2.0)
-    b.publish("faults/processes", {"kind": "resume", "robot": 1, "t": 3.5}, t=3.5)
-    b.publish("faults/processes", {"kind": "crash", "robot": 2, "t": 4.0}, t=4.0)
-    b.publish("faults/processes", {"kind": "crash", "robot": 0, "t": 1.0}, t=1.0)
-    b.publish("faults/processes", {"kind": "restart", "robot": 0, "t": 2.5}, t=2.5)
+    b = LogBuilder(tmp_path / "p.mcap", with_context=False)
+    for kind, robot, t in (("pause", 1, 2.0), ("resume", 1, 3.5), ("crash", 2, 4.0), ("crash", 0, 1.0),
+                           ("restart", 0, 2.5)):
+        b.add("/faults/processes", ProcessFaultMsg(kind=kind, robot=robot, t=t), t=t)
     for k in range(12):
-        b.publish("world/truth", {"t": 0.5 * k, "tick": 10 * k, "cost": 1.0,
-                                  "alive": [not 2 <= k < 5, True, k < 8]}, t=0.5 * k)
+        b.add("/world/truth", _truth(3, 0.5 * k, 1.0, alive=[not 2 <= k < 5, True, k < 8]), t=0.5 * k)
     periods = fault_periods(read_run(b.close()))
     assert periods[0] == [(1.0, 2.5, "crashed"), (1.0, 2.5, "dead")]  # back after its restart
     assert periods[1] == [(2.0, 3.5, "paused")]
@@ -171,7 +175,7 @@ def test_gaps_in_a_trajectory_hold_the_last_position():
 
 
 def test_run_time_uses_the_start_message(tmp_path):
-    b = LogBuilder(tmp_path / "t.mcap")
+    b = LogBuilder(tmp_path / "t.mcap", with_context=False)
     run = read_run(b.close())
     assert run.start_unix_ns == START_NS
     assert run.run_time(START_NS + 2_500_000_000) == pytest.approx(2.5)

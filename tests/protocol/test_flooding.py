@@ -6,11 +6,19 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
-from protocol.flooding import (Mode, broadcast_due, current_slot, initial_flood, mark_broadcast, merge,
-                               next_broadcast_time, set_own_mode)
+from protocol.flooding import (
+    Mode,
+    broadcast_due,
+    current_slot,
+    initial_flood,
+    mark_broadcast,
+    merge,
+    next_broadcast_time,
+    set_own_mode,
+)
 
 
 def test_merge_is_elementwise_max_and_modes_only_move_forward():
@@ -22,7 +30,6 @@ def test_merge_is_elementwise_max_and_modes_only_move_forward():
     assert set_own_mode(s, Mode.COVER).modes == (2, 0, 2)
 
 
-@settings(max_examples=500, deadline=None)
 @given(n=st.integers(1, 80), robot_frac=st.floats(0, 0.999), period=st.sampled_from([0.05, 0.3, 0.4, 0.5, 1 / 3, 2.0]),
        offset=st.sampled_from([0.0, 0.25, 0.5, 0.9]),
        last=st.integers(-1, 40), now=st.floats(0, 30))
@@ -91,12 +98,11 @@ def graph_diameter(adj: list[set[int]]) -> int:
     return best
 
 
-@settings(max_examples=150, deadline=None)
 @given(n=st.integers(2, 25), seed=st.integers(0, 10_000))
 def test_all_explore_is_reached_within_the_diameter_bound(n, seed):
     """After the last robot switches, every robot holds all-explore within D periods (D = diameter <= n-1)."""
-    from world.sim.topology import voronoi_graph
     from agents.geometry import make_region
+    from world.sim.topology import voronoi_graph
 
     rng = np.random.default_rng(seed)
     pts = rng.uniform(0, 1, (n, 2))

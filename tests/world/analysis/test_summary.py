@@ -5,15 +5,18 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import types
 from collections import Counter
-from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
-from test_logs import LogBuilder, chunk_indexes, copy_log, library_counts, stream_count
+from test_runlog import SYNTHETIC, LogBuilder, _truth, chunk_indexes, copy_log, library_counts, stream_count
 
-from world.analysis.summary import Summary, bench_inspect, render, summarize
+from protocol.records import FaultBatch, FaultDecision, FloodMsg, ProcessFaultMsg
+from world.analysis import summary as summary_module
+from world.analysis.checkers import Verdict
 from world.analysis.runlog import read_run
+from world.analysis.summary import Summary, render, summarize
+from world.experiments.bench import bench_inspect
 
 
 def rac(*args: str) -> subprocess.CompletedProcess:
@@ -21,10 +24,8 @@ def rac(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def clean(real_run):
-    code, _logs, _pids, mcap, output = real_run
-    assert mcap.is_file(), f"the real run wrote no log (exit {code}):\n{output[-2000:]}"
-    return mcap
+def clean(lockstep_log):
+    return lockstep_log
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +52,8 @@ def test_channel_counts_and_bytes_equal_a_direct_count_of_the_file(clean):
     assert 10 < span < 120
     for c in s.channels:
         assert c["rate_hz"] == pytest.approx(c["count"] / span)
-    # the recorder's own counts agree as well
-    assert read_run(clean).recorder_summary["per_topic"] == dict(counts)
+    # the writer's own counts agree as well
+    assert read_run(clean).recorder_summary.per_topic == dict(counts)
 
 
 def test_the_json_form_is_the_summary(clean):
@@ -75,13 +76,13 @@ def test_the_text_fits_a_terminal_and_says_what_happened(clean):
     run = read_run(clean)
     n = run.scenario.robots.count
     assert f"scenario 'default', seed 0: {n} robots" in text
-    assert f"outcome: {run.final_status()['reason']}" in text
+    assert f"outcome: {run.final_status.reason}" in text
     assert "damage: intact" in text
     assert f"robots ({n}), final modes: " + "  ".join(f"{i} cover" for i in range(n)) in text
     for i in range(n):
         assert any(line.startswith(f"  robot {i:>2}    0.00 partition") and line.endswith("cover") for line in lines)
     total = next(line for line in lines if line.strip().startswith("total"))
-    assert total.split()[1:3] == [str(len(run.topics)), str(len(run.records))]
+    assert total.split()[1:3] == [str(len(run.topics)), str(run.records)]
     assert "sequence gaps (recorder summary; the records agree)" in text
     assert "faults: no fault injection (configured: none)" in text
     assert "final metrics (last truth sample" in text
@@ -99,12 +100,12 @@ def test_robot_timelines_are_the_phase_changes(clean):
 def test_final_metrics_are_the_last_truth_sample(clean):
     run = read_run(clean)
     m = summarize(run).metrics
-    last = run.json("/world/truth")[-1]
-    assert m["t"] == last["t"] and m["cost"] == last["cost"] and m["consensus"] == last["consensus"]
-    assert m["max_centroid_error"] == max(last["centroid_error"])
-    assert m["bound"] == last["bound"]
+    last = run.last_truth
+    assert m["t"] == last.t and m["cost"] == last.cost and m["consensus"] == last.consensus
+    assert m["max_centroid_error"] == float(np.max(last.centroid_error))
+    assert m["bound"] == last.bound
     assert m["kmeans_cost"] is not None
-    assert m["cost_over_kmeans"] == pytest.approx(run.final_status()["summary"]["cost_ratio"])
+    assert m["cost_over_kmeans"] == pytest.approx(last.cost / run.kmeans_cost)
 
 
 # ----------------------------------------------------------------------------- damaged logs
@@ -169,13 +170,13 @@ def test_bad_input_is_one_error_line_and_status_2(tmp_path, kind):
 
 
 def test_drops_are_counted_per_link_and_fault_kind(tmp_path):
-    b = LogBuilder(tmp_path / "faults.mcap", overrides=("robots.count=3", "basis.per_side=3",
-                                                        "faults.loss=bernoulli", "faults.loss_rate=0.25"))
-    decisions = [[0.1 * k, "flood", 0, k, "loss" if k % 4 == 0 else "deliver", [] if k % 4 == 0 else [0.0]]
-                 for k in range(40)]
-    decisions += [[5.0, "flood", 2, 0, "partition", []], [5.1, "flood", 2, 1, "collision", []]]
-    b.publish("faults/1", {"receiver": 1, "decisions": decisions}, t=5.0)
-    b.publish("faults/processes", {"kind": "crash", "robot": 2, "t": 6.0, "pid": 1}, t=6.0)
+    b = LogBuilder(tmp_path / "faults.mcap", overrides=(*SYNTHETIC, "faults.loss=bernoulli", "faults.loss_rate=0.25"))
+    decisions = [FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 4 == 0 else "deliver",
+                               () if k % 4 == 0 else (0.0,)) for k in range(40)]
+    decisions += [FaultDecision(5.0, "flood", 2, 1, 0, "partition", ()),
+                  FaultDecision(5.1, "flood", 2, 1, 1, "collision", ())]
+    b.add("/faults/1", FaultBatch(receiver=1, decisions=tuple(decisions)), t=5.0)
+    b.add("/faults/processes", ProcessFaultMsg(kind="crash", robot=2, t=6.0, pid=1), t=6.0)
     s = summarize(read_run(b.close()))
     f = s.faults
     assert f["injected"] and f["configured"] == "network (flood traffic): bernoulli loss 0.25"
@@ -194,40 +195,32 @@ def test_drops_are_counted_per_link_and_fault_kind(tmp_path):
 def test_gaps_are_recomputed_per_sender_when_the_recorder_never_finished(tmp_path):
     b = LogBuilder(tmp_path / "gaps.mcap")
     for seq in (0, 1, 2, 5, 6, 9):  # 3, 4, 7 and 8 never arrived
-        b.publish("robot/1/state", {"robot": 1, "seq": seq}, t=0.1 * seq, seq=seq)
-    b.publish("robot/1/flood", {"robot": 1, "seq": 0, "modes": [0, 0, 0]}, t=0.0)
-    b.publish("robot/1/flood", {"robot": 1, "seq": 2, "modes": [0, 0, 0]}, t=0.4, seq=2)
-    b.publish("world/truth", {"t": 0.0, "tick": 0, "cost": 1.0}, t=0.0, seq=0)
+        b.seq["/world/truth"] = seq
+        b.add("/world/truth", _truth(3, 0.1 * seq, 1.0), t=0.1 * seq)
+    b.add("/robot/1/flood", FloodMsg(robot=1, seq=0, stamp=0.0, modes=(0, 0, 0)), t=0.0)
+    b.seq["/robot/1/flood"] = 2
+    b.add("/robot/1/flood", FloodMsg(robot=1, seq=2, stamp=0.4, modes=(0, 0, 0)), t=0.4)
     s = summarize(read_run(b.close(finish=False)))
     seq = s.sequences
     assert seq["source"] == "recomputed from the records (no recorder summary)"
-    assert seq["per_sender"] == {"robot 1": {"missing": 5, "topics": {"/robot/1/flood": 1, "/robot/1/state": 4}}}
-    assert "  robot 1: 5 missing (flood 1, state 4)" in render(s)
+    assert seq["per_sender"] == {"robot 1": {"missing": 1, "topics": {"/robot/1/flood": 1}},
+                                 "world": {"missing": 4, "topics": {"/world/truth": 4}}}
+    assert "  robot 1: 1 missing (flood 1)" in render(s)
 
 
 # ----------------------------------------------------------------------------- checkers
 
 
-@dataclass
-class FakeVerdict:
-    name: str
-    property: str
-    status: str
-    detail: str
-    counterexamples: list[dict] = field(default_factory=list)
-    stats: dict = field(default_factory=dict)
-
-
-def test_checker_verdicts_are_shown_when_the_module_exists(clean, monkeypatch):
+def test_checker_verdicts_are_shown(clean, monkeypatch):
     seen = []
 
     def run_checks(run):
         seen.append(run.run_id)
-        return [FakeVerdict("reach-cover", "every robot reaches cover", "true", "all 4 covered"),
-                FakeVerdict("own-slot", "broadcasts in slots", "false", "2 outside", [{"robot": 1}, {"robot": 2}]),
-                FakeVerdict("liveness", "liveness in the tail", "unknown", "tail too short")]
+        return [Verdict("reach-cover", "every robot reaches cover", "true", "all 4 covered"),
+                Verdict("own-slot", "broadcasts in slots", "false", "2 outside", [{"robot": 1}, {"robot": 2}]),
+                Verdict("liveness", "liveness in the tail", "unknown", "tail too short")]
 
-    monkeypatch.setitem(sys.modules, "world.analysis.checkers", types.SimpleNamespace(run_checks=run_checks))
+    monkeypatch.setattr(summary_module, "run_checks", run_checks)
     run = read_run(clean)
     s = summarize(run)
     assert seen == [run.run_id]
@@ -239,18 +232,11 @@ def test_checker_verdicts_are_shown_when_the_module_exists(clean, monkeypatch):
     assert s.as_json()["checkers"]["verdicts"][1]["counterexamples"] == [{"robot": 1}, {"robot": 2}]
 
 
-def test_without_a_checker_module_the_summary_says_so(clean, monkeypatch):
-    monkeypatch.setitem(sys.modules, "world.analysis.checkers", None)  # import of world.analysis.checkers now fails
-    s = summarize(read_run(clean))
-    assert s.checkers == {"available": False, "verdicts": [], "error": None}
-    assert "\ncheckers: not available\n" in render(s)
-
-
 def test_a_failing_checker_does_not_hide_the_summary(clean, monkeypatch):
     def run_checks(run):
         raise KeyError("tick")
 
-    monkeypatch.setitem(sys.modules, "world.analysis.checkers", types.SimpleNamespace(run_checks=run_checks))
+    monkeypatch.setattr(summary_module, "run_checks", run_checks)
     s = summarize(read_run(clean))
     assert s.checkers["error"] == "run_checks: KeyError: 'tick'"
     assert "checkers: failed (run_checks: KeyError: 'tick')" in render(s)
@@ -282,7 +268,7 @@ def test_many_robots_are_condensed_in_the_terminal():
 def test_bench_inspect_reports_time_size_and_messages(clean):
     figures = bench_inspect(clean)
     run = read_run(clean)
-    assert figures["messages"] == len(run.records)
+    assert figures["messages"] == run.records
     assert figures["file_bytes"] == clean.stat().st_size
     assert figures["robots"] == run.n
     assert figures["inspect_s"] >= figures["read_s"] + figures["summary_s"] > 0

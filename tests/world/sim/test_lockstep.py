@@ -7,6 +7,8 @@ import pytest
 from conftest import small_scenario
 
 from protocol.flooding import Mode
+from protocol.records import ModeEvent
+from world.experiments.runs import lockstep_run
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
@@ -15,6 +17,13 @@ def run(*overrides: str, **kwargs):
     scenario = small_scenario(*overrides)
     truth = compute_truth(scenario)
     return scenario, truth, run_lockstep(scenario, truth, **kwargs)
+
+
+def run_with_log(*overrides: str):
+    scenario = small_scenario(*overrides)
+    truth = compute_truth(scenario)
+    result, log = lockstep_run(scenario, truth)
+    return scenario, truth, result, log
 
 
 def test_the_same_seed_gives_bit_identical_runs():
@@ -29,30 +38,29 @@ def test_the_same_seed_gives_bit_identical_runs():
 
 @pytest.mark.parametrize("seed", range(4))
 def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
-    scenario, truth, result = run(f"run.seed={seed}")
+    scenario, truth, result, log = run_with_log(f"run.seed={seed}")
     assert result.converged
-    toured = {c for ids in result.tours().values() for c in ids}
+    toured = {c for ids in result.tours.values() for c in ids}
     assert toured == set(range(truth.geometry.basis.m))
     final = summary(result, truth)
     assert final["max_centroid_error"] < scenario.run.convergence.position_tol
     assert final["consensus"] < scenario.run.convergence.consensus_tol
     last_mode: dict[int, int] = {}
-    for event in result.events:
-        if event.msg.event == "mode":
-            mode = int(Mode[event.msg.data["mode"].upper()])
-            assert mode > last_mode.get(event.msg.robot, Mode.PARTITION)
-            last_mode[event.msg.robot] = mode
+    for record in log.events:
+        if isinstance(record.event, ModeEvent):
+            mode = int(Mode[record.event.mode.upper()])
+            assert mode > last_mode.get(record.event.robot, Mode.PARTITION)
+            last_mode[record.event.robot] = mode
     assert set(last_mode.values()) == {Mode.COVER}
 
 
 def test_every_robot_is_stopped_when_any_robot_plans_its_tour():
     """By true positions: between the tick a tour is planned and the next, no other robot moves."""
     from world.analysis.checkers import check_stopped_at_tour
-    from world.analysis.legacy_trace import trace_from_lockstep
 
     for seed in (1, 2):
-        _, truth, result = run(f"run.seed={seed}")
-        verdict = check_stopped_at_tour(trace_from_lockstep(result, truth))
+        _, _, _, log = run_with_log(f"run.seed={seed}")
+        verdict = check_stopped_at_tour(log)
         assert verdict.status == "true" and verdict.stats["checked"] == 4, verdict.detail
 
 
@@ -77,6 +85,6 @@ def test_baselines_skip_exploration():
     _, _, standard = run("run.algorithm=standard")
     _, _, clairvoyant = run("run.algorithm=clairvoyant")
     for result in (standard, clairvoyant):
-        assert result.tours() == {}
+        assert result.tours == {}
         assert all(s.phase == "cover" for s in result.final_states)
     assert np.all(clairvoyant.final_states[0].a_hat == 1e-3)  # it never learns

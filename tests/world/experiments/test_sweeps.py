@@ -9,8 +9,8 @@ import pytest
 from conftest import small_scenario
 
 from protocol.errors import ConfigError
-from world.experiments.sweeps import (flood_miss_probability, graph_diameter, grid, parse_axis, run_sweep, summarize, wilson,
-                          write_sweep)
+from world.experiments.sweep_figures import flood_miss_probability
+from world.experiments.sweeps import graph_diameter, grid, parse_axis, run_sweep, summarize, wilson, write_sweep
 
 
 def test_axes_parse_as_toml_values():
@@ -38,6 +38,7 @@ def test_analytic_flood_miss_probability():
     # P(Bin(3, 0.5) < 2) = P(0) + P(1) = (1 + 3) / 8
     assert flood_miss_probability(0.5, 3, 2) == pytest.approx(0.5)
     assert graph_diameter({0: (1,), 1: (0, 2), 2: (1,)}) == 2
+    assert graph_diameter({0: (1,), 1: (0,), 2: ()}) is None  # not connected
 
 
 def test_a_small_sweep_writes_every_output(tmp_path):

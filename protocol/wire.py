@@ -1,0 +1,412 @@
+"""The wire format's machinery: array-valued field types, the run's limits, the record base, and the one
+strict decoder and encoder every process uses (``protocol.records`` defines the records themselves).
+
+Records are msgspec structs whose fields are typed, so decoding rejects a wrong type, a missing or
+unknown field, malformed or non-UTF-8 JSON and out-of-range numbers with a path-qualified message
+(``$.a_hat``); a record's ``check(limits)`` then rejects what only the run's size can tell (robot ids,
+the length of a_hat, positions outside Q's box). ``decode`` raises :class:`WireError` and nothing else,
+whatever the bytes. The JSON Schemas written into the MCAP log come from the same definitions
+(``json_schema``).
+
+Numeric arrays are numpy arrays in memory. On the wire a parameter vector is base64 of its
+little-endian float64 bytes (exact, and ten times cheaper than a list of numbers); points and sample
+rows are JSON lists. Arrays that may hold unknown values carry NaN in memory and null on the wire; every
+other number must be finite, and a record refuses to be built with one that is not.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+import msgspec
+import numpy as np
+from msgspec.structs import force_setattr
+
+from protocol.errors import WireError
+
+# ----------------------------------------------------------------------------- array field types
+# Marker classes for array-valued fields: msgspec hands them to the hooks below, and a record's
+# ``__post_init__`` turns whatever it is built with into a checked array of the marker's class.
+
+
+class F64(np.ndarray):
+    """(k,) float64, finite; on the wire base64 of its little-endian bytes."""
+
+
+class Vec2(np.ndarray):
+    """(2,) float64, finite; on the wire [x, y]."""
+
+
+class Points(np.ndarray):
+    """(k, 2) float64, finite; on the wire [[x, y], ...]."""
+
+
+class Samples(np.ndarray):
+    """(k, 3) float64, finite: x, y and a sensor reading per row; on the wire [[x, y, v], ...]."""
+
+
+class MaybeFloats(np.ndarray):
+    """(k,) float64, NaN where unknown; on the wire a list of numbers and nulls."""
+
+
+class MaybePoints(np.ndarray):
+    """(k, 2) float64, NaN where unknown; on the wire [[x, y] or [null, null], ...]."""
+
+
+class Flags(np.ndarray):
+    """(k,) bool; on the wire a list of booleans."""
+
+
+class Ints(np.ndarray):
+    """(k,) int64; on the wire a list of integers."""
+
+
+@dataclass(frozen=True)
+class _ArraySpec:
+    dtype: str
+    shape: tuple[int, ...]  # -1: any length
+    finite: bool = False
+    nullable: bool = False
+
+
+_ARRAYS: dict[type, _ArraySpec] = {
+    F64: _ArraySpec("f8", (-1,), finite=True), Vec2: _ArraySpec("f8", (2,), finite=True),
+    Points: _ArraySpec("f8", (-1, 2), finite=True), Samples: _ArraySpec("f8", (-1, 3), finite=True),
+    MaybeFloats: _ArraySpec("f8", (-1,), nullable=True), MaybePoints: _ArraySpec("f8", (-1, 2), nullable=True),
+    Flags: _ArraySpec("bool", (-1,)), Ints: _ArraySpec("i8", (-1,)),
+}
+
+
+def as_array(marker: type, value: Any, where: str) -> np.ndarray:
+    """``value`` as an array of ``marker``'s dtype, shape and class, or WireError."""
+    spec = _ARRAYS[marker]
+    try:
+        a = np.asarray(value, dtype=spec.dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"{where}: expected an array of {spec.dtype}, got {type(value).__name__} ({exc})") from None
+    if a.size == 0 and len(spec.shape) == 2:
+        a = a.reshape(0, spec.shape[1])
+    if a.ndim != len(spec.shape) or any(want not in (-1, got) for want, got in zip(spec.shape, a.shape)):
+        want = " x ".join("k" if s == -1 else str(s) for s in spec.shape)
+        raise WireError(f"{where}: expected an array of shape {want}, got shape {a.shape}")
+    if spec.finite and a.size and not np.isfinite(a).all():
+        raise WireError(f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} "
+                        "NaN or infinite")
+    return a.view(marker)
+
+
+def _element(v: Any, spec: _ArraySpec) -> Any:
+    if spec.dtype == "bool":
+        if not isinstance(v, bool):
+            raise ValueError(f"Expected `bool`, got `{type(v).__name__}`")
+        return v
+    if v is None and spec.nullable:
+        return math.nan
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (spec.dtype == "i8" and not isinstance(v, int)):
+        raise ValueError(f"Expected `{'int' if spec.dtype == 'i8' else 'number'}`, got `{type(v).__name__}`")
+    return v
+
+
+def _dec_hook(tp: type, obj: Any) -> Any:
+    spec = _ARRAYS.get(tp)
+    if spec is None:
+        raise NotImplementedError(f"no decoder for {tp!r}")
+    if tp is F64:
+        if not isinstance(obj, str):
+            raise TypeError(f"Expected a base64 string of float64, got `{type(obj).__name__}`")
+        try:
+            raw = base64.b64decode(obj, validate=True)
+        except (binascii.Error, ValueError):
+            raise ValueError("Invalid base64 string") from None
+        if len(raw) % 8:
+            raise ValueError(f"Expected a whole number of float64, got {len(raw)} bytes")
+        values = np.frombuffer(raw, dtype="<f8")
+    elif not isinstance(obj, list):
+        raise TypeError(f"Expected `array`, got `{type(obj).__name__}`")
+    elif len(spec.shape) == 1:
+        values = [_element(v, spec) for v in obj]
+    else:
+        width = spec.shape[1]
+        values = []
+        for row in obj:
+            if not isinstance(row, list) or len(row) != width:
+                raise ValueError(f"Expected rows of {width} numbers")
+            values.append([_element(v, spec) for v in row])
+    try:
+        return as_array(tp, values, "array")
+    except WireError as exc:
+        raise ValueError(str(exc).removeprefix("array: ")) from None
+
+
+def _enc_hook(obj: Any) -> Any:
+    if isinstance(obj, F64):
+        return base64.b64encode(np.ascontiguousarray(obj, dtype="<f8").tobytes()).decode("ascii")
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()  # NaN (only in the Maybe types) is written as null
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+def _schema_hook(tp: type) -> dict[str, Any]:
+    number = {"type": "number"}
+    maybe = {"type": ["number", "null"]}
+    schemas = {
+        F64: {"type": "string", "contentEncoding": "base64", "description": "little-endian float64 array"},
+        Vec2: {"type": "array", "items": number, "minItems": 2, "maxItems": 2},
+        Points: {"type": "array", "items": {"type": "array", "items": number, "minItems": 2, "maxItems": 2}},
+        Samples: {"type": "array", "items": {"type": "array", "items": number, "minItems": 3, "maxItems": 3}},
+        MaybeFloats: {"type": "array", "items": maybe},
+        MaybePoints: {"type": "array", "items": {"type": "array", "items": maybe, "minItems": 2, "maxItems": 2}},
+        Flags: {"type": "array", "items": {"type": "boolean"}},
+        Ints: {"type": "array", "items": {"type": "integer"}},
+    }
+    if tp in schemas:
+        return schemas[tp]
+    raise NotImplementedError(f"no schema for {tp!r}")
+
+
+# ----------------------------------------------------------------------------- scalar field types
+
+RobotId = Annotated[int, msgspec.Meta(ge=0, le=10_000)]
+Seq = Annotated[int, msgspec.Meta(ge=0, lt=2**53)]
+Tick = Annotated[int, msgspec.Meta(ge=0, lt=2**40)]
+Seconds = Annotated[float, msgspec.Meta(ge=-1e9, le=1e9)]
+UnixNs = Annotated[int, msgspec.Meta(gt=0, le=2**63 - 1)]
+Magnitude = Annotated[float, msgspec.Meta(ge=0, le=1e15)]
+ModeValue = Annotated[int, msgspec.Meta(ge=0, le=2)]
+Phase = Literal["partition", "stopped", "wait", "tour", "cover"]
+ModeName = Literal["partition", "explore", "cover"]
+ShortText = Annotated[str, msgspec.Meta(max_length=400)]
+
+PHASES: tuple[str, ...] = ("partition", "stopped", "wait", "tour", "cover")
+MODE_NAMES: tuple[str, ...] = ("partition", "explore", "cover")  # protocol.flooding.Mode, by value
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a receiver accepts of a run: robot ids in [0, n), parameter vectors of length m with entries
+    in [a_min, a_max], positions in Q's bounding box."""
+
+    n: int
+    m: int
+    a_min: float = -math.inf
+    a_max: float = math.inf
+    bounds: tuple[float, float, float, float] = (-math.inf, math.inf, -math.inf, math.inf)  # xmin, xmax, ymin, ymax
+
+    @classmethod
+    def of(cls, scenario: Any) -> Limits:
+        """The limits of a run (a ``protocol.config.Scenario``)."""
+        xs = [v[0] for v in scenario.region.vertices]
+        ys = [v[1] for v in scenario.region.vertices]
+        return cls(n=scenario.robots.count, m=scenario.basis.per_side ** 2, a_min=scenario.estimator.a_min,
+                   a_max=scenario.estimator.a_max, bounds=(min(xs), max(xs), min(ys), max(ys)))
+
+    def max_bytes(self, kind: Any) -> int:
+        """Payloads of ``kind`` larger than this are refused before parsing: a robot's messages scale with
+        m and n; the world's pictures for Foxglove (``LARGE``) may be megabytes."""
+        members = typing.get_args(kind) or (kind,)
+        if getattr(members[0], "LARGE", False):
+            return 16 << 20
+        return 16384 + 48 * (max(self.m, 0) + 4 * self.n)
+
+    def robot(self, value: int, where: str) -> None:
+        if not 0 <= value < self.n:
+            raise WireError(f"{where}: expected a robot id in [0, {self.n}), got {value}")
+
+    def robots(self, values: tuple[int, ...], where: str, *, unique: bool = True) -> None:
+        if len(values) > self.n:
+            raise WireError(f"{where}: expected at most {self.n} robot ids, got {len(values)}")
+        for k, v in enumerate(values):
+            self.robot(v, f"{where}[{k}]")
+        if unique and len(set(values)) != len(values):
+            raise WireError(f"{where}: expected distinct robot ids, got {list(values)}")
+
+    def point(self, p: np.ndarray, where: str) -> None:
+        xmin, xmax, ymin, ymax = self.bounds
+        slack = 1e-6 * max(1.0, xmax - xmin if math.isfinite(xmax - xmin) else 1.0)
+        x, y = float(p[0]), float(p[1])
+        if math.isnan(x) or math.isnan(y):
+            return  # an unknown point (Maybe types); the finite types refused NaN already
+        if not (xmin - slack <= x <= xmax + slack and ymin - slack <= y <= ymax + slack):
+            raise WireError(f"{where}: expected a point in Q's box [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}], "
+                            f"got ({x:g}, {y:g})")
+
+    def points(self, ps: np.ndarray, where: str) -> None:
+        for k, p in enumerate(ps):
+            self.point(p, f"{where}[{k}]")
+
+    def parameters(self, a: np.ndarray, where: str) -> None:
+        if self.m >= 0 and a.size != self.m:  # m < 0: a reader that does not know the run's m
+            raise WireError(f"{where}: expected {self.m} float64 ({8 * self.m} bytes), got {a.size}")
+        slack = 1e-9 * max(1.0, abs(self.a_max) if math.isfinite(self.a_max) else 1.0)
+        if a.size and (a.min() < self.a_min - slack or a.max() > self.a_max + slack):
+            raise WireError(f"{where}: expected parameters in [{self.a_min:g}, {self.a_max:g}], got values in "
+                            f"[{a.min():g}, {a.max():g}]")
+
+    def count(self, values: np.ndarray | tuple, where: str) -> None:
+        if len(values) != self.n:
+            raise WireError(f"{where}: expected {self.n} entries (one per robot), got {len(values)}")
+
+
+# ----------------------------------------------------------------------------- the base
+
+
+class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, kw_only=True):
+    """A payload kind. Built with arrays or anything array-like; checked and converted on construction
+    and on decoding, so a record in hand is always well-formed."""
+
+    SCHEMA: ClassVar[str] = ""  # the schema name in the log: rac.<Name> or a foxglove.* type
+    LARGE: ClassVar[bool] = False  # may be megabytes (pictures): see Limits.max_bytes
+    KIND: ClassVar[str] = ""  # its name in error messages
+
+    def __post_init__(self) -> None:
+        for name, marker, optional in _array_fields(type(self)):
+            value = getattr(self, name)
+            if value is None and optional:
+                continue
+            if not isinstance(value, marker):
+                force_setattr(self, name, as_array(marker, value, f"{type(self).__name__}.{name}"))
+            elif _ARRAYS[marker].finite and value.size and not np.isfinite(value).all():
+                raise WireError(f"{type(self).__name__}.{name}: expected finite numbers")
+        for name, optional in _float_fields(type(self)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not math.isfinite(value):
+                if not optional:
+                    raise WireError(f"{type(self).__name__}.{name}: refusing a non-finite number ({value})")
+                force_setattr(self, name, None)  # unknown: null on the wire
+
+    def check(self, limits: Limits) -> None:
+        """What only the run's size can tell; raises WireError."""
+
+
+_FIELD_CACHE: dict[type, tuple[tuple[tuple[str, type, bool], ...], tuple[tuple[str, bool], ...]]] = {}
+
+
+def _field_kinds(cls: type) -> tuple[tuple[tuple[str, type, bool], ...], tuple[tuple[str, bool], ...]]:
+    cached = _FIELD_CACHE.get(cls)
+    if cached is None:
+        arrays, floats = [], []
+        hints = typing.get_type_hints(cls, include_extras=False)
+        for name in cls.__struct_fields__:
+            tp = hints[name]
+            args = typing.get_args(tp)
+            optional = type(None) in args
+            inner = [a for a in args if a is not type(None)] if args else [tp]
+            if len(inner) == 1 and inner[0] in _ARRAYS:
+                arrays.append((name, inner[0], optional))
+            elif inner == [float] or tp is float:
+                floats.append((name, optional))
+        cached = (tuple(arrays), tuple(floats))
+        _FIELD_CACHE[cls] = cached
+    return cached
+
+
+def _array_fields(cls: type) -> tuple[tuple[str, type, bool], ...]:
+    return _field_kinds(cls)[0]
+
+
+def _float_fields(cls: type) -> tuple[tuple[str, bool], ...]:
+    return _field_kinds(cls)[1]
+
+
+# ----------------------------------------------------------------------------- codec
+
+_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+_DECODERS: dict[Any, msgspec.json.Decoder] = {}
+
+R = TypeVar("R")
+
+
+def encode(record: msgspec.Struct) -> bytes:
+    """JSON bytes of a record (compact)."""
+    return _ENCODER.encode(record)
+
+
+def _decoder(kind: Any) -> msgspec.json.Decoder:
+    decoder = _DECODERS.get(kind)
+    if decoder is None:
+        decoder = _DECODERS[kind] = msgspec.json.Decoder(kind, dec_hook=_dec_hook)
+    return decoder
+
+
+def kind_name(kind: Any) -> str:
+    """A short name for error messages: ``robotstate``, ``observation``, ``event`` (a union: its first)."""
+    members = typing.get_args(kind) or (kind,)
+    return getattr(members[0], "KIND", "") or getattr(members[0], "__name__", str(kind)).lower()
+
+
+def decode(kind: type[R] | Any, payload: bytes | bytearray | memoryview, limits: Limits | None = None) -> R:
+    """The record ``kind`` (a Record class or a union of them) in ``payload``, checked against ``limits``.
+
+    Raises :class:`WireError`, and nothing else, for anything that is not one.
+    """
+    what = kind_name(kind)
+    if limits is not None and len(payload) > limits.max_bytes(kind):
+        raise WireError(f"{what}: message of {len(payload)} bytes exceeds the limit of {limits.max_bytes(kind)}")
+    try:
+        record = _decoder(kind).decode(payload)
+    except msgspec.DecodeError as exc:  # ValidationError included
+        raise WireError(f"{what}: {_lower(str(exc))}") from None
+    except RecursionError:
+        raise WireError(f"{what}: JSON nested too deeply") from None
+    except (WireError, ValueError, TypeError, OverflowError) as exc:  # from a record's own checks
+        raise WireError(f"{what}: {_lower(str(exc))}") from None
+    if limits is not None:
+        record.check(limits)
+    return record
+
+
+def _lower(text: str) -> str:
+    """msgspec's "Expected `int`..." as "expected `int`..." (but "JSON is malformed" stays)."""
+    return text[:1].lower() + text[1:] if text[1:2].islower() else text
+
+
+def json_schema(kind: Any) -> dict[str, Any]:
+    """The JSON Schema of a record kind, with every reference inlined (Foxglove reads inline schemas)."""
+    (root,), components = msgspec.json.schema_components([kind], schema_hook=_schema_hook,
+                                                          ref_template="#/$defs/{name}")
+    return _inline(root, components)
+
+
+def _inline(node: Any, components: dict[str, Any]) -> Any:
+    if isinstance(node, dict):
+        ref = node.get("$ref")
+        if isinstance(ref, str) and ref.startswith("#/$defs/"):
+            return _inline(components[ref.removeprefix("#/$defs/")], components)
+        out = {k: _inline(v, components) for k, v in node.items()}
+        if "discriminator" in out and "mapping" in out["discriminator"]:
+            out["discriminator"] = {"propertyName": out["discriminator"]["propertyName"]}
+        return out
+    if isinstance(node, list):
+        return [_inline(v, components) for v in node]
+    return node
+
+
+def to_builtins(obj: Any) -> Any:
+    """Plain JSON types of anything we write to a file: records, numpy arrays and scalars; NaN and
+    infinities become None. The one strict-JSON helper of the project."""
+    return _finite_only(msgspec.to_builtins(obj, enc_hook=_enc_hook, str_keys=True))
+
+
+def _finite_only(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_only(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite_only(v) for v in obj]
+    return obj
+
+
+def dumps(obj: Any, *, indent: int | None = None) -> str:
+    """Strict JSON text of ``obj`` (see ``to_builtins``), laid out as ``json.dumps`` lays it out."""
+    return json.dumps(to_builtins(obj), indent=indent, allow_nan=False)

@@ -1,0 +1,40 @@
+"""The scenario's faults in a whole lockstep run, and the partitions the world resolves from the start graph."""
+
+from __future__ import annotations
+
+import numpy as np
+from conftest import small_scenario
+
+from protocol.faults import FaultModel
+from protocol.scenario import PartitionConfig
+from world.experiments.runs import lockstep_run
+from world.sim.resolve import articulation_points, partition_members
+from world.sim.truth import compute_truth
+
+
+def test_partition_members_come_from_the_start_graph():
+    path_graph = [(1,), (0, 2), (1, 3), (2,)]
+    pts = np.array([[0.1, 0.5], [0.3, 0.5], [0.6, 0.5], [0.9, 0.5]])
+    assert articulation_points(path_graph) == [1, 2]
+    assert partition_members(PartitionConfig(kind="cut-vertex"), pts, path_graph) == (1,)
+    assert partition_members(PartitionConfig(kind="bisection"), pts, path_graph) == (0, 1)
+    assert partition_members(PartitionConfig(kind="isolate", robot=3), pts, path_graph) == (3,)
+    triangle = [(1, 2), (0, 2), (0, 1)]
+    assert articulation_points(triangle) == []
+
+
+def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
+    s = small_scenario("faults.loss=gilbert", "faults.loss_rate=0.3", "faults.burst_length=3",
+                       "faults.delay=uniform", "faults.delay_mean=0.02", "faults.delay_jitter=0.01",
+                       "faults.scope=robots", "clocks.offset_max=0.02", "run.duration=15")
+    truth = compute_truth(s)
+    (a, run_a), (b, run_b) = lockstep_run(s, truth), lockstep_run(s, truth)
+    assert np.array_equal(run_a.faults.reason, run_b.faults.reason) and np.array_equal(a.trajectory, b.trajectory)
+    assert set(run_a.faults.kind) == {"flood", "state"}
+    lost = np.mean(run_a.faults.reason == "burst-loss")
+    assert 0.2 < lost < 0.4
+    model = FaultModel(s.faults, s.run.seed)  # the log says what the model decides, message by message
+    f = run_a.faults
+    for k in range(len(f)):
+        d = model.decide(str(f.kind[k]), int(f.sender[k]), int(f.receiver[k]), int(f.seq[k]), float(f.t[k]))
+        assert (d.reason, len(d.delays)) == (f.reason[k], f.copies[k])
