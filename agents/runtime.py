@@ -238,12 +238,13 @@ class RobotAgent:
         self._fault_seq += 1
 
     def _on_start(self, env: Envelope) -> None:
-        if self.clock is not None:
-            return
         try:
             start = decode(StartMsg, env.payload, self.limits)
         except WireError as exc:
             self._reject(env.key, str(exc))
+            return
+        if self.clock is not None:  # the run's clock is set once
+            self.counts["start:repeated"] += 1
             return
         self.clock = RunClock(start.start_unix_ns, start.speedup, wall_ns=self.wall)
         self._started.set()

@@ -15,6 +15,8 @@ from msgspec.structs import force_setattr
 from protocol.errors import WireError
 from protocol.wire import (
     F64,
+    FLOAT64,
+    MAYBE_FLOATS,
     Flags,
     Ints,
     Limits,
@@ -198,9 +200,7 @@ class ErrorSet(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False
 
     def __post_init__(self) -> None:
         for name in ("linf", "l2", "linf_opt", "l2_opt"):
-            value = getattr(self, name)
-            if not isinstance(value, MaybeFloats):
-                force_setattr(self, name, as_array(MaybeFloats, value, f"errors.{name}"))
+            force_setattr(self, name, as_array(MAYBE_FLOATS, getattr(self, name), f"errors.{name}"))
 
 
 class TruthMsg(Record):
@@ -358,8 +358,7 @@ class GridF64(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False)
     data: F64
 
     def __post_init__(self) -> None:
-        if not isinstance(self.data, F64):
-            force_setattr(self, "data", as_array(F64, np.asarray(self.data, dtype=float).ravel(), "grid.data"))
+        force_setattr(self, "data", as_array(FLOAT64, np.asarray(self.data, dtype=float).ravel(), "grid.data"))
         if self.data.size != self.rows * self.cols:
             raise WireError(f"grid.data: expected {self.rows} x {self.cols} values, got {self.data.size}")
 

@@ -20,6 +20,7 @@ import base64
 import binascii
 import json
 import math
+import types
 import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
@@ -31,61 +32,46 @@ from msgspec.structs import force_setattr
 from protocol.errors import WireError
 
 # ----------------------------------------------------------------------------- array field types
-# Marker classes for array-valued fields: msgspec hands them to the hooks below, and a record's
-# ``__post_init__`` turns whatever it is built with into a checked array of the marker's class.
+# An array field is declared with its JSON shape (a tuple type msgspec validates natively, in C) and an
+# ``ArraySpec`` in its Annotated metadata; a record's ``__post_init__`` turns the decoded tuples, or
+# whatever it was built with, into a checked numpy array. Parameter vectors are the exception: ``F64``,
+# base64 of little-endian float64 on the wire, decoded by the hook below.
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """What an array field holds in memory: dtype, shape (-1: any length), and whether every value must be
+    finite (else NaN stands for unknown, null on the wire)."""
+
+    dtype: str
+    shape: tuple[int, ...]
+    finite: bool = False
 
 
 class F64(np.ndarray):
     """(k,) float64, finite; on the wire base64 of its little-endian bytes."""
 
 
-class Vec2(np.ndarray):
-    """(2,) float64, finite; on the wire [x, y]."""
+FLOAT64 = ArraySpec("f8", (-1,), finite=True)
+VEC2 = ArraySpec("f8", (2,), finite=True)
+POINTS = ArraySpec("f8", (-1, 2), finite=True)
+SAMPLES = ArraySpec("f8", (-1, 3), finite=True)
+MAYBE_FLOATS = ArraySpec("f8", (-1,))
+MAYBE_POINTS = ArraySpec("f8", (-1, 2))
+FLAGS = ArraySpec("bool", (-1,))
+INTS = ArraySpec("i8", (-1,))
+
+Vec2 = Annotated[tuple[float, float], VEC2]  # [x, y]
+Points = Annotated[tuple[tuple[float, float], ...], POINTS]  # [[x, y], ...]
+Samples = Annotated[tuple[tuple[float, float, float], ...], SAMPLES]  # [[x, y, reading], ...]
+MaybeFloats = Annotated[tuple[float | None, ...], MAYBE_FLOATS]  # null: unknown
+MaybePoints = Annotated[tuple[tuple[float | None, float | None], ...], MAYBE_POINTS]
+Flags = Annotated[tuple[bool, ...], FLAGS]
+Ints = Annotated[tuple[int, ...], INTS]
 
 
-class Points(np.ndarray):
-    """(k, 2) float64, finite; on the wire [[x, y], ...]."""
-
-
-class Samples(np.ndarray):
-    """(k, 3) float64, finite: x, y and a sensor reading per row; on the wire [[x, y, v], ...]."""
-
-
-class MaybeFloats(np.ndarray):
-    """(k,) float64, NaN where unknown; on the wire a list of numbers and nulls."""
-
-
-class MaybePoints(np.ndarray):
-    """(k, 2) float64, NaN where unknown; on the wire [[x, y] or [null, null], ...]."""
-
-
-class Flags(np.ndarray):
-    """(k,) bool; on the wire a list of booleans."""
-
-
-class Ints(np.ndarray):
-    """(k,) int64; on the wire a list of integers."""
-
-
-@dataclass(frozen=True)
-class _ArraySpec:
-    dtype: str
-    shape: tuple[int, ...]  # -1: any length
-    finite: bool = False
-    nullable: bool = False
-
-
-_ARRAYS: dict[type, _ArraySpec] = {
-    F64: _ArraySpec("f8", (-1,), finite=True), Vec2: _ArraySpec("f8", (2,), finite=True),
-    Points: _ArraySpec("f8", (-1, 2), finite=True), Samples: _ArraySpec("f8", (-1, 3), finite=True),
-    MaybeFloats: _ArraySpec("f8", (-1,), nullable=True), MaybePoints: _ArraySpec("f8", (-1, 2), nullable=True),
-    Flags: _ArraySpec("bool", (-1,)), Ints: _ArraySpec("i8", (-1,)),
-}
-
-
-def as_array(marker: type, value: Any, where: str) -> np.ndarray:
-    """``value`` as an array of ``marker``'s dtype, shape and class, or WireError."""
-    spec = _ARRAYS[marker]
+def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
+    """``value`` as an array of ``spec``'s dtype and shape (F64 stays F64), or WireError."""
     try:
         a = np.asarray(value, dtype=spec.dtype)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -98,48 +84,22 @@ def as_array(marker: type, value: Any, where: str) -> np.ndarray:
     if spec.finite and a.size and not np.isfinite(a).all():
         raise WireError(f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} "
                         "NaN or infinite")
-    return a.view(marker)
-
-
-def _element(v: Any, spec: _ArraySpec) -> Any:
-    if spec.dtype == "bool":
-        if not isinstance(v, bool):
-            raise ValueError(f"Expected `bool`, got `{type(v).__name__}`")
-        return v
-    if v is None and spec.nullable:
-        return math.nan
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or (spec.dtype == "i8" and not isinstance(v, int)):
-        raise ValueError(f"Expected `{'int' if spec.dtype == 'i8' else 'number'}`, got `{type(v).__name__}`")
-    return v
+    return a.view(F64) if spec is FLOAT64 else a
 
 
 def _dec_hook(tp: type, obj: Any) -> Any:
-    spec = _ARRAYS.get(tp)
-    if spec is None:
+    if tp is not F64:
         raise NotImplementedError(f"no decoder for {tp!r}")
-    if tp is F64:
-        if not isinstance(obj, str):
-            raise TypeError(f"Expected a base64 string of float64, got `{type(obj).__name__}`")
-        try:
-            raw = base64.b64decode(obj, validate=True)
-        except (binascii.Error, ValueError):
-            raise ValueError("Invalid base64 string") from None
-        if len(raw) % 8:
-            raise ValueError(f"Expected a whole number of float64, got {len(raw)} bytes")
-        values = np.frombuffer(raw, dtype="<f8")
-    elif not isinstance(obj, list):
-        raise TypeError(f"Expected `array`, got `{type(obj).__name__}`")
-    elif len(spec.shape) == 1:
-        values = [_element(v, spec) for v in obj]
-    else:
-        width = spec.shape[1]
-        values = []
-        for row in obj:
-            if not isinstance(row, list) or len(row) != width:
-                raise ValueError(f"Expected rows of {width} numbers")
-            values.append([_element(v, spec) for v in row])
+    if not isinstance(obj, str):
+        raise TypeError(f"Expected a base64 string of float64, got `{type(obj).__name__}`")
     try:
-        return as_array(tp, values, "array")
+        raw = base64.b64decode(obj, validate=True)
+    except (binascii.Error, ValueError):
+        raise ValueError("Invalid base64 string") from None
+    if len(raw) % 8:
+        raise ValueError(f"Expected a whole number of float64, got {len(raw)} bytes")
+    try:
+        return as_array(FLOAT64, np.frombuffer(raw, dtype="<f8"), "array")
     except WireError as exc:
         raise ValueError(str(exc).removeprefix("array: ")) from None
 
@@ -148,27 +108,15 @@ def _enc_hook(obj: Any) -> Any:
     if isinstance(obj, F64):
         return base64.b64encode(np.ascontiguousarray(obj, dtype="<f8").tobytes()).decode("ascii")
     if isinstance(obj, np.ndarray):
-        return obj.tolist()  # NaN (only in the Maybe types) is written as null
+        return obj.tolist()  # NaN (only where unknown is allowed) is written as null
     if isinstance(obj, np.generic):
         return obj.item()
     raise NotImplementedError(f"cannot encode {type(obj).__name__}")
 
 
 def _schema_hook(tp: type) -> dict[str, Any]:
-    number = {"type": "number"}
-    maybe = {"type": ["number", "null"]}
-    schemas = {
-        F64: {"type": "string", "contentEncoding": "base64", "description": "little-endian float64 array"},
-        Vec2: {"type": "array", "items": number, "minItems": 2, "maxItems": 2},
-        Points: {"type": "array", "items": {"type": "array", "items": number, "minItems": 2, "maxItems": 2}},
-        Samples: {"type": "array", "items": {"type": "array", "items": number, "minItems": 3, "maxItems": 3}},
-        MaybeFloats: {"type": "array", "items": maybe},
-        MaybePoints: {"type": "array", "items": {"type": "array", "items": maybe, "minItems": 2, "maxItems": 2}},
-        Flags: {"type": "array", "items": {"type": "boolean"}},
-        Ints: {"type": "array", "items": {"type": "integer"}},
-    }
-    if tp in schemas:
-        return schemas[tp]
+    if tp is F64:
+        return {"type": "string", "contentEncoding": "base64", "description": "little-endian float64 array"}
     raise NotImplementedError(f"no schema for {tp!r}")
 
 
@@ -267,55 +215,57 @@ class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, 
     KIND: ClassVar[str] = ""  # its name in error messages
 
     def __post_init__(self) -> None:
-        for name, marker, optional in _array_fields(type(self)):
+        arrays, floats = _field_kinds(type(self))
+        for name, spec, optional in arrays:
             value = getattr(self, name)
             if value is None and optional:
                 continue
-            if not isinstance(value, marker):
-                force_setattr(self, name, as_array(marker, value, f"{type(self).__name__}.{name}"))
-            elif _ARRAYS[marker].finite and value.size and not np.isfinite(value).all():
-                raise WireError(f"{type(self).__name__}.{name}: expected finite numbers")
-        for name, optional in _float_fields(type(self)):
+            force_setattr(self, name, as_array(spec, value, f"{type(self).__name__}.{name}"))
+        for name, optional in floats:
             value = getattr(self, name)
-            if value is None:
+            if value is None or math.isfinite(value):
                 continue
-            if not math.isfinite(value):
-                if not optional:
-                    raise WireError(f"{type(self).__name__}.{name}: refusing a non-finite number ({value})")
-                force_setattr(self, name, None)  # unknown: null on the wire
+            if not optional:
+                raise WireError(f"{type(self).__name__}.{name}: refusing a non-finite number ({value})")
+            force_setattr(self, name, None)  # unknown: null on the wire
 
     def check(self, limits: Limits) -> None:
         """What only the run's size can tell; raises WireError."""
 
 
-_FIELD_CACHE: dict[type, tuple[tuple[tuple[str, type, bool], ...], tuple[tuple[str, bool], ...]]] = {}
+_FIELD_CACHE: dict[type, tuple[tuple[tuple[str, ArraySpec, bool], ...], tuple[tuple[str, bool], ...]]] = {}
 
 
-def _field_kinds(cls: type) -> tuple[tuple[tuple[str, type, bool], ...], tuple[tuple[str, bool], ...]]:
+def _field_kinds(cls: type) -> tuple[tuple[tuple[str, ArraySpec, bool], ...], tuple[tuple[str, bool], ...]]:
+    """(name, array spec, optional) of a record's array fields and (name, optional) of its float fields."""
     cached = _FIELD_CACHE.get(cls)
     if cached is None:
         arrays, floats = [], []
-        hints = typing.get_type_hints(cls, include_extras=False)
+        hints = typing.get_type_hints(cls, include_extras=True)
         for name in cls.__struct_fields__:
             tp = hints[name]
-            args = typing.get_args(tp)
-            optional = type(None) in args
-            inner = [a for a in args if a is not type(None)] if args else [tp]
-            if len(inner) == 1 and inner[0] in _ARRAYS:
-                arrays.append((name, inner[0], optional))
-            elif inner == [float] or tp is float:
+            optional = False
+            if typing.get_origin(tp) in (typing.Union, types.UnionType):
+                members = [a for a in typing.get_args(tp) if a is not type(None)]
+                optional = len(members) < len(typing.get_args(tp))
+                tp = members[0] if len(members) == 1 else tp
+            spec = array_spec(tp)
+            if spec is not None:
+                arrays.append((name, spec, optional))
+            elif tp is float or (typing.get_origin(tp) is Annotated and typing.get_args(tp)[0] is float):
                 floats.append((name, optional))
         cached = (tuple(arrays), tuple(floats))
         _FIELD_CACHE[cls] = cached
     return cached
 
 
-def _array_fields(cls: type) -> tuple[tuple[str, type, bool], ...]:
-    return _field_kinds(cls)[0]
-
-
-def _float_fields(cls: type) -> tuple[tuple[str, bool], ...]:
-    return _field_kinds(cls)[1]
+def array_spec(tp: Any) -> ArraySpec | None:
+    """The ArraySpec of an array field's type, else None."""
+    if tp is F64:
+        return FLOAT64
+    if typing.get_origin(tp) is Annotated:
+        return next((m for m in typing.get_args(tp)[1:] if isinstance(m, ArraySpec)), None)
+    return None
 
 
 # ----------------------------------------------------------------------------- codec

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from protocol.lifecycle import pin_blas
+
+pin_blas()  # before numpy is imported
 
 from protocol.config import load_scenario  # noqa: E402 (BLAS threads first)
 from protocol.scenario import Scenario  # noqa: E402

@@ -1,5 +1,15 @@
-"""The three rooms: protocol imports nothing of ours; agents imports only protocol; world never imports
-the robot's runtime. A robot cannot know the true weighting function."""
+"""The layout's rules, checked on every import of every module (the layer rules the README states).
+
+    protocol            imports nothing of ours
+    agents              imports protocol only; a robot never sees the world
+    world.sim           protocol, the pure math of agents, world.sim
+    world.analysis      protocol, agents' math, world.sim but not its runner, world.analysis
+    world.nodes         protocol, agents' math, world.sim but not its runner, world.nodes
+    world.experiments   anything but the CLI
+    world.cli           anything; nothing imports it
+
+The robot's runtime (agents.runtime, agents.__main__) is imported by no one: robots are processes.
+"""
 
 from __future__ import annotations
 
@@ -9,10 +19,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-OURS = {"agents", "world", "protocol"}
+OURS = ("agents", "world", "protocol")
+RUNTIME = ("agents.runtime", "agents.__main__")
+RUNNER = ("world.sim.lockstep",)
+
+# room -> (allowed prefixes, forbidden modules within them)
+RULES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "protocol": (("protocol",), ()),
+    "agents": (("protocol", "agents"), ()),
+    "world.sim": (("protocol", "agents", "world.sim"), RUNTIME),
+    "world.analysis": (("protocol", "agents", "world.sim", "world.analysis"), RUNTIME + RUNNER),
+    "world.nodes": (("protocol", "agents", "world.sim", "world.nodes"), RUNTIME + RUNNER),
+    "world.experiments": (("protocol", "agents", "world.sim", "world.analysis", "world.nodes", "world.experiments"),
+                          RUNTIME),
+    "world.cli": (OURS, RUNTIME),
+    "world": (("world",), RUNTIME),  # the package's face names its rooms and imports none of them
+}
 
 
 def imports(path: Path) -> set[str]:
+    """Our modules that ``path`` imports, anywhere in it (inside functions too)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     found = set()
     for node in ast.walk(tree):
@@ -20,32 +46,63 @@ def imports(path: Path) -> set[str]:
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found.add(node.module)
+            found |= {f"{node.module}.{alias.name}" for alias in node.names}  # from world.sim import lockstep
     return {name for name in found if name.split(".")[0] in OURS}
 
 
-def modules(package: str) -> list[Path]:
-    return sorted((ROOT / package).rglob("*.py"))
+def room_of(module: str) -> str | None:
+    for room in sorted(RULES, key=len, reverse=True):
+        if module == room or module.startswith(room + "."):
+            return room
+    return None
 
 
-@pytest.mark.parametrize("path", modules("protocol"), ids=lambda p: p.name)
-def test_protocol_imports_nothing_of_ours(path):
-    assert {m for m in imports(path) if not m.startswith("protocol")} == set()
+def within(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
 
 
-@pytest.mark.parametrize("path", modules("agents"), ids=lambda p: p.name)
-def test_agents_import_only_protocol(path):
-    assert {m for m in imports(path) if m.split(".")[0] == "world"} == set()
+def violations(module: str, imported: set[str]) -> list[str]:
+    room = room_of(module)
+    assert room is not None, f"{module} is in no room of the layout"
+    allowed, forbidden = RULES[room]
+    out = []
+    for name in sorted(imported):
+        if within(name, forbidden):
+            out.append(f"{module} imports {name} (forbidden in {room})")
+        elif name.startswith("world.cli") and module != "world.cli":
+            out.append(f"{module} imports the CLI")
+        elif not within(name, allowed):
+            out.append(f"{module} imports {name} (outside {room}'s layers: {', '.join(allowed)})")
+    return out
 
 
-RUNTIME = {"agents.runtime", "agents.__main__"}
+def modules() -> list[tuple[str, Path]]:
+    out = []
+    for package in OURS:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out.append((".".join(p for p in parts if p != "__init__"), path))
+    return out
 
 
-@pytest.mark.parametrize("path", modules("world"), ids=lambda p: p.name)
-def test_world_uses_only_the_pure_math_of_agents(path):
-    assert imports(path) & RUNTIME == set()
+@pytest.mark.parametrize("module, path", modules(), ids=lambda x: x if isinstance(x, str) else "")
+def test_every_module_imports_only_what_its_layer_may(module, path):
+    assert violations(module, imports(path)) == []
 
 
-def test_the_checker_itself_can_fail(tmp_path):
+def test_the_checker_fails_on_planted_wrong_way_imports(tmp_path):
     planted = tmp_path / "bad.py"
-    planted.write_text("import world.sim.truth\nfrom agents.runtime import x\n")
-    assert imports(planted) == {"world.sim.truth", "agents.runtime"}
+    planted.write_text("import world.sim.truth\nfrom agents.runtime import RobotAgent\nfrom world import cli\n"
+                       "def f():\n    from world.nodes.launcher import Launcher\n")
+    found = imports(planted)
+    assert {"world.sim.truth", "agents.runtime", "world.cli", "world.nodes.launcher"} <= found
+    assert violations("protocol.x", {"world.sim.truth"}) == [
+        "protocol.x imports world.sim.truth (outside protocol's layers: protocol)"]
+    assert violations("agents.core", {"world.sim.truth"})  # a robot may not see the world
+    assert violations("world.sim.model", {"world.nodes.launcher"})  # sim never imports nodes
+    assert violations("world.analysis.plots", {"world.sim.lockstep"})  # analysis never runs the simulation
+    assert violations("world.analysis.plots", {"world.nodes.launcher"})
+    assert violations("world.nodes.launcher", {"world.analysis.runlog"})
+    assert violations("world.experiments.study", {"world.cli"})  # nothing imports the CLI
+    assert violations("world.sim.truth", {"agents.runtime"})  # the robot's runtime is a process
+    assert violations("world.sim.truth", {"agents.geometry"}) == []

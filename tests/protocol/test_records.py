@@ -135,7 +135,7 @@ def f64(values) -> str:
     (patched(seq=1.5), "expected `int`, got `float` - at `$.seq`"),
     (patched(seq=2**60), "expected `int` <= 9007199254740991 - at `$.seq`"),
     (patched(stamp="now"), "expected `float`, got `str` - at `$.stamp`"),
-    (patched(position=[0.1]), "expected an array of shape 2, got shape (1,) - at `$.position`"),
+    (patched(position=[0.1]), "expected `array` of length 2 - at `$.position`"),
     (patched(position=[0.1, 7.0]), "state.position: expected a point in Q's box"),
     (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "expected a base64 string of float64, got `list` - at `$.a_hat`"),
     (patched(a_hat="not base64!"), "invalid base64 string - at `$.a_hat`"),
@@ -181,9 +181,9 @@ def test_a_huge_message_is_rejected_before_parsing():
     (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [], '
                   b'"neighbours": []}', "1 to 64"),
     (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0]], '
-                  b'"neighbours": []}', "expected rows of 3 numbers"),
+                  b'"neighbours": []}', "expected `array` of length 3 - at `$.samples[0]`"),
     (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0, "x"]], '
-                  b'"neighbours": []}', "expected `number`, got `str` - at `$.samples`"),
+                  b'"neighbours": []}', "expected `float`, got `str` - at `$.samples[0][2]`"),
     (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "event": "dance"}', "invalid value 'dance' - at `$.event`"),
     (StartMsg, b'{"start_unix_ns": 0, "speedup": 1, "run_id": "x"}', "expected `int` >= 1 - at `$.start_unix_ns`"),
     (StartMsg, b'{"start_unix_ns": 5, "speedup": 1000, "run_id": "x"}', "expected `float` <= 100"),

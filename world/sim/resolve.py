@@ -6,9 +6,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
+import msgspec
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import PartitionConfig, Scenario
@@ -18,41 +19,22 @@ from world.sim.truth import Truth
 
 
 def articulation_points(adj: list[tuple[int, ...]]) -> list[int]:
-    """Cut vertices of an undirected graph (Tarjan), sorted."""
+    """Cut vertices of an undirected graph, sorted: the vertices whose removal adds a connected component
+    (scipy's components, once per vertex; the graphs here have at most a few hundred vertices)."""
     n = len(adj)
-    order, low, parent = [-1] * n, [0] * n, [-1] * n
-    cut: set[int] = set()
-    counter = 0
-    for root in range(n):
-        if order[root] != -1:
-            continue
-        stack = [(root, iter(adj[root]))]
-        order[root] = low[root] = counter
-        counter += 1
-        children = 0
-        while stack:
-            v, it = stack[-1]
-            w = next(it, None)
-            if w is None:
-                stack.pop()
-                if stack:
-                    u = stack[-1][0]
-                    low[u] = min(low[u], low[v])
-                    if parent[u] != -1 and low[v] >= order[u]:
-                        cut.add(u)
-                continue
-            if order[w] == -1:
-                parent[w] = v
-                if v == root:
-                    children += 1
-                order[w] = low[w] = counter
-                counter += 1
-                stack.append((w, iter(adj[w])))
-            elif w != parent[v]:
-                low[v] = min(low[v], order[w])
-        if children > 1:
-            cut.add(root)
-    return sorted(cut)
+    if n < 3:
+        return []
+    rows = [v for v in range(n) for _ in adj[v]]
+    cols = [w for v in range(n) for w in adj[v]]
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    base, _ = connected_components(graph, directed=False)
+    cut = []
+    for v in range(n):
+        keep = np.flatnonzero(np.arange(n) != v)
+        parts, _ = connected_components(graph[keep][:, keep], directed=False)
+        if parts > base:
+            cut.append(v)
+    return cut
 
 
 def partition_members(part: PartitionConfig, positions: np.ndarray, adj: list[tuple[int, ...]]) -> tuple[int, ...]:
@@ -78,7 +60,7 @@ def resolve_scenario(scenario: Scenario, truth: Truth) -> Scenario:
     if s.faults.partitions and any(not p.members for p in s.faults.partitions):
         positions = initial_positions(s, truth)
         adj, _ = voronoi_graph(truth.geometry.region, positions)
-        parts = [dataclasses.replace(p, members=partition_members(p, positions, adj)) for p in s.faults.partitions]
+        parts = [msgspec.structs.replace(p, members=partition_members(p, positions, adj)) for p in s.faults.partitions]
         table = scenario_to_dict(s)
         table["faults"]["partitions"] = [scenario_to_dict(p) for p in parts]
         s = scenario_from_dict(table)

@@ -8,7 +8,7 @@ from conftest import small_scenario
 from protocol.faults import FaultModel
 from protocol.scenario import PartitionConfig
 from world.experiments.runs import lockstep_run
-from world.sim.resolve import articulation_points, partition_members
+from world.sim.resolve import articulation_points, partition_members, resolve_scenario
 from world.sim.truth import compute_truth
 
 
@@ -38,3 +38,17 @@ def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
     for k in range(len(f)):
         d = model.decide(str(f.kind[k]), int(f.sender[k]), int(f.receiver[k]), int(f.seq[k]), float(f.t[k]))
         assert (d.reason, len(d.delays)) == (f.reason[k], f.copies[k])
+
+
+def test_a_partition_is_resolved_from_the_start_graph_and_cuts_its_members_off():
+    s = small_scenario("faults.partitions=[{kind='bisection',start=1.0,end=3.0}]", "run.duration=10")
+    truth = compute_truth(s)
+    resolved = resolve_scenario(s, truth)
+    members = resolved.faults.partitions[0].members
+    assert len(members) == 2  # half of the four robots, by x
+    _, run = lockstep_run(s, truth)
+    f = run.faults
+    cut = f.reason == "partition"
+    assert cut.any() and (f.t[cut] >= 1.0).all() and (f.t[cut] < 3.0).all()
+    crosses = np.isin(f.sender[cut], members) != np.isin(f.receiver[cut], members)
+    assert crosses.all()  # only messages between the two sides are cut

@@ -1,0 +1,93 @@
+"""A whole multi-process run in one process: the world process, the recorder and every robot agent, the
+same classes the processes run, on the memory transport in one event loop at a high speed-up.
+
+It shows the runtime code end to end in seconds, without sockets: the run converges to the lockstep
+runner's result, the log it writes reads back whole, and losing every robot is an outcome."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from conftest import small_scenario
+
+from agents import core
+from agents.runtime import RobotAgent
+from protocol.clock import clock_models
+from protocol.config import scenario_to_toml
+from protocol.faults import FaultModel
+from protocol.keys import Keys
+from protocol.transport import MemoryHub, MemoryTransport
+from protocol.wire import Limits, encode
+from world.analysis.checkers import run_checks
+from world.analysis.runlog import read_run
+from world.nodes.recorder import RecorderProcess
+from world.nodes.world_process import WorldProcess
+from world.sim.lockstep import run_lockstep, summary
+from world.sim.resolve import resolve_scenario
+from world.sim.truth import compute_truth, run_context
+
+SPEEDUP = 4  # one event loop carries every node: at 8 it misses a tenth of its ticks here
+
+
+def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
+    """Run a small scenario with every node in this process; (world summary, log path, robot agents)."""
+    scenario = small_scenario(f"network.speedup={SPEEDUP}", *overrides)
+    truth = compute_truth(scenario)
+    resolved = resolve_scenario(scenario, truth)
+    hub = MemoryHub()
+    keys = Keys("inproc")
+    n = resolved.robots.count
+    clocks = clock_models(resolved.clocks, n, resolved.run.seed)
+    agents = [RobotAgent(core.make_params(resolved, i, float(resolved.estimator.phi_eps_max),
+                                          geometry=truth.geometry),
+                         MemoryTransport(hub), keys, limits=Limits.of(resolved), clock_model=clocks[i],
+                         faults=FaultModel(resolved.faults, resolved.run.seed)) for i in range(n)]
+    world = WorldProcess(scenario, truth, MemoryTransport(hub), keys)
+    path = tmp_path / "inproc.mcap"
+    recorder = RecorderProcess(MemoryTransport(hub), keys, path,
+                               scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
+                               context=run_context(truth), flush_interval=0.2)
+
+    async def main():
+        tasks = [asyncio.create_task(a.run()) for a in agents]
+        recording = asyncio.create_task(recorder.run())
+        if stop_robots_at is not None:
+            async def kill_all():
+                while world.model.t < stop_robots_at:
+                    await asyncio.sleep(0.01)  # a poll of the simulated clock, in the test's own loop
+                for task, agent in zip(tasks, agents):
+                    task.cancel()  # the agent ends; its transport's close below takes its token away
+                    agent.transport.close()
+            asyncio.create_task(kill_all())
+        result = await asyncio.wait_for(world.run(), 120)
+        await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 30)
+        await asyncio.wait_for(recording, 30)
+        return result
+
+    return asyncio.run(main()), path, agents, (scenario, truth)
+
+
+def test_a_whole_run_in_process_converges_to_the_lockstep_result_and_logs_it(tmp_path):
+    result, path, agents, (scenario, truth) = in_process(tmp_path)
+    assert result.outcome == "converged", result
+    assert result.missed_ticks < 0.05 * result.ticks, result  # else the comparison below says little
+    lock = summary(run_lockstep(scenario, truth), truth)
+    assert result.cost == pytest.approx(lock["cost"], rel=0.02)
+    assert result.l2 == pytest.approx(lock["l2"], rel=0.05)
+    run = read_run(path)
+    assert run.damage.ok, run.damage.describe()
+    assert run.final_status.status == "done" and run.recorder_summary.status == "finished"
+    assert run.rejected == 0 and run.sequences.total_gaps == 0
+    verdicts = {v.name: v.status for v in run_checks(run)}
+    assert all(status == "true" for name, status in verdicts.items() if name != "cost-monotone"), verdicts
+    assert all(agent.counts["sent:state"] > 100 for agent in agents)
+
+
+def test_losing_every_robot_in_process_ends_the_run_with_that_outcome(tmp_path):
+    result, path, _, _ = in_process(tmp_path, stop_robots_at=2.0)
+    assert result.outcome.startswith("every robot is gone at t = ") and result.alive == 0
+    run = read_run(path)
+    assert run.final_status.status == "failed" and run.final_status.reason == result.outcome
+    assert any(line.level >= 4 and "every robot is gone" in line.message for line in run.world_log)
+    assert encode(result)  # the summary is strict JSON: no NaN reached the encoder
