@@ -39,6 +39,14 @@ SMALL = [
 ]
 
 
+def pytest_collection_modifyitems(items) -> None:
+    """Tests that start real processes share one xdist worker, in order: two runs at once on two cores would
+    each miss ticks, and a timed run would then say little."""
+    for item in items:
+        if item.get_closest_marker("processes") is not None:
+            item.add_marker(pytest.mark.xdist_group("processes"))
+
+
 def small_scenario(*overrides: str) -> Scenario:
     """Four robots, a 6 x 6 basis and a coarse grid: a whole robust run takes a few seconds."""
     return load_scenario(None, [*SMALL, *overrides])

@@ -31,12 +31,13 @@ class Spawned:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None,
+              cwd: Path | None = None) -> subprocess.Popen:
         handle = log.open("wb")
         try:
             proc = subprocess.Popen([sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env={**child_env(), **(env or {})},
-                                    start_new_session=True)
+                                    start_new_session=True, cwd=cwd)
         finally:
             handle.close()
         self.procs.append(proc)

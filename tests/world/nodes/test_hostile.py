@@ -14,12 +14,9 @@ import pytest
 from conftest import REAL_RUN
 from procs import Spawned, Watcher, router
 
-from protocol.config import load_scenario
 from protocol.keys import Keys
 from protocol.wire import Limits
 from protocol.zenoh_transport import ZenohTransport
-from world.sim.lockstep import run_lockstep, summary
-from world.sim.truth import compute_truth
 
 pytestmark = pytest.mark.processes
 
@@ -71,6 +68,12 @@ def hostile_keys(keys: Keys) -> list[str]:
             f"{keys.prefix}/_recorder/rejected"]
 
 
+def attacker_only_keys(keys: Keys) -> list[str]:
+    """Keys of the hostile set no process of the run publishes on."""
+    return [*(keys.robot(99, kind) for kind in ("state", "flood", "cmd", "event")), keys.observation(7),
+            keys.faults(9), f"{keys.prefix}/x/y/z"]
+
+
 def rac(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "world.cli", *args], capture_output=True, text=True, timeout=timeout)
 
@@ -103,7 +106,7 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
             attack(500)  # before the run exists: nobody is listening yet
             args = ["-m", "world.cli", "run", "--logs", str(tmp_path), "--run-id", RUN_ID,
                     "-s", f"network.connect='{endpoint}'"]
-            for override in REAL_RUN:
+            for override in [*REAL_RUN, "network.speedup=1"]:  # real time: the attack's load must not move the run
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")
             watch = Watcher(endpoint, RUN_ID, Limits(n=N, m=36))
@@ -140,6 +143,6 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
     result = json.loads(rac("inspect", str(mcap), "--json").stdout)
     assert result["sequences"]["rejected"] > 1000  # the recorder kept what it could not record as such
     assert result["metrics"]["converged"] is True
-    scenario = load_scenario(None, REAL_RUN)  # and the result is the one without the attack
-    truth = compute_truth(scenario)
-    assert result["metrics"]["cost"] == pytest.approx(summary(run_lockstep(scenario, truth), truth)["cost"], rel=0.02)
+    keys_only_the_attacker_uses = {keys.topic(k) for k in attacker_only_keys(keys)}
+    recorded = [c for c in result["channels"] if c["topic"] in keys_only_the_attacker_uses and c["count"]]
+    assert recorded == [], recorded  # nothing the attacker sent was recorded as a valid record

@@ -27,6 +27,8 @@ from world.sim.lockstep import run_lockstep, summary
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import compute_truth, run_context
 
+pytestmark = pytest.mark.processes  # no OS processes, but real time: it shares their worker, one at a time
+
 SPEEDUP = 4  # one event loop carries every node: at 8 it misses a tenth of its ticks here
 
 

@@ -280,7 +280,9 @@ def test_a_sigkilled_recorder_stops_the_run_and_says_how_far_the_log_goes(tmp_pa
     assert "the recorder (pid" in out and "exited with status -9" in out
     assert "INCOMPLETE" in out and "never finished it; it covers the run up to t = " in out
     covered = float(out.split("covers the run up to t = ")[1].split(" s")[0])
-    assert 1.5 < covered < 4.5  # flushed every second: at most a second before the kill is lost
+    speedup = float(next(o for o in RUN if o.startswith("network.speedup=")).split("=")[1])
+    # killed just after t = 3 s; flushed every wall second: at most that much (speedup x 1 s simulated) is lost
+    assert 3.0 - speedup * 1.0 - 0.3 <= covered <= 3.6
     run = read_run(tmp_path / "rec.mcap")  # what it wrote reads back
     assert run.damage.truncated and run.last_truth is not None
 

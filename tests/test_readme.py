@@ -1,0 +1,178 @@
+"""Every command line in the README's code blocks is run here, as a user would type it: with its
+placeholders filled (a log, a scenario file, a free port) and, for the commands that run experiments, a
+small scenario appended (a later ``-s`` wins), so that each finishes in seconds. A command the README
+gains without a way to run it here fails the first test."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import SHARED_DATA, SMALL
+from procs import Spawned
+
+from protocol.zenoh_transport import free_loopback_endpoint
+from world.nodes.launcher import wait_for_port
+
+pytestmark = pytest.mark.processes
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+PROMPT = re.compile(r"^(?:[\w-]+)?\$ ")  # "$ rac ..." and "host-a$ rac ..."
+QUICK = ["-s", "run.duration=10", "-s", "network.speedup=2"]
+COMMANDS = ("rac ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
+
+
+def readme_commands() -> list[str]:
+    """The command lines of the README's code blocks (continuations joined, prompts and comments dropped)."""
+    out, block, pending = [], False, ""
+    for line in README.read_text().splitlines():
+        if line.startswith("```"):
+            block = not block
+            continue
+        if not block:
+            continue
+        line = pending + PROMPT.sub("", line.strip())
+        pending = ""
+        if line.endswith("\\"):
+            pending = line[:-1] + " "
+            continue
+        line = line.split("  #")[0].strip()
+        if line.startswith(COMMANDS):
+            out.append(line)
+    return out
+
+
+def covered(command: str) -> str:
+    """How this file runs a README command (the key of RUNNERS), or '' if it does not."""
+    words = shlex.split(command)
+    if command.startswith(("python3.11 -m venv", "pip install")):
+        return "setup"  # the quick start's and the test command's installs: .ci/run runs them on a fresh clone
+    if words[:1] == ["ssh"]:
+        return "hosts"
+    if words[0] != "rac":
+        return ""
+    if words[1] in ("router", "world", "recorder", "robot"):
+        return "hosts"
+    return words[1] if words[1] in RUNNERS else ""
+
+
+def test_every_readme_command_is_run_here():
+    commands = readme_commands()
+    assert len(commands) > 10
+    assert [c for c in commands if not covered(c)] == []
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory, lockstep_log):
+    """A folder with a scenario file (my.toml), and a run's log at logs/<run-id>.mcap."""
+    root = tmp_path_factory.mktemp("readme")
+    (root / "my.toml").write_text("\n".join(f"# {o}" for o in SMALL) + "\n[robots]\ncount = 4\n[basis]\nper_side = 6\n"
+                                  "[integration]\nresolution = 60\n[truth]\nlp_resolution = 30\nverify_resolution = 90\n"
+                                  "kmeans_restarts = 5\n[control]\ntdma_period = 0.4\n")
+    (root / "logs").mkdir()
+    (root / "logs" / "example.mcap").write_bytes(lockstep_log.read_bytes())
+    return root
+
+
+def run(command: str, cwd: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    words = shlex.split(command.replace("<run-id>", "example"))
+    assert words[0] == "rac"
+    return subprocess.run([sys.executable, "-m", "world.cli", *words[1:], *extra], cwd=cwd, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def small() -> list[str]:
+    return [arg for override in SMALL for arg in ("-s", override)]
+
+
+def by(kind: str) -> list[str]:
+    return [c for c in readme_commands() if covered(c) == kind]
+
+
+def assert_clean(done: subprocess.CompletedProcess, allowed: tuple[int, ...]) -> None:
+    assert done.returncode in allowed, (done.returncode, done.stderr[-3000:], done.stdout[-2000:])
+    assert "Traceback" not in done.stderr
+
+
+def test_the_log_commands(workspace):
+    for kind in ("inspect", "check", "plot"):
+        for command in by(kind):
+            assert_clean(run(command, workspace), (0, 1))
+    assert (workspace / "figs" / "cost.png").is_file()
+
+
+def test_the_config_commands(workspace):
+    for command in by("config"):
+        done = run(command, workspace)
+        if "robots.count=0" in command:  # the README shows this one failing, and how
+            assert done.returncode == 2 and done.stderr.strip() in README.read_text()
+        else:
+            assert_clean(done, (0,))
+
+
+def test_the_run_commands(workspace):
+    for command in by("run"):
+        if command == "rac run":
+            continue  # the quick start's main job: the session's real run (tests/conftest.py real_run) is it
+        assert_clean(run(command, workspace, *small(), *QUICK), (0, 3))
+
+
+def test_the_compare_commands(workspace):
+    for command in by("compare"):
+        if "field.path=" in command:
+            if not SHARED_DATA.is_dir():
+                continue  # the chamber light map is in ../shared/data, which this machine lacks
+            command = command.replace("'par_empty_chamber_long.csv'",
+                                      f"'{SHARED_DATA / 'chamber_par_palmstudio' / 'par_empty_chamber_long.csv'}'")
+        assert_clean(run(command, workspace, *small(), "-s", "run.duration=15", "--seeds", "0", "--workers", "1",
+                         "--out", str(workspace / "compare")), (0, 1))
+
+
+def test_the_sweep_commands(workspace):
+    for command in by("sweep"):
+        command = command.replace("--seeds 0-9", "--seeds 0")
+        assert_clean(run(command, workspace, *small(), "-s", "run.duration=8", "--workers", "1",
+                         "--out", str(workspace / "sweep")), (0,))
+
+
+def test_the_lockstep_commands(workspace):
+    for command in by("lockstep"):
+        assert_clean(run(command, workspace, *small(), "-s", "run.duration=10"), (0, 3))
+
+
+def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
+    """The README's router, world, recorder and robot commands, on one host: the SSH tunnel's end is the
+    router's own port here."""
+    endpoint = free_loopback_endpoint()
+    port = endpoint.rsplit(":", 1)[1]
+    recipe = [c.replace("7447", port) for c in by("hosts") if not c.startswith("ssh")]
+    robot = next(c for c in recipe if c.startswith("rac robot"))
+    recipe += [robot.replace("--robot 0", f"--robot {i}") for i in range(1, 4)]
+    spawned = Spawned()
+    try:
+        procs = {}
+        for command in recipe:
+            words = shlex.split(command)
+            name = words[1] + (words[-1] if words[1] == "robot" else "")
+            if words[1] == "world":
+                words += [*small(), *QUICK]
+            procs[name] = spawned.start(["-m", "world.cli", *words[1:]], log=tmp_path / f"{name}.log", cwd=workspace)
+            if words[1] == "router":
+                assert wait_for_port(endpoint, 20), (tmp_path / "router.log").read_text()
+        world = procs["world"].wait(timeout=120)
+        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "router"}
+    finally:
+        spawned.reap()
+    logs = {p.name: p.read_text()[-1500:] for p in tmp_path.glob("*.log")}
+    assert world in (0, 3), logs
+    assert all(code == 0 for name, code in codes.items() if name != "world"), (codes, logs)
+    assert (workspace / "logs" / "lab1.mcap").stat().st_size > 10_000
+
+
+RUNNERS = {"inspect": test_the_log_commands, "check": test_the_log_commands, "plot": test_the_log_commands,
+           "config": test_the_config_commands, "run": test_the_run_commands, "compare": test_the_compare_commands,
+           "sweep": test_the_sweep_commands, "lockstep": test_the_lockstep_commands}
