@@ -70,9 +70,9 @@ def test_every_readme_command_is_run_here():
 def workspace(tmp_path_factory, lockstep_log):
     """A folder with a scenario file (my.toml), and a run's log at logs/<run-id>.mcap."""
     root = tmp_path_factory.mktemp("readme")
-    (root / "my.toml").write_text("\n".join(f"# {o}" for o in SMALL) + "\n[robots]\ncount = 4\n[basis]\nper_side = 6\n"
-                                  "[integration]\nresolution = 60\n[truth]\nlp_resolution = 30\nverify_resolution = 90\n"
-                                  "kmeans_restarts = 5\n[control]\ntdma_period = 0.4\n")
+    scenario = ["[robots]", "count = 4", "[basis]", "per_side = 6", "[integration]", "resolution = 60", "[truth]",
+                "lp_resolution = 30", "verify_resolution = 90", "kmeans_restarts = 5", "[control]", "tdma_period = 0.4"]
+    (root / "my.toml").write_text("\n".join([*(f"# {o}" for o in SMALL), *scenario]) + "\n")
     (root / "logs").mkdir()
     (root / "logs" / "example.mcap").write_bytes(lockstep_log.read_bytes())
     return root
