@@ -324,6 +324,12 @@ def rejected(params: RobotParams, state: RobotState, *, key: str, reason: str, c
                                                    reason=reason[:400], count=count)
 
 
+def take_event_seq(state: RobotState) -> tuple[RobotState, int]:
+    """The next number of the robot's event sequence, for an event the runtime writes itself."""
+    seq, seqs = _next_seq(state, "event")
+    return replace(state, seq=seqs), seq
+
+
 def next_deadline(params: RobotParams, state: RobotState, now: float) -> float:
     """The robot-clock time at which ``on_timer`` next has something to do."""
     return next_broadcast_time(state.flood, now)

@@ -4,15 +4,25 @@ It computes nothing of the algorithm. It subscribes to its own observations and 
 neighbours' keys only (re-subscribing as the graph changes), decodes every payload once, strictly, at
 its one entry (``_handle``), drops anything else with a counted reason, feeds the core, and publishes
 what the core returns. TDMA broadcasts are timed by the robot's own clock model; the network faults of
-the scenario act at this receiver through the shared fault layer.
+the scenario act at this receiver through the shared fault layer, at each message's arrival time.
+
+The process wakes for its observation (once a tick), its TDMA deadlines and control messages only.
+Neighbours' states and floods wait in buffers and are taken in, in arrival order, just before the core
+needs them: before each control step and each broadcast. The core keeps only the latest of each, so
+this is what handling them one by one would give, for a fraction of the wake-ups.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import resource
+import time
+from array import array
 from collections import Counter
 from collections.abc import Callable
+
+import numpy as np
 
 from agents import core
 from protocol.clock import ClockModel, RunClock
@@ -20,15 +30,24 @@ from protocol.errors import WireError
 from protocol.faults import FaultModel, ReceiverFaults
 from protocol.keys import Keys
 from protocol.lifecycle import on_stop_signals, parent_gone
-from protocol.records import CommandMsg, EventMsg, FaultBatch, FloodMsg, Observation, RobotStateMsg, StartMsg, StopMsg
-from protocol.transport import AsyncInbox, Envelope, Handle, Transport, wall_ns
+from protocol.records import (
+    CommandMsg,
+    EventMsg,
+    FaultBatch,
+    FloodMsg,
+    Observation,
+    RobotStateMsg,
+    RuntimeEvent,
+    StartMsg,
+    StopMsg,
+)
+from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, wall_ns
 from protocol.wire import Limits, decode, encode
 
 log = logging.getLogger(__name__)
 
 KEY_KIND = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}  # events: "event"
 _STOP = object()
-_RELEASE = object()  # the fault layer holds messages due now
 DECISION_BATCH_S = 0.5  # wall seconds between fault-decision batches
 
 
@@ -50,15 +69,18 @@ class RobotAgent:
         self.limits = limits
         self.state = core.initial_state(params)
         self.clock: RunClock | None = None
-        self.subscriptions: dict[int, list[Handle]] = {}
+        self.subscriptions: dict[int, list[Buffer]] = {}
         self.counts: Counter = Counter()
         self._reported: Counter = Counter()
         self._inbox: AsyncInbox | None = None
         self._started = asyncio.Event()
         self._last_state: tuple[bytes, int, int] | None = None  # served to new neighbours (Zenoh thread)
         self.faults = ReceiverFaults(faults, params.robot) if faults is not None and faults.active else None
-        self._release_timer: asyncio.TimerHandle | None = None
         self._fault_seq = 0
+        self._cpu_at_start = 0.0
+        self._step_cpu = array("d")  # thread CPU seconds of each control step
+        self._received = 0
+        self._sent = 0
 
     # -- clocks
 
@@ -96,12 +118,11 @@ class RobotAgent:
         except* _Stopped:
             pass
         finally:
-            if self._release_timer is not None:
-                self._release_timer.cancel()
             for subs in self.subscriptions.values():
                 for h in subs:
                     h.close()
             self._flush_decisions()  # the last batch
+            self._report_cost()
             for h in reversed(handles):
                 h.close()
             log.info("robot %d stopped: %s", i, dict(self.counts))
@@ -114,14 +135,11 @@ class RobotAgent:
 
     async def _inbox_loop(self, inbox: AsyncInbox) -> None:
         while True:
-            item = await inbox.get()
-            if item is _STOP:
-                raise _Stopped()
-            if item is _RELEASE:
-                self._release_due()
-                continue
-            assert isinstance(item, Envelope)
-            self._handle(item)
+            for item in await inbox.get_batch():
+                if item is _STOP:
+                    raise _Stopped()
+                assert isinstance(item, Envelope)
+                self._handle(item)
 
     async def _timer_loop(self) -> None:
         await self._started.wait()
@@ -130,6 +148,7 @@ class RobotAgent:
             local = self.local_now()
             deadline = core.next_deadline(self.params, self.state, local)
             await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
+            self._take_in_neighbours()
             self.state, out = core.on_timer(self.params, self.state, self.local_now())
             self._publish(out)
             if not out:  # a noisy clock read "not yet": look again shortly rather than spin
@@ -139,6 +158,7 @@ class RobotAgent:
 
     def _handle(self, env: Envelope) -> None:
         keys, i = self.keys, self.params.robot
+        self._received += 1
         if env.key == keys.control("start"):
             self._on_start(env)
             return
@@ -162,8 +182,11 @@ class RobotAgent:
             if obs.robot != i:
                 self._reject(env.key, f"observation for robot {obs.robot}")
                 return
+            self._take_in_neighbours()
             # the control step happens at the observation's instant, by this robot's clock
+            began = time.thread_time()
             self.state, out = core.on_observation(self.params, self.state, obs, self.clock_model.local(obs.stamp))
+            self._step_cpu.append(time.thread_time() - began)
             self._publish(out)
             self._follow_neighbours()
             return
@@ -185,12 +208,22 @@ class RobotAgent:
             return
         if self.faults is not None and self.faults.applies_to(kind):
             assert self.clock is not None
-            t = self.clock.true_now()
-            for now in self.faults.receive(kind, msg, t):
+            t = min(self.clock.true_at_unix(env.received_ns), self.clock.true_now())
+            for now in self.faults.receive(kind, msg, t):  # held copies wait for _take_in_neighbours
                 self._hand_over(now)
-            self._arm_release()
             return
         self._hand_over(msg)
+
+    def _take_in_neighbours(self) -> None:
+        """Every buffered neighbour message, in arrival order, then whatever the fault layer has due."""
+        waiting = [env for buffers in self.subscriptions.values() for b in buffers for env in b.drain()]
+        waiting.sort(key=lambda env: env.received_ns)
+        for env in waiting:
+            self._handle(env)
+        if self.faults is not None:
+            assert self.clock is not None
+            for msg in self.faults.release(self.clock.true_now()):
+                self._hand_over(msg)
 
     def _hand_over(self, msg: RobotStateMsg | FloodMsg) -> None:
         if msg.robot not in self.subscriptions:  # it stopped being a neighbour while held back
@@ -200,25 +233,6 @@ class RobotAgent:
         self.counts[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
 
     # -- the fault layer's timing
-
-    def _arm_release(self) -> None:
-        """Wake the inbox when the fault layer's next held message is due."""
-        assert self.faults is not None and self.clock is not None and self._inbox is not None
-        due = self.faults.next_due()
-        if self._release_timer is not None:
-            self._release_timer.cancel()
-            self._release_timer = None
-        if due is not None:
-            inbox = self._inbox
-            self._release_timer = asyncio.get_running_loop().call_later(
-                self.clock.wall_delay(due), inbox.deliver, _RELEASE)
-
-    def _release_due(self) -> None:
-        assert self.faults is not None and self.clock is not None
-        self._release_timer = None
-        for msg in self.faults.release(self.clock.true_now()):
-            self._hand_over(msg)
-        self._arm_release()
 
     async def _publish_decisions(self) -> None:
         while True:
@@ -237,6 +251,24 @@ class RobotAgent:
                                stamp_ns=self.stamp_ns(self.local_now()))
         self._fault_seq += 1
 
+    def _report_cost(self) -> None:
+        """The process's CPU before and after the clock started, and its control steps' CPU, to the log."""
+        if self.clock is None:
+            return
+        cpu = time.process_time()
+        steps = np.asarray(self._step_cpu) * 1e3
+        self.state, seq = core.take_event_seq(self.state)
+        peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        report = RuntimeEvent(robot=self.params.robot, seq=seq, stamp=self.local_now(),
+                              startup_cpu_s=self._cpu_at_start, run_cpu_s=cpu - self._cpu_at_start,
+                              steps=len(steps), step_cpu_s=float(steps.sum()) / 1e3,
+                              step_median_ms=float(np.median(steps)) if len(steps) else 0.0,
+                              step_p90_ms=float(np.percentile(steps, 90)) if len(steps) else 0.0,
+                              received=self._received, sent=self._sent, peak_rss_mb=peak_kb / 1024)
+        self._publish([report])
+        log.info("robot %d: %.2f CPU s in the run (%.2f before it), %d steps of median %.3f ms CPU", self.params.robot,
+                 report.run_cpu_s, report.startup_cpu_s, report.steps, report.step_median_ms)
+
     def _on_start(self, env: Envelope) -> None:
         try:
             start = decode(StartMsg, env.payload, self.limits)
@@ -247,6 +279,7 @@ class RobotAgent:
             self.counts["start:repeated"] += 1
             return
         self.clock = RunClock(start.start_unix_ns, start.speedup, wall_ns=self.wall)
+        self._cpu_at_start = time.process_time()
         self._started.set()
         log.info("robot %d: run starts at %d (speed-up %g)", self.params.robot, start.start_unix_ns, start.speedup)
 
@@ -260,7 +293,7 @@ class RobotAgent:
                     h.close()
         assert self._inbox is not None
         for j in sorted(want - set(self.subscriptions)):
-            self.subscriptions[j] = [self.transport.subscribe(self.keys.robot(j, kind), self._inbox.deliver)
+            self.subscriptions[j] = [self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024)
                                      for kind in ("state", "flood")]
             self.transport.fetch(self.keys.robot(j, "state"), self._inbox.deliver)
 
@@ -272,6 +305,7 @@ class RobotAgent:
             if kind == "state":
                 self._last_state = (payload, msg.seq, stamp)
             self.counts[f"sent:{kind}"] += 1
+            self._sent += 1
 
     def _reject(self, key: str, reason: str) -> None:
         """Count it, and tell the log the first time and then every hundredth time."""

@@ -80,7 +80,11 @@ class RunClock:
         self._wall_ns = wall_ns
 
     def true_now(self) -> float:
-        return (self._wall_ns() - self.start_unix_ns) * 1e-9 * self.speedup
+        return self.true_at_unix(self._wall_ns())
+
+    def true_at_unix(self, unix_ns: int) -> float:
+        """The run's true time at wall time ``unix_ns`` (an arrival stamp)."""
+        return (unix_ns - self.start_unix_ns) * 1e-9 * self.speedup
 
     def unix_ns(self, seconds: float) -> int:
         """A run-time reading (s since the start, by any clock) as Unix ns: the log's publish_time scale."""

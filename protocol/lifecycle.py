@@ -7,6 +7,7 @@ import enum
 import logging
 import os
 import signal
+import time
 from collections.abc import Callable
 
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -59,13 +60,14 @@ async def parent_gone(pid: int, *, every: float = 0.5) -> None:
 
 
 def run_main(main: Callable[[], int], role: str) -> int:
-    """Run an entry point; with $RAC_PROFILE_DIR set, under cProfile, dumping ``<role>-<pid>.prof`` there."""
+    """Run an entry point; with $RAC_PROFILE_DIR set, under cProfile, dumping ``<role>-<pid>.prof`` there.
+    The profile counts the main thread's CPU time (not wall time: waiting costs nothing)."""
     profile_dir = os.environ.get("RAC_PROFILE_DIR")
     if not profile_dir:
         return main()
     import cProfile
 
-    profiler = cProfile.Profile()
+    profiler = cProfile.Profile(time.thread_time)
     try:
         return profiler.runcall(main)
     finally:

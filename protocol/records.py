@@ -184,7 +184,23 @@ class RejectedEvent(EventMsg, tag="rejected"):
     count: Annotated[int, msgspec.Meta(ge=1)]
 
 
-RobotEvent = ModeEvent | PhaseEvent | TourEvent | RejectedEvent
+class RuntimeEvent(EventMsg, tag="runtime"):
+    """The robot process's own cost, sent as it stops: CPU seconds of the whole process (all threads,
+    Zenoh's included) before the run's clock started and after, and the CPU time of its control steps
+    (``core.on_observation``, the algorithm's own work), so a log tells runtime cost from algorithm cost."""
+
+    startup_cpu_s: Magnitude
+    run_cpu_s: Magnitude
+    steps: Annotated[int, msgspec.Meta(ge=0)]
+    step_cpu_s: Magnitude  # the sum over the steps
+    step_median_ms: Magnitude
+    step_p90_ms: Magnitude
+    received: Annotated[int, msgspec.Meta(ge=0)]  # payloads taken off the wire
+    sent: Annotated[int, msgspec.Meta(ge=0)]
+    peak_rss_mb: Magnitude
+
+
+RobotEvent = ModeEvent | PhaseEvent | TourEvent | RejectedEvent | RuntimeEvent
 
 
 # ----------------------------------------------------------------------------- the world

@@ -16,6 +16,7 @@ import asyncio
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -57,6 +58,20 @@ class Handle(abc.ABC):
     def close(self) -> None: ...
 
 
+class Buffer(Handle):
+    """A subscription whose messages wait, in arrival order, until the owner drains them: no thread hands
+    them over one by one (on these machines each cross-thread hand-off and each wake-up of a loop costs
+    50-200 us of CPU, more than decoding the message)."""
+
+    @abc.abstractmethod
+    def drain(self) -> list[Envelope]:
+        """Every message waiting now, oldest first (possibly none). Never blocks."""
+
+
+BUFFER_CAPACITY = 4096
+"""Messages a buffer holds before its transport stops reading (back-pressure, never a silent drop)."""
+
+
 class Transport(abc.ABC):
     @abc.abstractmethod
     def publish(self, key: str, payload: bytes, *, seq: int, stamp_ns: int) -> None: ...
@@ -66,6 +81,11 @@ class Transport(abc.ABC):
 
     @abc.abstractmethod
     def subscribe(self, key_expr: str, deliver: Deliver) -> Handle: ...
+
+    @abc.abstractmethod
+    def subscribe_buffered(self, key_expr: str, *, capacity: int = BUFFER_CAPACITY) -> Buffer:
+        """Like ``subscribe``, but messages wait in a buffer until drained. ``received_ns`` is still the
+        arrival time (where the transport knows it), not the time of the drain."""
 
     @abc.abstractmethod
     def declare_token(self, key: str) -> Handle:
@@ -93,23 +113,65 @@ class Transport(abc.ABC):
 
 
 class AsyncInbox:
-    """Hands envelopes from any thread to an asyncio queue of the loop that created it."""
+    """Hands items from any thread to the asyncio loop that created it, in arrival order.
+
+    A burst costs one wake-up of the loop, not one per item: ``deliver`` appends under a lock and only
+    the first item after the loop has looked schedules a wake-up (measured: the self-pipe write and the
+    queue's futures were a third of a robot's runtime cost)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
         self.loop = loop or asyncio.get_running_loop()
-        self.queue: asyncio.Queue = asyncio.Queue()
+        self._items: deque[object] = deque()
+        self._lock = threading.Lock()
+        self._wake_scheduled = False
+        self._waiter: asyncio.Future | None = None
         self.closed = False
 
     def deliver(self, item: object) -> None:
+        """From any thread."""
         if self.closed:
             return
+        with self._lock:
+            self._items.append(item)
+            if self._wake_scheduled:
+                return
+            self._wake_scheduled = True
         try:
-            self.loop.call_soon_threadsafe(self.queue.put_nowait, item)
+            self.loop.call_soon_threadsafe(self._wake)
         except RuntimeError:  # the loop has closed: we are shutting down
             self.closed = True
 
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_scheduled = False
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    async def _arrival(self) -> None:
+        self._waiter = self.loop.create_future()
+        try:
+            await self._waiter
+        finally:
+            self._waiter = None
+
     async def get(self) -> object:
-        return await self.queue.get()
+        """The next item, waiting for one if there is none."""
+        while True:
+            with self._lock:
+                if self._items:
+                    return self._items.popleft()
+            await self._arrival()
+
+    async def get_batch(self) -> list[object]:
+        """Every item waiting now (at least one), oldest first."""
+        while True:
+            with self._lock:
+                if self._items:
+                    items = list(self._items)
+                    self._items.clear()
+                    return items
+            await self._arrival()
 
 
 def wall_ns() -> int:
@@ -164,6 +226,28 @@ class MemoryHub:
     lock: threading.RLock = field(default_factory=threading.RLock)
 
 
+class _MemoryBuffer(Buffer):
+    def __init__(self) -> None:
+        self.items: deque[Envelope] = deque()
+        self.lock = threading.Lock()
+        self.handle: Handle | None = None
+
+    def put(self, env: Envelope) -> None:
+        with self.lock:
+            self.items.append(env)
+
+    def drain(self) -> list[Envelope]:
+        with self.lock:
+            out = list(self.items)
+            self.items.clear()
+        return out
+
+    def close(self) -> None:
+        if self.handle is not None:
+            self.handle.close()
+            self.handle = None
+
+
 class MemoryTransport(Transport):
     def __init__(self, hub: MemoryHub, *, clock_ns: Callable[[], int] = wall_ns) -> None:
         self.hub = hub
@@ -193,6 +277,11 @@ class MemoryTransport(Transport):
                 if entry in self.hub.subscriptions:
                     self.hub.subscriptions.remove(entry)
         return self._track(_MemoryHandle(remove))
+
+    def subscribe_buffered(self, key_expr: str, *, capacity: int = BUFFER_CAPACITY) -> Buffer:
+        buffer = _MemoryBuffer()
+        buffer.handle = self.subscribe(key_expr, buffer.put)
+        return buffer
 
     def declare_token(self, key: str) -> Handle:
         with self.hub.lock:

@@ -20,6 +20,7 @@ import base64
 import binascii
 import json
 import math
+import threading
 import types
 import typing
 from dataclasses import dataclass
@@ -61,11 +62,12 @@ MAYBE_POINTS = ArraySpec("f8", (-1, 2))
 FLAGS = ArraySpec("bool", (-1,))
 INTS = ArraySpec("i8", (-1,))
 
-Vec2 = Annotated[tuple[float, float], VEC2]  # [x, y]
-Points = Annotated[tuple[tuple[float, float], ...], POINTS]  # [[x, y], ...]
-Samples = Annotated[tuple[tuple[float, float, float], ...], SAMPLES]  # [[x, y, reading], ...]
-MaybeFloats = Annotated[tuple[float | None, ...], MAYBE_FLOATS]  # null: unknown
-MaybePoints = Annotated[tuple[tuple[float | None, float | None], ...], MAYBE_POINTS]
+Finite = Annotated[float, msgspec.Meta(ge=-1.0e308, le=1.0e308)]  # msgspec refuses an overflow (1e999) itself
+Vec2 = Annotated[tuple[Finite, Finite], VEC2]  # [x, y]
+Points = Annotated[tuple[tuple[Finite, Finite], ...], POINTS]  # [[x, y], ...]
+Samples = Annotated[tuple[tuple[Finite, Finite, Finite], ...], SAMPLES]  # [[x, y, reading], ...]
+MaybeFloats = Annotated[tuple[Finite | None, ...], MAYBE_FLOATS]  # null: unknown
+MaybePoints = Annotated[tuple[tuple[Finite | None, Finite | None], ...], MAYBE_POINTS]
 Flags = Annotated[tuple[bool, ...], FLAGS]
 Ints = Annotated[tuple[int, ...], INTS]
 
@@ -85,6 +87,19 @@ def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
         raise WireError(f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} "
                         "NaN or infinite")
     return a.view(F64) if spec is FLOAT64 else a
+
+
+def _from_wire(spec: ArraySpec, value: Any) -> np.ndarray:
+    """A decoded field as an array: msgspec has already checked its types, shape and finiteness."""
+    if spec is FLOAT64:
+        return value  # the hook below made it, checked
+    a = np.asarray(value, dtype=spec.dtype)
+    if a.size == 0 and len(spec.shape) == 2:
+        a = a.reshape(0, spec.shape[1])
+    return a
+
+
+_decoding = threading.local()  # set while ``decode`` runs: values come from msgspec, already validated
 
 
 def _dec_hook(tp: type, obj: Any) -> Any:
@@ -171,8 +186,9 @@ class Limits:
     def robots(self, values: tuple[int, ...], where: str, *, unique: bool = True) -> None:
         if len(values) > self.n:
             raise WireError(f"{where}: expected at most {self.n} robot ids, got {len(values)}")
-        for k, v in enumerate(values):
-            self.robot(v, f"{where}[{k}]")
+        if values and (min(values) < 0 or max(values) >= self.n):
+            for k, v in enumerate(values):
+                self.robot(v, f"{where}[{k}]")
         if unique and len(set(values)) != len(values):
             raise WireError(f"{where}: expected distinct robot ids, got {list(values)}")
 
@@ -187,8 +203,17 @@ class Limits:
                             f"got ({x:g}, {y:g})")
 
     def points(self, ps: np.ndarray, where: str) -> None:
-        for k, p in enumerate(ps):
-            self.point(p, f"{where}[{k}]")
+        """Every row of (k, 2) in Q's box (rows with NaN are unknown points)."""
+        if not len(ps):
+            return
+        xmin, xmax, ymin, ymax = self.bounds
+        slack = 1e-6 * max(1.0, xmax - xmin if math.isfinite(xmax - xmin) else 1.0)
+        x, y = ps[:, 0], ps[:, 1]
+        with np.errstate(invalid="ignore"):
+            outside = (x < xmin - slack) | (x > xmax + slack) | (y < ymin - slack) | (y > ymax + slack)
+        if outside.any():
+            k = int(np.argmax(outside))
+            self.point(ps[k], f"{where}[{k}]")
 
     def parameters(self, a: np.ndarray, where: str) -> None:
         if self.m >= 0 and a.size != self.m:  # m < 0: a reader that does not know the run's m
@@ -216,11 +241,13 @@ class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, 
 
     def __post_init__(self) -> None:
         arrays, floats = _field_kinds(type(self))
+        decoded = getattr(_decoding, "active", False)  # then msgspec checked the arrays' types, shapes, finiteness
         for name, spec, optional in arrays:
             value = getattr(self, name)
             if value is None and optional:
                 continue
-            force_setattr(self, name, as_array(spec, value, f"{type(self).__name__}.{name}"))
+            force_setattr(self, name, _from_wire(spec, value) if decoded else
+                          as_array(spec, value, f"{type(self).__name__}.{name}"))
         for name, optional in floats:
             value = getattr(self, name)
             if value is None or math.isfinite(value):
@@ -302,6 +329,7 @@ def decode(kind: type[R] | Any, payload: bytes | bytearray | memoryview, limits:
     what = kind_name(kind)
     if limits is not None and len(payload) > limits.max_bytes(kind):
         raise WireError(f"{what}: message of {len(payload)} bytes exceeds the limit of {limits.max_bytes(kind)}")
+    _decoding.active = True
     try:
         record = _decoder(kind).decode(payload)
     except msgspec.DecodeError as exc:  # ValidationError included
@@ -310,6 +338,8 @@ def decode(kind: type[R] | Any, payload: bytes | bytearray | memoryview, limits:
         raise WireError(f"{what}: JSON nested too deeply") from None
     except (WireError, ValueError, TypeError, OverflowError) as exc:  # from a record's own checks
         raise WireError(f"{what}: {_lower(str(exc))}") from None
+    finally:
+        _decoding.active = False
     if limits is not None:
         record.check(limits)
     return record

@@ -22,7 +22,9 @@ import zenoh
 from protocol.errors import ConfigError, RuntimeFailure
 from protocol.lifecycle import LEASE_S
 from protocol.transport import (
+    BUFFER_CAPACITY,
     Answer,
+    Buffer,
     Deliver,
     Envelope,
     Handle,
@@ -137,6 +139,52 @@ class _ZenohHandle(Handle):
                 self._on_close()
 
 
+ARRIVAL_WINDOW_NS = 2_000_000_000
+"""How far before a drain a buffered message's arrival stamp may lie; a stamp outside [drain - this,
+drain] (a forged or foreign-clock timestamp) is clamped into it."""
+
+
+def _envelope(sample: zenoh.Sample, received_ns: int) -> Envelope:
+    attachment = sample.attachment
+    seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
+    return Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
+                    received_ns=received_ns)
+
+
+def arrival_ns(sample: zenoh.Sample, drained_ns: int) -> int:
+    """When a buffered sample arrived: the router's timestamp of it (Unix ns), clamped to the window
+    before the drain; the drain's time if it carries none."""
+    ts = sample.timestamp
+    if ts is None:
+        return drained_ns
+    return min(drained_ns, max(drained_ns - ARRIVAL_WINDOW_NS, ts.get_time_as_ntp64().as_nanos()))
+
+
+class _ZenohBuffer(Buffer):
+    def __init__(self, subscriber: Any) -> None:
+        self._subscriber = subscriber
+
+    def drain(self) -> list[Envelope]:
+        sub = self._subscriber
+        if sub is None:
+            return []
+        out = []
+        now = wall_ns()
+        put = zenoh.SampleKind.PUT
+        while (sample := sub.try_recv()) is not None:
+            if sample.kind == put:
+                out.append(_envelope(sample, arrival_ns(sample, now)))
+        return out
+
+    def close(self) -> None:
+        if self._subscriber is not None:
+            try:
+                self._subscriber.undeclare()
+            except zenoh.ZError as exc:  # the session may already be closed
+                log.debug("undeclare: %s", exc)
+            self._subscriber = None
+
+
 class ZenohTransport(Transport):
     """A client session. Close it in ``finally``: an unclosed session can hang interpreter exit.
 
@@ -167,15 +215,14 @@ class ZenohTransport(Transport):
 
     def subscribe(self, key_expr: str, deliver: Deliver) -> Handle:
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            attachment = sample.attachment
-            seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
-            deliver(Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
-                             received_ns=wall_ns()))
+            if sample.kind == zenoh.SampleKind.PUT:
+                deliver(_envelope(sample, wall_ns()))
 
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
         return _ZenohHandle(sub)
+
+    def subscribe_buffered(self, key_expr: str, *, capacity: int = BUFFER_CAPACITY) -> Buffer:
+        return _ZenohBuffer(self.session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity)))
 
     def declare_token(self, key: str) -> Handle:
         return _ZenohHandle(self.session.liveliness().declare_token(key))
@@ -205,13 +252,8 @@ class ZenohTransport(Transport):
 
     def fetch(self, key: str, deliver: Deliver, *, timeout: float = 1.0) -> None:
         def on_reply(reply: zenoh.Reply) -> None:
-            sample = reply.ok
-            if sample is None:
-                return
-            attachment = sample.attachment
-            seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
-            deliver(Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
-                             received_ns=wall_ns()))
+            if reply.ok is not None:
+                deliver(_envelope(reply.ok, wall_ns()))
 
         self.session.get(key, zenoh.handlers.Callback(on_reply, indirect=False), timeout=timeout)
 

@@ -111,10 +111,12 @@ async def test_a_bad_message_is_rejected_counted_and_said_and_changes_nothing(ke
     await until(lambda: world.on(KEYS.robot(0, "cmd")))
     before = agent.state
     world.publish(key, payload)
+    if key.startswith(KEYS.robot(1, "")):  # a neighbour's message waits for the next step
+        world.publish(KEYS.observation(0), observation(1))
     await until(lambda: world.on(KEYS.robot(0, "event")))
     event = decode(RobotEvent, world.on(KEYS.robot(0, "event"))[0].payload, agent.limits)
     assert isinstance(event, RejectedEvent) and reason in event.reason and event.key == key
-    assert agent.state.known == before.known and agent.state.flood == before.flood
+    assert agent.state.known == before.known and agent.state.flood.modes == before.flood.modes
     assert sum(v for k, v in agent.counts.items() if k.startswith("rejected:")) == 1
     world.publish(KEYS.control("stop"), StopMsg(reason="test"))
     await asyncio.wait_for(task, 5)

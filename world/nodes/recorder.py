@@ -3,7 +3,9 @@
 It asks the world for the resolved scenario and the run's context (the true field and the basis, which
 it attaches), decodes every payload with its topic's strict decoder (what does not decode is kept whole
 on ``/_recorder/rejected``), closes the chunk in progress and flushes the file every ``--flush``
-seconds, so a SIGKILL loses at most that much. On a valid stop message, SIGTERM or SIGINT it drains what
+seconds, so a SIGKILL loses at most that much. Messages wait in one buffer, taken every ``DRAIN_S``
+(a wake-up per message would cost more CPU than writing it); when the buffer is full the transport
+stops reading, and senders wait rather than lose anything. On a valid stop message, SIGTERM or SIGINT it drains what
 is still arriving for a moment, writes its summary (counts, per-sender sequence gaps) and finishes the
 file with its index. If the disk refuses a write (full, EIO) it says so on ``recorder/status``, with
 how far the log is safely on disk, and exits with status 1: a run never goes on unrecorded.
@@ -16,7 +18,7 @@ import asyncio
 import errno
 import logging
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 from protocol.config import decode_scenario, scenario_to_json, scenario_to_toml
@@ -25,12 +27,14 @@ from protocol.keys import Keys
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.recording import RunLogWriter
 from protocol.records import RecorderSummary, RunContext, StopMsg
-from protocol.transport import AsyncInbox, Envelope, Transport, fetch_when_served, wall_ns
+from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, fetch_when_served, wall_ns
 from protocol.wire import Limits, decode, encode
 
 log = logging.getLogger(__name__)
 
 _STOP = object()
+DRAIN_S = 0.02  # wall seconds between two takes of the buffer
+BUFFER = 1 << 17  # messages; about 20 s of a 100-robot run
 
 
 class RecorderFailed(Exception):
@@ -45,8 +49,9 @@ def _describe(exc: OSError) -> str:
 class RecorderProcess:
     def __init__(self, transport: Transport, keys: Keys, path: Path, *, scenario_toml: bytes,
                  context: RunContext | None, flush_interval: float = 1.0, stop_grace: float = 0.5,
-                 parent_pid: int | None = None) -> None:
+                 parent_pid: int | None = None, wall: Callable[[], int] = wall_ns) -> None:
         self.transport = transport
+        self.wall = wall
         self.keys = keys
         self.path = path
         self.scenario = decode_scenario(scenario_toml)  # WireError for an unusable one
@@ -69,19 +74,20 @@ class RecorderProcess:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 stream = self.path.open("wb")
                 writer = RunLogWriter(stream, limits=self.limits)
-                writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(wall_ns())})
+                writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(self.wall())})
                 if self.context is not None:
                     writer.context(scenario_to_toml(self.scenario, with_docs=False), scenario_to_json(self.scenario),
-                                   self.context, unix_ns=wall_ns())
+                                   self.context, unix_ns=self.wall())
                 writer.flush()
             except OSError as exc:
                 raise RecorderFailed(f"cannot write {self.path}: {_describe(exc)}") from None
-            handles.append(self.transport.subscribe(self.keys.everything, inbox.deliver))
+            everything = self.transport.subscribe_buffered(self.keys.everything, capacity=BUFFER)
+            handles.append(everything)
             handles.append(self.transport.declare_token(self.keys.alive("recorder")))
             if self.parent_pid is not None:
                 watcher = asyncio.create_task(parent_gone(self.parent_pid))
                 watcher.add_done_callback(lambda _: inbox.deliver(_STOP))
-            await self._record(inbox, writer)
+            await self._record(inbox, everything, writer)
             try:
                 self.summary = writer.finish(path=str(self.path))
                 stream.close()
@@ -111,37 +117,35 @@ class RecorderProcess:
     def _announce(self, summary: RecorderSummary) -> None:
         """The recorder's outcome on recorder/status, for the launcher (best effort: it may be gone)."""
         try:
-            self.transport.publish(self.keys.recorder_status, encode(summary), seq=0, stamp_ns=wall_ns())
+            self.transport.publish(self.keys.recorder_status, encode(summary), seq=0, stamp_ns=self.wall())
         except Exception as exc:  # noqa: BLE001 - the outcome is also on stdout and in the exit status
             log.warning("could not announce the recorder's outcome: %s", exc)
 
-    async def _record(self, inbox: AsyncInbox, writer: RunLogWriter) -> None:
+    async def _record(self, inbox: AsyncInbox, everything: Buffer, writer: RunLogWriter) -> None:
         stop_key = self.keys.control("stop")
-        next_flush = time.monotonic() + self.flush_interval
+        loop = asyncio.get_running_loop()
+        next_flush = loop.time() + self.flush_interval
         stopping_at: float | None = None
         while True:
-            now = time.monotonic()
-            deadline = next_flush if stopping_at is None else min(next_flush, stopping_at)
+            deadline = loop.time() + DRAIN_S if stopping_at is None else min(loop.time() + DRAIN_S, stopping_at)
             try:
-                async with asyncio.timeout(max(0.0, deadline - now)):
-                    item = await inbox.get()
+                async with asyncio.timeout_at(deadline):
+                    if await inbox.get() is _STOP and stopping_at is None:
+                        stopping_at = loop.time() + min(self.stop_grace, 0.2)
             except TimeoutError:
-                item = None
+                pass
             try:
-                if item is _STOP:
-                    stopping_at = time.monotonic() + min(self.stop_grace, 0.2)
-                elif isinstance(item, Envelope):
-                    writer.write(item, self.keys)
-                    if item.key == stop_key and stopping_at is None and _valid_stop(item, self.limits):
-                        stopping_at = time.monotonic() + self.stop_grace
-                        writer.metadata("stop", {"received_unix_ns": str(item.received_ns)})
-                now = time.monotonic()
-                if now >= next_flush:
+                for env in everything.drain():
+                    writer.write(env, self.keys)
+                    if env.key == stop_key and stopping_at is None and _valid_stop(env, self.limits):
+                        stopping_at = loop.time() + self.stop_grace
+                        writer.metadata("stop", {"received_unix_ns": str(env.received_ns)})
+                if loop.time() >= next_flush:
                     writer.flush()
-                    next_flush = now + self.flush_interval
+                    next_flush = loop.time() + self.flush_interval
             except OSError as exc:
                 raise RecorderFailed(f"cannot write {self.path}: {_describe(exc)}") from None
-            if stopping_at is not None and now >= stopping_at:
+            if stopping_at is not None and loop.time() >= stopping_at:
                 return
 
 

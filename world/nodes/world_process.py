@@ -8,6 +8,9 @@ the start time, and then ticks: it applies each robot's latest command (zeroed a
 live robot, and notices a robot's process dying from its liveliness token. It reports ticks it could not
 keep to time. Every payload it receives is decoded once, strictly, in ``_handle``; losing every robot
 ends the run with a final status that says so.
+
+It wakes once a tick: the robots' commands and states wait in buffers and are taken in, in arrival
+order, at the start of each tick (a command applies from the tick after it arrives either way).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import asyncio
 import logging
 import sys
 from collections import Counter, deque
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -31,7 +35,7 @@ from protocol.keys import Keys
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.records import CommandMsg, RobotStateMsg, StartMsg, StatusMsg, StopMsg, TruthMsg, WorldSummary
 from protocol.scenario import Scenario
-from protocol.transport import AsyncInbox, Envelope, Transport, wall_ns
+from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, wall_ns
 from protocol.wire import Limits, decode, encode
 from world.sim.model import WorldModel
 from world.sim.resolve import resolve_scenario
@@ -41,13 +45,16 @@ log = logging.getLogger(__name__)
 
 START_MARGIN_S = 0.5  # wall seconds between the start message and t = 0
 TRAIL_POINTS = 120
+ROBOT_BUFFER = 65536  # commands and states held between two ticks before the transport stops reading
 _STOP = object()
 
 
 class WorldProcess:
     def __init__(self, scenario: Scenario, truth: Truth, transport: Transport, keys: Keys, *,
-                 expect_recorder: bool = True, parent_pid: int | None = None) -> None:
+                 expect_recorder: bool = True, parent_pid: int | None = None,
+                 wall: Callable[[], int] = wall_ns) -> None:
         self.scenario = resolve_scenario(scenario, truth)
+        self.wall = wall
         self.truth = truth
         self.transport = transport
         self.keys = keys
@@ -65,6 +72,7 @@ class WorldProcess:
         self.trails = [deque(maxlen=TRAIL_POINTS) for _ in range(self.n)]
         self.last_sample: TruthMsg | None = None
         self.outcome = "running"
+        self._from_robots: list[Buffer] = []
 
     # -- publishing
 
@@ -78,7 +86,7 @@ class WorldProcess:
         seq = self.seq[key]
         self.seq[key] += 1
         if stamp_ns is None:
-            stamp_ns = self._stamp(self.model.t) if self.clock is not None else wall_ns()
+            stamp_ns = self._stamp(self.model.t) if self.clock is not None else self.wall()
         self.transport.publish(key, payload, seq=seq, stamp_ns=stamp_ns)
 
     def status(self, status: str, **extra) -> None:
@@ -86,7 +94,7 @@ class WorldProcess:
 
     def log_line(self, level: str, message: str) -> None:
         getattr(log, level if level != "fatal" else "critical")(message)
-        stamp = self._stamp(self.model.t) if self.clock is not None else wall_ns()
+        stamp = self._stamp(self.model.t) if self.clock is not None else self.wall()
         self.publish(self.keys.world("log"), foxglove.log_line(stamp, level, message, name="world"), stamp_ns=stamp)
 
     # -- the run
@@ -97,14 +105,15 @@ class WorldProcess:
         toml = scenario_to_toml(self.scenario, with_docs=False).encode()
         context = encode(run_context(self.truth))
         handles = [
-            self.transport.serve(self.keys.scenario, lambda: (toml, 0, wall_ns())),
-            self.transport.serve(self.keys.context, lambda: (context, 0, wall_ns())),
-            self.transport.subscribe(self.keys.robots("cmd"), inbox.deliver),
-            self.transport.subscribe(self.keys.robots("state"), inbox.deliver),
+            self.transport.serve(self.keys.scenario, lambda: (toml, 0, self.wall())),
+            self.transport.serve(self.keys.context, lambda: (context, 0, self.wall())),
             self.transport.subscribe(self.keys.control("stop"), inbox.deliver),
             self.transport.watch_tokens(self.keys.alive_all, lambda k, up: inbox.deliver(("token", k, up))),
             self.transport.declare_token(self.keys.alive("world")),
         ]
+        self._from_robots = [self.transport.subscribe_buffered(self.keys.robots(kind), capacity=ROBOT_BUFFER)
+                             for kind in ("cmd", "state")]
+        handles += self._from_robots
         watcher = None
         if self.parent_pid is not None:
             watcher = asyncio.create_task(parent_gone(self.parent_pid))
@@ -114,8 +123,8 @@ class WorldProcess:
                 self.outcome = "startup timeout"
                 self.status("failed", reason=self.outcome)
                 return self.summary()
-            start_ns = wall_ns() + int(START_MARGIN_S * 1e9)
-            self.clock = RunClock(start_ns, self.scenario.network.speedup)
+            start_ns = self.wall() + int(START_MARGIN_S * 1e9)
+            self.clock = RunClock(start_ns, self.scenario.network.speedup, wall_ns=self.wall)
             start = StartMsg(start_unix_ns=start_ns, speedup=self.scenario.network.speedup, run_id=self.keys.run_id)
             start_bytes = encode(start)
             # a robot restarted mid-run asks for the start: served from now on
@@ -195,6 +204,7 @@ class WorldProcess:
                 if self.missed_ticks in (1, 10, 100) or self.missed_ticks % 1000 == 0:
                     self.log_line("warning", f"tick {tick} started {late * 1e3:.0f} ms (simulated) late; "
                                              f"{self.missed_ticks} ticks missed so far")
+            self._take_in_robots()
             converged = s.run.stop_on_convergence and self.model.converged()
             if tick > 0 and not converged:
                 self.model.advance()
@@ -229,6 +239,13 @@ class WorldProcess:
             return True
 
     # -- inputs
+
+    def _take_in_robots(self) -> None:
+        """Every command and state that arrived since the last tick, in arrival order."""
+        waiting = [env for buffer in self._from_robots for env in buffer.drain()]
+        waiting.sort(key=lambda env: env.received_ns)
+        for env in waiting:
+            self._handle(env)
 
     def _handle(self, item: object) -> None:
         if isinstance(item, tuple) and item[0] == "token":

@@ -1,8 +1,10 @@
 """A whole multi-process run in one process: the world process, the recorder and every robot agent, the
-same classes the processes run, on the memory transport in one event loop at a high speed-up.
+same classes the processes run, on the memory transport in one event loop on virtual time.
 
-It shows the runtime code end to end in seconds, without sockets: the run converges to the lockstep
-runner's result, the log it writes reads back whole, and losing every robot is an outcome."""
+It shows the runtime code end to end in seconds, without sockets and without depending on the
+machine's speed (virtual time never lets a deadline pass while something computes): the run converges
+to the lockstep runner's result, the log it writes reads back whole, and losing every robot is an
+outcome."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import asyncio
 
 import pytest
 from conftest import small_scenario
+from virtual_time import run_virtual
 
 from agents import core
 from agents.runtime import RobotAgent
@@ -27,31 +30,33 @@ from world.sim.lockstep import run_lockstep, summary
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import compute_truth, run_context
 
-pytestmark = pytest.mark.processes  # no OS processes, but real time: it shares their worker, one at a time
-
-SPEEDUP = 4  # one event loop carries every node: at 8 it misses a tenth of its ticks here
-
 
 def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
     """Run a small scenario with every node in this process; (world summary, log path, robot agents)."""
-    scenario = small_scenario(f"network.speedup={SPEEDUP}", *overrides)
+    scenario = small_scenario("network.speedup=1", *overrides)
     truth = compute_truth(scenario)
     resolved = resolve_scenario(scenario, truth)
     hub = MemoryHub()
     keys = Keys("inproc")
     n = resolved.robots.count
     clocks = clock_models(resolved.clocks, n, resolved.run.seed)
-    agents = [RobotAgent(core.make_params(resolved, i, float(resolved.estimator.phi_eps_max),
-                                          geometry=truth.geometry),
-                         MemoryTransport(hub), keys, limits=Limits.of(resolved), clock_model=clocks[i],
-                         faults=FaultModel(resolved.faults, resolved.run.seed)) for i in range(n)]
-    world = WorldProcess(scenario, truth, MemoryTransport(hub), keys)
     path = tmp_path / "inproc.mcap"
-    recorder = RecorderProcess(MemoryTransport(hub), keys, path,
-                               scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
-                               context=run_context(truth), flush_interval=0.2)
+    nodes = {}
+
+    def build(loop):
+        wall = loop.wall_ns
+        nodes["agents"] = [
+            RobotAgent(core.make_params(resolved, i, float(resolved.estimator.phi_eps_max), geometry=truth.geometry),
+                       MemoryTransport(hub, clock_ns=wall), keys, limits=Limits.of(resolved), clock_model=clocks[i],
+                       faults=FaultModel(resolved.faults, resolved.run.seed), wall=wall) for i in range(n)]
+        nodes["world"] = WorldProcess(scenario, truth, MemoryTransport(hub, clock_ns=wall), keys, wall=wall)
+        nodes["recorder"] = RecorderProcess(MemoryTransport(hub, clock_ns=wall), keys, path,
+                                            scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
+                                            context=run_context(truth), flush_interval=0.2, wall=wall)
+        return main()
 
     async def main():
+        agents, world, recorder = nodes["agents"], nodes["world"], nodes["recorder"]
         tasks = [asyncio.create_task(a.run()) for a in agents]
         recording = asyncio.create_task(recorder.run())
         if stop_robots_at is not None:
@@ -67,13 +72,14 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
         await asyncio.wait_for(recording, 30)
         return result
 
-    return asyncio.run(main()), path, agents, (scenario, truth)
+    result = run_virtual(build)
+    return result, path, nodes["agents"], (scenario, truth)
 
 
 def test_a_whole_run_in_process_converges_to_the_lockstep_result_and_logs_it(tmp_path):
     result, path, agents, (scenario, truth) = in_process(tmp_path)
     assert result.outcome == "converged", result
-    assert result.missed_ticks < 0.05 * result.ticks, result  # else the comparison below says little
+    assert result.missed_ticks == 0 and result.worst_lateness_s < 1e-9, result  # virtual time: never late
     lock = summary(run_lockstep(scenario, truth), truth)
     assert result.cost == pytest.approx(lock["cost"], rel=0.02)
     assert result.l2 == pytest.approx(lock["l2"], rel=0.05)
