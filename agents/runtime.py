@@ -195,8 +195,8 @@ class RobotAgent:
             self._reject(env.key, "not a key this robot reads")
             return
         sender, kind = parsed
-        if sender not in self.subscriptions:  # a sample can arrive just after undeclare
-            self._reject(env.key, "not a neighbour")
+        if sender not in self.subscriptions:  # the late answer to a fetch from a neighbour since dropped
+            self.counts["dropped:no longer a neighbour"] += 1
             return
         try:
             msg = decode(RobotStateMsg if kind == "state" else FloodMsg, env.payload, self.limits)

@@ -81,6 +81,11 @@ def _explain(tp: Any, value: Any) -> str:
         for name, bound in bounds.items():
             if not _TESTS[name](value, bound):
                 return f"a value {_WORDS[name]} {bound}"
+    if typing.get_origin(bare) in (typing.Union, types.UnionType) and isinstance(value, (int, float)):
+        for member in typing.get_args(bare):  # a number refused by the numeric member's bounds
+            if _bounds(member)[0] is float and _bounds(member)[1]:
+                return _explain(member, value) + " or " + " or ".join(
+                    _type_name(m) for m in typing.get_args(bare) if m is not member)
     return _type_name(tp)
 
 

@@ -137,7 +137,9 @@ class TruthConfig(Section):
 class NetworkConfig(Section):
     connect: doc(str, "router endpoint to join (tcp/127.0.0.1:PORT or unixsock-stream/PATH); empty = the "
                       "launcher starts a router on a free loopback port") = ""
-    speedup: doc(float, "simulated seconds per wall second in multi-process runs", gt=0, le=20) = 1.0
+    speedup: doc(Annotated[float, msgspec.Meta(gt=0, le=20)] | Literal["auto"],
+                 "simulated seconds per wall second in multi-process runs; auto = what this machine's cores "
+                 "sustain for this team, from a measured step and the runtime's costs (at most 1)") = 1.0
     command_timeout: doc(float, "the world zeroes a robot's command this long after it", gt=0) = 0.25
     startup_timeout: doc(float, "wall seconds to wait for every process to connect", gt=0) = 60.0
     viz_interval: doc(float, "simulated seconds between Foxglove scene and grid messages", gt=0) = 0.5

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import re
 import socket
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -139,6 +141,7 @@ class _ZenohHandle(Handle):
                 self._on_close()
 
 
+LINGER_S = 0.2
 ARRIVAL_WINDOW_NS = 2_000_000_000
 """How far before a drain a buffered message's arrival stamp may lie; a stamp outside [drain - this,
 drain] (a forged or foreign-clock timestamp) is clamped into it."""
@@ -201,6 +204,7 @@ class ZenohTransport(Transport):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._congestion = zenoh.CongestionControl.BLOCK if congestion_block else zenoh.CongestionControl.DROP
         self._closed = False
+        self._last_publish = -math.inf
 
     def advertise(self, key: str) -> None:
         if key not in self._publishers:
@@ -212,6 +216,7 @@ class ZenohTransport(Transport):
             self.advertise(key)
             pub = self._publishers[key]
         pub.put(payload, attachment=pack_header(seq, stamp_ns))
+        self._last_publish = time.monotonic()
 
     def subscribe(self, key_expr: str, deliver: Deliver) -> Handle:
         def on_sample(sample: zenoh.Sample) -> None:
@@ -258,9 +263,14 @@ class ZenohTransport(Transport):
         self.session.get(key, zenoh.handlers.Callback(on_reply, indirect=False), timeout=timeout)
 
     def close(self) -> None:
+        """Undeclare everything and close the session, first lingering up to LINGER_S after the last
+        publication: a session closed at once can drop what it has not sent yet (a robot's last event)."""
         if self._closed:
             return
         self._closed = True
+        since = time.monotonic() - self._last_publish
+        if since < LINGER_S:
+            time.sleep(LINGER_S - since)
         for pub in self._publishers.values():
             try:
                 pub.undeclare()

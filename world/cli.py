@@ -154,6 +154,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    from protocol.wire import dumps
     from world.experiments.bench import bench_core, bench_inspect, bench_processes
 
     if args.suite == "inspect":
@@ -164,12 +165,26 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return ExitStatus.OK
     scenario = _load(args)
     if args.suite in ("core", "all"):
-        _print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
-                       "adaptation)", bench_core(scenario))
+        figures = bench_core(scenario)
+        if args.json:
+            print(dumps(figures))
+        else:
+            _print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
+                           "adaptation)", figures)
     if args.suite in ("processes", "all"):
-        counts = tuple(int(c) for c in args.robots.split(","))
-        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs)):
-            _print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
+        try:
+            counts = tuple(int(c) for c in args.robots.split(","))
+            speedup = args.speedup if args.speedup == "auto" else float(args.speedup)
+        except ValueError:
+            print(f"rac: error: --robots {args.robots!r} / --speedup {args.speedup!r}: expected counts like "
+                  "10,25 and a number or auto", file=sys.stderr)
+            return ExitStatus.USAGE
+        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs), speedup=speedup,
+                                   duration=args.duration):
+            if args.json:
+                print(dumps(row))
+            else:
+                _print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
             sys.stdout.flush()
     return ExitStatus.OK
 
@@ -302,7 +317,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
                    help="which benchmark (inspect takes a log in place of the scenario)")
     _scenario_args(p)
-    p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
+    p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
+    p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
+    p.add_argument("--duration", type=float, help="simulated seconds per processes run (default: the scenario's)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import shapely
 from hypothesis import example, given
-from hypothesis import strategies as st
 from shapely.geometry import MultiPoint, Polygon
+from strategies import UNIT, positions
 
 from agents.basis import make_basis
 from agents.geometry import (
@@ -22,14 +22,7 @@ from agents.geometry import (
     voronoi_cell,
 )
 
-UNIT = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 HEXAGON = make_region([(math.cos(a) + 1, math.sin(a) + 1) for a in np.linspace(0, 2 * math.pi, 7)[:-1]])
-
-
-def positions(n_min: int = 2, n_max: int = 30):
-    """Distinct points of a 1/1000 lattice in the unit square: collinear and co-circular cases included."""
-    point = st.tuples(st.integers(0, 1000), st.integers(0, 1000))
-    return st.lists(point, min_size=n_min, max_size=n_max, unique=True).map(lambda p: np.array(p) / 1000.0)
 
 
 def all_cells(region, pts):

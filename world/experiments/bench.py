@@ -65,51 +65,45 @@ def bench_core(scenario: Scenario) -> dict[str, float]:
     }
 
 
-DEFAULT_SPEEDUPS = {10: 1.0, 25: 0.5, 50: 0.25}
-
-
-def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), *, logs_dir: Path,
-                    speedups: dict[int, float] | None = None, fidelity_for: tuple[int, ...] = (10,)) -> list[dict]:
-    """The default scenario as real processes at several team sizes: wall time, CPU and memory per robot
-    process, message rate, recorder completeness and missed world ticks; for the sizes in
-    ``fidelity_for``, the final true cost and L2 error against a lockstep run of the same scenario."""
+def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50, 100), *, logs_dir: Path,
+                    speedup: float | str = "auto", duration: float | None = None,
+                    fidelity_for: tuple[int, ...] = (10,)) -> list[dict]:
+    """The scenario as real processes at several team sizes: the issue-13 figures per size (speed-up,
+    outcome, simulated and wall s, robot CPU per tick against the median control step measured in the
+    same run, missed ticks, memory, startup), and for the sizes in ``fidelity_for`` the final true cost
+    against a lockstep run of the same scenario."""
+    from world.analysis.costs import runtime_costs
+    from world.analysis.runlog import read_run
     from world.nodes.launcher import Launcher
 
-    speedups = speedups or DEFAULT_SPEEDUPS
     out = []
     for n in counts:
-        speedup = speedups.get(n, max(0.1, 10 / n))
-        s = replace_in(scenario, **{"robots.count": n, "network.speedup": speedup})
+        changes: dict[str, object] = {"robots.count": n, "network.speedup": speedup}
+        if duration is not None:
+            changes["run.duration"] = duration
+        s = replace_in(scenario, **changes)
         report = Launcher(s, logs_dir=logs_dir, progress=None).run()
         w, r = report.world, report.recorder
         robots = [u for name, u in report.usage.items() if name.startswith("robot")]
-        sim_s = w.t if w is not None else None
-        run_wall = (sim_s or 0.0) / speedup
+        costs = runtime_costs(read_run(report.log_path)) if report.log_path is not None else None
         row = {
-            "robots": n, "speedup": speedup, "outcome": report.outcome, "simulated_s": sim_s,
+            "robots": n, "speedup": report.speedup, "outcome": report.outcome, "sim_s": report.simulated_s,
             "wall_s": report.wall_s,
-            "cpu_per_robot_s": statistics.fmean(u.cpu_s for u in robots) if robots else None,
-            "cpu_per_robot_pct": (100 * statistics.fmean(u.cpu_s for u in robots) / report.wall_s
-                                  if robots and report.wall_s else None),
-            "rss_per_robot_mb": statistics.fmean(u.rss_mb for u in robots) if robots else None,
-            "peak_rss_per_robot_mb": max(u.peak_rss_mb for u in robots) if robots else None,
+            "robot_cpu_per_tick_ms": costs and costs["robot_cpu_per_tick_ms"],
+            "control_step_ms": costs and costs["control_step_ms"], "ratio": costs and costs["ratio"],
+            "missed_tick_fraction": w.missed_ticks / w.ticks if w is not None and w.ticks else None,
+            "rss_mb_per_robot": statistics.fmean(u.rss_mb for u in robots) if robots else None,
+            "startup_s": report.startup_s,
+            "robots_reporting": costs and costs["robots_reporting"], "step_share": costs and costs["step_share"],
             "world_cpu_s": report.usage["world"].cpu_s if "world" in report.usage else None,
             "recorder_cpu_s": report.usage["recorder"].cpu_s if "recorder" in report.usage else None,
-            "messages": r.messages if r else None,
-            "messages_per_s": (r.messages if r else 0) / run_wall if run_wall else None,
-            "recorder_gaps": r.sequences.total_gaps if r else None, "rejected": r.rejected if r else None,
-            "world_ticks": w.ticks if w else None, "missed_ticks": w.missed_ticks if w else None,
-            "zeroed_commands": w.zeroed_commands if w else None, "cost_ratio": w.cost_ratio if w else None,
-            "l2": w.l2 if w else None, "log": str(report.log_path), "log_problem": report.log_problem,
+            "router_cpu_s": report.usage["router"].cpu_s if "router" in report.usage else None,
+            "messages": r.messages if r else None, "sequence_gaps": r.sequences.total_gaps if r else None,
+            "cost_ratio": w.cost_ratio if w else None, "log": str(report.log_path), "log_problem": report.log_problem,
         }
         if n in fidelity_for and w is not None and w.cost is not None:
-            truth = compute_truth(s)
-            lock = run_lockstep(s, truth)
-            lock_cost = lock.final.cost
-            lock_l2 = float(np.nanmean(lock.final.errors.l2[lock.final.alive]))
-            row.update(lockstep_cost=lock_cost, lockstep_l2=lock_l2,
-                       fidelity_cost_rel=abs(w.cost - lock_cost) / lock_cost,
-                       fidelity_l2_rel=abs(w.l2 - lock_l2) / lock_l2 if w.l2 is not None else None)
+            lock = run_lockstep(s, compute_truth(s))
+            row.update(lockstep_cost=lock.final.cost, fidelity_cost_rel=abs(w.cost - lock.final.cost) / lock.final.cost)
         out.append(row)
     return out
 

@@ -36,6 +36,7 @@ from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopba
 from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
+from world.nodes.speedup import choose_speedup, measure_costs
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth, compute_truth
 
@@ -77,6 +78,8 @@ class RunReport:
     recorder: RecorderSummary | None = None
     wall_s: float = 0.0
     prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP and k-means, computed on first use)
+    startup_s: float | None = None  # from the launch to the clock's start (prepare_s included)
+    speedup: float | None = None  # the run's speed-up (the chosen one, for "auto")
     children: dict[str, int | None] = field(default_factory=dict)  # name -> exit status
     usage: dict[str, Usage] = field(default_factory=dict)  # name -> its last sample
 
@@ -113,6 +116,13 @@ class Launcher:
         self.logs_dir.mkdir(parents=True, exist_ok=True)
         path = self.logs_dir / f"{self.run_id}.toml"
         path.write_text(scenario_to_toml(resolved))
+        if resolved.network.speedup == "auto":
+            speedup, why = choose_speedup(measure_costs(path))
+            self.progress(f"network.speedup auto: {speedup:g} ({why})")
+            self.scenario = replace_in(self.scenario, **{"network.speedup": speedup})
+            resolved = replace_in(resolved, **{"network.speedup": speedup})
+            path.write_text(scenario_to_toml(resolved))
+        self.report.speedup = float(resolved.network.speedup)
         return path
 
     def _common(self) -> list[str]:
@@ -165,11 +175,13 @@ class Launcher:
                                            restart=self.spawn_robot, progress=self.progress)
             assert self.truth is not None
             monitor = RunMonitor(self.scenario, self.keys, transport, self.group, faults, progress=self.progress,
-                                 kmeans_cost=self.truth.kmeans_cost)
+                                 kmeans_cost=self.truth.kmeans_cost, launched_at=started)
             self.progress(f"run {self.run_id}: {self.scenario.robots.count} robots on {self.endpoint}; "
                           f"logs in {self.run_dir}/, traffic to {self.mcap_path}")
             vital = ("world", "recorder") if self.scenario.network.connect else ("router", "world", "recorder")
             watched = asyncio.run(monitor.watch(vital=vital))
+            if monitor.clock_started is not None:
+                self.report.startup_s = monitor.clock_started - started
         except KeyboardInterrupt:
             interrupted = True
             watched.outcome = "interrupted"

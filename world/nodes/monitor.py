@@ -50,7 +50,9 @@ class Watched:
 
 class RunMonitor:
     def __init__(self, scenario: Scenario, keys: Keys, transport: Transport, group: ProcessGroup,
-                 faults: ProcessFaultScheduler, *, progress: Callable[[str], None], kmeans_cost: float) -> None:
+                 faults: ProcessFaultScheduler, *, progress: Callable[[str], None], kmeans_cost: float,
+                 launched_at: float | None = None) -> None:
+        self.launched_at = launched_at  # time.monotonic() of the launch, for the startup line
         self.scenario = scenario
         self.keys = keys
         self.transport = transport
@@ -63,6 +65,7 @@ class RunMonitor:
         self.latest: TruthMsg | None = None
         self.recorder_summary: RecorderSummary | None = None  # the recorder's last word, when it said one
         self._inbox: AsyncInbox | None = None
+        self.clock_started: float | None = None  # time.monotonic() when the world said it is running
 
     async def watch(self, *, vital: tuple[str, ...] = VITAL) -> Watched:
         """Until the world's final status, a vital process's death, a recorder failure, or the time limit."""
@@ -152,8 +155,11 @@ class RunMonitor:
             status = self._decode(StatusMsg, env)
             if status is None:
                 return False
-            if status.status == "running":
-                self.progress("all processes connected; the clock has started")
+            if status.status == "running" and self.clock_started is None:
+                self.clock_started = time.monotonic()
+                after = (f" {self.clock_started - self.launched_at:.1f} s after the launch"
+                         if self.launched_at is not None else "")
+                self.progress(f"all processes connected; the clock has started{after}")
             elif status.status in ("done", "failed"):
                 self.watched.final, self.watched.final_seq = status, env.seq
                 self.watched.outcome = status.reason or status.status

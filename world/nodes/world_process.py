@@ -30,7 +30,7 @@ from agents.core import PHASE_MODE
 from protocol import foxglove
 from protocol.clock import RunClock
 from protocol.config import load_scenario, scenario_to_toml
-from protocol.errors import WireError
+from protocol.errors import ConfigError, WireError
 from protocol.keys import Keys
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.records import CommandMsg, RobotStateMsg, StartMsg, StatusMsg, StopMsg, TruthMsg, WorldSummary
@@ -53,6 +53,9 @@ class WorldProcess:
     def __init__(self, scenario: Scenario, truth: Truth, transport: Transport, keys: Keys, *,
                  expect_recorder: bool = True, parent_pid: int | None = None,
                  wall: Callable[[], int] = wall_ns) -> None:
+        if scenario.network.speedup == "auto":
+            raise ConfigError("network.speedup", "a number (rac run resolves 'auto' before it starts the world)",
+                              "auto")
         self.scenario = resolve_scenario(scenario, truth)
         self.wall = wall
         self.truth = truth
@@ -362,6 +365,9 @@ def main(argv: list[str] | None = None) -> int:
         check_endpoint(args.connect, what="--connect")
         keys = Keys(args.run_id)
         scenario = load_scenario(args.scenario, args.overrides)
+        if scenario.network.speedup == "auto":
+            raise ConfigError("network.speedup", "a number (rac run resolves 'auto' before it starts the world)",
+                              "auto")
         base = Path(args.scenario).resolve().parent if args.scenario else None
         truth = compute_truth(scenario, base_dir=base)
     except (ConfigError, FieldDataError) as exc:

@@ -12,10 +12,10 @@ import math
 import numpy as np
 
 from agents.core import PHASE_MODE
-from agents.estimator import trapezoid_weights
+from agents.geometry import Cell
 from protocol.records import CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
 from protocol.scenario import Scenario
-from world.sim.topology import voronoi_graph
+from world.sim.topology import voronoi_cells, voronoi_neighbours
 from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
@@ -62,7 +62,7 @@ class WorldModel:
         self.lambdas = np.repeat(scenario.estimator.lambda0 * np.eye(self.basis.m)[None], n, axis=0)
         self.last_state_seq = np.full(n, -1)
         self.rejoined = np.zeros(n, dtype=bool)
-        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+        self._update_topology()
         self.converged_since: float | None = None
         self.zeroed_commands = 0
 
@@ -97,7 +97,7 @@ class WorldModel:
         self.alive[robot] = False
         self.velocities[robot] = 0.0
         self.latest.pop(robot, None)
-        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+        self._update_topology()
 
     def revive_robot(self, robot: int) -> None:
         """A robot's process is back (restarted, or resumed after its lease ran out): it rejoins where it is."""
@@ -106,47 +106,73 @@ class WorldModel:
         self.velocities[robot] = 0.0
         self.command_time[robot] = -math.inf
         self.samples[robot] = self._read_sensor(np.array([self.positions[robot]]), robot)
-        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+        self._update_topology()
 
     # -- the tick
 
     def advance(self) -> None:
-        """Integrate eq 1 over one tick with the held commands, then read sensors and the topology."""
+        """Integrate eq 1 over one tick with the held commands, then read sensors and the topology.
+        Every live robot at once: per-tick cost is a few array operations, not a Python loop per robot."""
         timeout = self.scenario.network.command_timeout
         stale = (self.t - self.command_time) > timeout + 1e-9
         stale &= np.any(self.velocities != 0.0, axis=1)
         self.zeroed_commands += int(np.count_nonzero(stale & self.alive))
         self.velocities[stale] = 0.0
         old = self.positions.copy()
-        new = old + self.velocities * self.dt
-        k = self.scenario.sensor.samples_per_tick
-        fractions = np.arange(1, k + 1) / k
-        for i in range(self.n):
-            if not self.alive[i]:
-                new[i] = old[i]
-                continue
+        new = np.where(self.alive[:, None], old + self.velocities * self.dt, old)
+        outside = self.alive & ~self.region.contains(new, tol=0.0)
+        for i in np.flatnonzero(outside):
             new[i] = self.region.clamp(new[i])
-            seg = old[i][None, :] + fractions[:, None] * (new[i] - old[i])[None, :]
-            self._accumulate(i, np.vstack([old[i][None, :], seg]))
-            self.samples[i] = self._read_sensor(seg, i)
+        ids = np.flatnonzero(self.alive)
+        if len(ids):
+            k = self.scenario.sensor.samples_per_tick
+            fractions = np.arange(1, k + 1) / k
+            segments = old[ids, None, :] + fractions[None, :, None] * (new[ids] - old[ids])[:, None, :]  # (r, k, 2)
+            self._accumulate(ids, np.concatenate([old[ids, None, :], segments], axis=1))
+            readings = self._read_sensors(segments, ids)
+            for row, i in enumerate(ids):
+                self.samples[i] = np.column_stack([segments[row], readings[row]])
         self.positions = new
         self.tick += 1
-        self.neighbours, self.cells = voronoi_graph(self.region, self.positions, self.alive)
+        self._update_topology()
 
-    def _read_sensor(self, points: np.ndarray, robot: int) -> np.ndarray:
-        values = self.truth.field(points)
+    def _update_topology(self) -> None:
+        self.neighbours, self._cells = voronoi_neighbours(self.region, self.positions, self.alive), None
+
+    @property
+    def cells(self) -> list[Cell]:
+        """The true Voronoi cells (computed when asked: only the pictures use them)."""
+        if self._cells is None:
+            self._cells = voronoi_cells(self.region, self.positions, self.alive)
+        return self._cells
+
+    def _read_sensors(self, segments: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """phi, plus each robot's own noise stream, at (r, k, 2) points -> (r, k)."""
+        r, k, _ = segments.shape
+        values = self.truth.field(segments.reshape(r * k, 2)).reshape(r, k)
         noise = self.scenario.sensor.noise_std
         if noise > 0:
-            rng = np.random.default_rng([self.scenario.run.seed, 2, self.tick, robot])
-            values = values + noise * rng.standard_normal(len(values))
-        return np.column_stack([points, values])
+            for row, i in enumerate(ids):
+                rng = np.random.default_rng([self.scenario.run.seed, 2, self.tick, int(i)])
+                values[row] = values[row] + noise * rng.standard_normal(k)
+        return values
 
-    def _accumulate(self, robot: int, path: np.ndarray) -> None:
-        """The world's own copy of Lambda_j, integrated the way the robots do (for bound 17)."""
-        w = trapezoid_weights(path)
-        if np.any(w > 0):
-            K = self.basis.evaluate(path)
-            self.lambdas[robot] += K.T @ (K * w[:, None])
+    def _read_sensor(self, points: np.ndarray, robot: int) -> np.ndarray:
+        return np.column_stack([points, self._read_sensors(points[None], np.array([robot]))[0]])
+
+    def _accumulate(self, ids: np.ndarray, paths: np.ndarray) -> None:
+        """The world's own copy of each Lambda_j, integrated the way the robots do (for bound 17):
+        paths (r, k + 1, 2) of the robots ``ids``."""
+        r, points, _ = paths.shape
+        seg = np.hypot(paths[:, 1:, 0] - paths[:, :-1, 0], paths[:, 1:, 1] - paths[:, :-1, 1])  # (r, k)
+        w = np.zeros((r, points))
+        w[:, :-1] += seg / 2
+        w[:, 1:] += seg / 2
+        moving = np.any(w > 0, axis=1)
+        if not moving.any():
+            return
+        K = self.basis.evaluate(paths[moving].reshape(-1, 2)).reshape(int(moving.sum()), points, self.basis.m)
+        self.lambdas[ids[moving]] += np.matmul(K.transpose(0, 2, 1), K * w[moving][:, :, None])
 
     def observations(self) -> list[Observation]:
         out = []

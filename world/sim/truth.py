@@ -157,7 +157,8 @@ def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarr
 
 def weighted_kmeans(points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0,
                     max_iter: int = 300) -> tuple[np.ndarray, float]:
-    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost)."""
+    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost). The
+    nearest-centre searches use every core (the answer does not depend on how many)."""
     rng = np.random.default_rng(seed)
     best_cost, best = math.inf, points[:k]
     p = weights / weights.sum()
@@ -165,7 +166,7 @@ def weighted_kmeans(points: np.ndarray, weights: np.ndarray, k: int, *, restarts
         centres = _kmeans_pp(points, p, k, rng)
         labels = None
         for _ in range(max_iter):
-            _, new = cKDTree(centres).query(points)
+            _, new = cKDTree(centres).query(points, workers=-1)
             if labels is not None and np.array_equal(new, labels):
                 break
             labels = new
