@@ -1,13 +1,19 @@
 """The Zenoh transport, and the only place Zenoh configurations are made.
 
-Loopback only, always: every configuration disables multicast and gossip scouting and listens or
+Loopback by default, always: every configuration disables multicast and gossip scouting and listens or
 connects only on 127.0.0.1 or a unix socket; anything else is refused. The topology is one router-mode
-process with every robot, the world and the recorder as clients (measured: a full peer mesh loses
-messages at 50 robots).
+process per host with every robot, the world and the recorder as its clients (measured: a full peer mesh
+loses messages at 50 robots).
+
+The one exception is an explicit opt-in of a router: links to other hosts' routers (``link_listen``,
+``link_connect``, given on ``rac router``'s command line), each on a named IPv4 address and port, never
+0.0.0.0, a multicast or a broadcast address; scouting stays off, so a router talks to exactly the routers
+it was told about. Clients never leave loopback.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import os
@@ -21,6 +27,7 @@ import zenoh
 
 from protocol.errors import ConfigError, RuntimeFailure
 from protocol.lifecycle import LEASE_S
+from protocol.link_probe import diagnose_link
 from protocol.transport import (
     Answer,
     Deliver,
@@ -45,6 +52,27 @@ def check_endpoint(endpoint: str, *, what: str = "endpoint") -> str:
     return endpoint
 
 
+_LINK = re.compile(r"^(tcp|tls|udp|quic)/([0-9]{1,3}(?:\.[0-9]{1,3}){3}):([0-9]{1,5})$")
+LINK_FORM = "tcp|tls|udp|quic/A.B.C.D:PORT on a named IPv4 address (never 0.0.0.0, multicast or broadcast)"
+
+
+def check_link_endpoint(endpoint: str, *, what: str = "router link") -> str:
+    """A router-to-router endpoint: a protocol, a named unicast IPv4 address and a port in 1-65535.
+    Host names are refused too (no name resolution decides where a router listens)."""
+    m = _LINK.match(endpoint) if isinstance(endpoint, str) else None
+    if m is None:
+        raise ConfigError(what, LINK_FORM, endpoint)
+    try:
+        address = ipaddress.IPv4Address(m.group(2))
+    except ipaddress.AddressValueError:
+        raise ConfigError(what, LINK_FORM, endpoint) from None
+    if address.is_unspecified or address.is_multicast or address == ipaddress.IPv4Address("255.255.255.255"):
+        raise ConfigError(what, LINK_FORM, endpoint)
+    if not 1 <= int(m.group(3)) <= 65535:
+        raise ConfigError(what, f"{LINK_FORM}, a port in 1-65535", endpoint)
+    return endpoint
+
+
 def free_loopback_endpoint() -> str:
     """A currently free TCP port on 127.0.0.1 (the OS picks it, so parallel test runs do not collide)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -61,13 +89,30 @@ def _base(mode: str) -> dict[str, Any]:
     }
 
 
-def router_config(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.Config:
-    """A router that listens on one loopback endpoint. ``extra`` adds sections such as TLS or
-    access_control (see the README); endpoints in it are checked like ``listen``."""
+def router_config_dict(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
+                       link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A router's configuration as a dict: it listens on one loopback endpoint for its clients and, only
+    when asked, on ``link_listen`` for other hosts' routers and connects to ``link_connect`` (opening the
+    session then fails unless those links come up within ``link_timeout_s``). ``extra`` adds sections
+    such as TLS, user/password authentication or access_control (see docs/deployment.md)."""
     conf = _base("router")
-    conf["listen"] = {"endpoints": [check_endpoint(listen, what="router listen")]}
-    conf["connect"] = {"endpoints": []}
+    links = [check_link_endpoint(e, what="router --link-listen") for e in link_listen]
+    conf["listen"] = {"endpoints": [check_endpoint(listen, what="router listen"), *links]}
+    conf["connect"] = {"endpoints": [check_link_endpoint(e, what="router --link-connect") for e in link_connect]}
+    if link_connect:
+        if not link_timeout_s > 0:
+            raise ConfigError("router --link-timeout", "a positive number of seconds", link_timeout_s)
+        conf["connect"].update({"exit_on_failure": True, "timeout_ms": round(link_timeout_s * 1000),
+                                "retry": {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}})
     _merge_extra(conf, extra, "router config")
+    return conf
+
+
+def router_config(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
+                  link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> zenoh.Config:
+    """``router_config_dict`` as a Zenoh configuration."""
+    conf = router_config_dict(listen, link_listen=link_listen, link_connect=link_connect,
+                              link_timeout_s=link_timeout_s, extra=extra)
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
@@ -95,9 +140,17 @@ def _merge_extra(conf: dict[str, Any], extra: dict[str, Any] | None, what: str) 
             raise ConfigError(f"{what} {key}", "not set in the extra config (rac sets it)", extra[key])
     for key, value in extra.items():
         if key == "transport" and isinstance(value, dict):  # keep rac's lease beside the user's TLS or auth
-            conf.setdefault("transport", {}).update(value)
+            _deep_merge(conf.setdefault("transport", {}), value)
         else:
             conf[key] = value
+
+
+def _deep_merge(into: dict[str, Any], extra: dict[str, Any]) -> None:
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _deep_merge(into[key], value)
+        else:
+            into[key] = value
 
 
 def load_extra_config(path: str | Path) -> dict[str, Any]:
@@ -228,9 +281,21 @@ class ZenohTransport(Transport):
         self.session.close()
 
 
-def open_router(listen: str, *, extra: dict[str, Any] | None = None) -> zenoh.Session:
+def open_router(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
+                link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> zenoh.Session:
+    """A router session. When a link to another router does not come up, the error says why, as far as
+    a probe of that endpoint can tell (nothing listening, a certificate refused either way, or the
+    session refused after the handshake: the user or password)."""
+
     init_logging()
+    conf = router_config_dict(listen, link_listen=link_listen, link_connect=link_connect,
+                              link_timeout_s=link_timeout_s, extra=extra)
     try:
-        return zenoh.open(router_config(listen, extra=extra))
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     except zenoh.ZError as exc:
-        raise RuntimeFailure(f"cannot listen on {listen} ({exc})") from None
+        if not link_connect:
+            raise RuntimeFailure(f"cannot listen on {', '.join(conf['listen']['endpoints'])} ({exc})") from None
+        tls = conf.get("transport", {}).get("link", {}).get("tls", {})
+        why = "; ".join(diagnose_link(e, tls=tls) for e in link_connect)
+        raise RuntimeFailure(f"no link to the router at {', '.join(link_connect)} within {link_timeout_s:g} s: "
+                             f"{why}") from None

@@ -31,10 +31,14 @@ class Spawned:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None,
+              netns: str | None = None) -> subprocess.Popen:
+        """``python args...``; inside network namespace ``netns`` when given (``ip netns exec`` execs the
+        command, so the pid is the Python process's own)."""
         handle = log.open("wb")
+        prefix = ["ip", "netns", "exec", netns] if netns else []
         try:
-            proc = subprocess.Popen([sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
+            proc = subprocess.Popen([*prefix, sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env={**child_env(), **(env or {})},
                                     start_new_session=True)
         finally:

@@ -49,7 +49,7 @@ def _parse_seeds(text: str) -> list[int]:
     except ValueError:
         out = []
     if not out or min(out) < 0:
-        raise argparse.ArgumentTypeError(f"expected seeds like 0-4 or 0,2,5, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected numbers like 0-4 or 0,2,5, got {text!r}")
     return out
 
 
@@ -82,7 +82,8 @@ def cmd_config(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from world.nodes.launcher import Launcher, print_report
 
-    launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
+    launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id,
+                        local_robots=tuple(args.robots) if args.robots is not None else None)
     report = launcher.run()
     print_report(report)
     return report.exit_code
@@ -246,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--logs", default="logs", help="where the MCAP log and process logs go (default logs/)")
     p.add_argument("--run-id", help="run id (default: time and a random suffix)")
+    p.add_argument("--robots", type=_parse_seeds, metavar="IDS",
+                   help="start only these robots here, e.g. 0-3 (the others run on other hosts and join the router "
+                        "named by network.connect; see docs/deployment.md)")
     p.set_defaults(func=cmd_run)
 
     for name, (_module, text) in NODES.items():  # handled before parsing (see main); listed for --help

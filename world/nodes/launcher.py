@@ -65,6 +65,24 @@ def wait_for_port(endpoint: str, timeout: float) -> bool:
     return False
 
 
+def check_local_robots(scenario: Scenario, local: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The robots this launcher starts: all by default; a subset only when the run joins a router
+    (``network.connect``) that the other robots, started on other hosts, join too."""
+    n = scenario.robots.count
+    if local is None:
+        return tuple(range(n))
+    bad = [i for i in local if not 0 <= i < n]
+    if bad or len(set(local)) != len(local):
+        raise ConfigError("--robots", f"distinct robot ids in [0, {n})", list(local))
+    if len(local) < n and not scenario.network.connect:
+        raise ConfigError("--robots", "every robot, unless network.connect names a router the others join",
+                          list(local))
+    remote = sorted({f.robot for f in scenario.faults.processes} - set(local))
+    if remote:
+        raise ConfigError("faults.processes", "robots this launcher starts (it signals them by pid)", remote)
+    return tuple(local)
+
+
 @dataclass
 class RunReport:
     run_id: str
@@ -84,10 +102,12 @@ class RunReport:
 class Launcher:
     def __init__(self, scenario: Scenario, *, logs_dir: Path = Path("logs"), base_dir: Path | None = None,
                  run_id: str | None = None, progress: Callable[[str], None] | None = print,
-                 extra_robot_args: dict[int, list[str]] | None = None) -> None:
+                 extra_robot_args: dict[int, list[str]] | None = None,
+                 local_robots: tuple[int, ...] | None = None) -> None:
         if scenario.run.algorithm == "clairvoyant":
             raise ConfigError("run.algorithm", "robust or standard for multi-process runs "
                               "(the clairvoyant baseline runs with rac compare)", "clairvoyant")
+        self.local_robots = check_local_robots(scenario, local_robots)
         self.scenario = scenario
         self.logs_dir = logs_dir
         self.base_dir = base_dir
@@ -136,7 +156,7 @@ class Launcher:
         self.group.spawn("world", ["-m", "world.nodes.world_process", *self._common(), "--scenario",
                                    str(scenario_file)])
         self.group.spawn("recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)])
-        for i in range(self.scenario.robots.count):
+        for i in self.local_robots:
             self.spawn_robot(i)
 
     # -- the run
@@ -166,7 +186,9 @@ class Launcher:
             assert self.truth is not None
             monitor = RunMonitor(self.scenario, self.keys, transport, self.group, faults, progress=self.progress,
                                  kmeans_cost=self.truth.kmeans_cost)
-            self.progress(f"run {self.run_id}: {self.scenario.robots.count} robots on {self.endpoint}; "
+            n = self.scenario.robots.count
+            here = "" if len(self.local_robots) == n else f" ({len(self.local_robots)} started here)"
+            self.progress(f"run {self.run_id}: {n} robots{here} on {self.endpoint}; "
                           f"logs in {self.run_dir}/, traffic to {self.mcap_path}")
             vital = ("world", "recorder") if self.scenario.network.connect else ("router", "world", "recorder")
             watched = asyncio.run(monitor.watch(vital=vital))
