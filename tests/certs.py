@@ -26,7 +26,7 @@ def _write(folder: Path, name: str, key: ec.EllipticCurvePrivateKey, cert: x509.
 
 
 def _builder(subject: x509.Name, issuer: x509.Name, key: ec.EllipticCurvePrivateKey) -> x509.CertificateBuilder:
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     return (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer).public_key(key.public_key())
             .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(hours=1))
             .not_valid_after(now + datetime.timedelta(days=1)))
@@ -65,7 +65,7 @@ class Authority:
 
 def tls_extra(ca: Path, cert: Path, key: Path, *, user: str, password: str, users: Path) -> dict:
     """A router's extra configuration: mutual TLS on its router links, user/password on every session."""
-    return {"transport": {
-        "link": {"tls": {"root_ca_certificate": str(ca), "listen_certificate": str(cert), "listen_private_key": str(key),
-                         "connect_certificate": str(cert), "connect_private_key": str(key), "enable_mtls": True}},
-        "auth": {"usrpwd": {"user": user, "password": password, "dictionary_file": str(users)}}}}
+    tls = {"root_ca_certificate": str(ca), "listen_certificate": str(cert), "listen_private_key": str(key),
+           "connect_certificate": str(cert), "connect_private_key": str(key), "enable_mtls": True}
+    return {"transport": {"link": {"tls": tls},
+                          "auth": {"usrpwd": {"user": user, "password": password, "dictionary_file": str(users)}}}}

@@ -21,7 +21,7 @@ from procs import Spawned, alive
 from protocol.config import load_scenario
 from world.analysis.runlog import read_run
 from world.experiments.hosts import Hosts, cannot_make_hosts
-from world.experiments.multihost import LOCAL, MultiHost, spread, wait_for_output
+from world.experiments.multihost import LOCAL, MultiHost, spread
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
