@@ -27,6 +27,22 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                    help="override a scenario key, e.g. -s robots.count=25 (repeatable)")
 
 
+def _scheduler(text: str) -> str:
+    from protocol.errors import ConfigError
+    from world.experiments.distributed import check_scheduler
+
+    try:
+        return check_scheduler(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--scheduler: ")) from None
+
+
+def _scheduler_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", type=_scheduler, metavar="tcp://HOST:PORT",
+                   help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
+                        "cluster of N worker processes on this machine, made for the sweep)")
+
+
 def _load(args: argparse.Namespace):
     from protocol.config import load_scenario
 
@@ -138,9 +154,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     scenario = _load(args)
     axes = [parse_axis(text) for text in args.param]
     out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
-    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs")
+    stats: dict[str, int] = {}
+    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs",
+                     scheduler=args.scheduler, stats=stats)
     result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
     print(result["table"])
+    if args.scheduler:
+        print(f"{stats['runs']} runs on {args.scheduler}; {stats['retried']} run again after a worker died")
     print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
     return ExitStatus.OK
 
@@ -149,8 +169,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     from world.experiments.study import run_study
 
     out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
-    result = run_study(out, seeds=args.seeds, workers=args.workers)
-    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
+    result = run_study(out, seeds=args.seeds, workers=args.workers, scheduler=args.scheduler)
+    retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
+    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures")
     return ExitStatus.OK
 
 
@@ -274,13 +295,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)")
     p.add_argument("--seeds", type=_parse_seeds, default=[0, 1, 2, 3, 4])
     p.add_argument("--backend", choices=("lockstep", "processes"), default="lockstep")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel lockstep runs")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="parallel lockstep runs; at most this many process runs at once, as the cores allow")
+    _scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("study", help="the documented fault study (loss, bursts, skew, drift, partition, crash)")
     p.add_argument("--seeds", type=_parse_seeds, default=list(range(12)))
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    _scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/study-<time>)")
     p.set_defaults(func=cmd_study)
 

@@ -47,15 +47,19 @@ SWEEPS = (
 )
 
 
-def run_study(out: Path, *, seeds: list[int], workers: int) -> dict:
+def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: str | None = None) -> dict:
+    """Every sweep of ``SWEEPS``, locally or on the Dask cluster at ``scheduler``."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     results = {}
-    total = 0
+    total = retried = 0
     for sweep in SWEEPS:
         print(f"study: {sweep.name} ({len(seeds)} seeds per point)", flush=True)
-        rows = run_sweep(sweep.scenario(STUDY_SCENARIO), list(sweep.axes), seeds, workers=workers)
+        stats: dict[str, int] = {}
+        rows = run_sweep(sweep.scenario(STUDY_SCENARIO), list(sweep.axes), seeds, workers=workers,
+                         scheduler=scheduler, stats=stats)
         total += len(rows)
+        retried += stats["retried"]
         n = sweep.scenario(STUDY_SCENARIO).robots.count
         results[sweep.name] = write_sweep(out, sweep.name, rows, [a.key for a in sweep.axes], n_periods=n)
     elapsed = time.perf_counter() - started
@@ -65,4 +69,4 @@ def run_study(out: Path, *, seeds: list[int], workers: int) -> dict:
     (out / "study.md").write_text("\n".join(md))
     (out / "study.json").write_text(json.dumps({"runs": total, "minutes": elapsed / 60,
                                                 "sweeps": list(results)}))
-    return {"runs": total, "seconds": elapsed, "results": results}
+    return {"runs": total, "seconds": elapsed, "results": results, "retried": retried}

@@ -1,20 +1,26 @@
 """``rac sweep``: a grid of fault parameters times seeds, each run checked, aggregated with confidence.
 
 Runs go to the lockstep backend (deterministic, in a pool of spawned workers, one per core) or to real
-processes (one run at a time: a run already uses every core). Every run's verdicts and figures are
-kept; a grid point's P(valid) per property comes with a Wilson 95% interval. Progress is a tqdm bar.
+processes (as many runs at once as the cores allow, each with its own router and run id). Either can run
+on a Dask distributed cluster instead (``scheduler``, see ``world.experiments.distributed``): every point
+is the same function wherever it runs, so lockstep rows are identical to the local backend's, and points
+lost with a dead worker are run again and counted. Every run's verdicts and figures are kept; a grid
+point's P(valid) per property comes with a Wilson 95% interval. Progress is a tqdm bar.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import itertools
 import json
 import math
 import multiprocessing
+import os
 import time
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -88,17 +94,19 @@ def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, l
     scenario = replace_in(scenario_from_dict(table), **{**overrides, "run.seed": seed})
     truth = compute_truth(scenario)
     started = time.perf_counter()
+    digest = None
     if backend == "lockstep":
         from world.experiments.runs import lockstep_run
 
-        _, run = lockstep_run(scenario, truth)
+        result, run = lockstep_run(scenario, truth)
+        digest = result_digest(result)
     else:
         from world.analysis.runlog import read_run
         from world.nodes.launcher import Launcher
 
         report = Launcher(scenario, logs_dir=Path(logs_dir), progress=None).run()
         if report.log_path is None:
-            return {"seed": seed, **overrides, "error": f"no log ({report.outcome})"}
+            return {"seed": seed, **overrides, "run_id": report.run_id, "error": f"no log ({report.outcome})"}
         run = read_run(report.log_path)
     wall = time.perf_counter() - started
     verdicts = run_checks(run)
@@ -120,39 +128,93 @@ def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, l
            "max_flood_latency": max(latencies.values()) if latencies else math.nan,
            "diameter": hops, "n_T": scenario.robots.count * scenario.control.tdma_period,
            "messages_faulted": len(run.faults), "messages_lost": int(run.faults.lost.sum())}
+    if digest is not None:
+        row["digest"] = digest
+    if backend != "lockstep":
+        row["run_id"] = report.run_id
     for v in verdicts:
         row[f"check:{v.name}"] = v.status
     return row
 
 
+def result_digest(result) -> str:
+    """SHA-256 of a lockstep run's outcome: every tick's true positions, the truth samples' cost and
+    consensus, the tours and the end time (equal digests: the same run, bit for bit)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(result.trajectory, dtype="<f8").tobytes())
+    h.update(np.asarray([[s.t, s.cost, s.consensus] for s in result.samples], dtype="<f8").tobytes())
+    h.update(json.dumps({str(k): v for k, v in sorted(result.tours.items())}).encode())
+    h.update(repr(float(result.end_time)).encode())
+    return h.hexdigest()
+
+
 # ----------------------------------------------------------------------------- the sweep
+
+CORES_PER_ROBOT = 0.1  # measured: a robot process at real time takes 9.5% of a core (rac bench processes)
+CORES_PER_RUN = 0.35  # the world, the recorder and the router of a run
+
+
+def points_at_once(scenario: Scenario, *, cores: int, limit: int) -> int:
+    """How many process-backend runs fit on ``cores`` at once (at least one, at most ``limit``)."""
+    need = (scenario.robots.count * CORES_PER_ROBOT + CORES_PER_RUN) * scenario.network.speedup
+    return max(1, min(limit, int(cores // need)))
 
 
 def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend: str = "lockstep",
               workers: int = 2, logs_dir: Path = Path("logs"), show_progress: bool = True,
-              extra_points: list[dict[str, Any]] | None = None) -> list[dict]:
+              extra_points: list[dict[str, Any]] | None = None, scheduler: str | None = None,
+              stats: dict[str, int] | None = None, on_row: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every grid point times every seed, each run checked. ``scheduler``: run the points on that Dask
+    cluster. ``stats`` (if given) receives ``runs`` and ``retried`` (points run again after a worker
+    died); ``on_row`` sees every row as it arrives."""
     from world.sim.truth import compute_truth
 
     points = grid(axes) if axes else [{}]
     points += extra_points or []
     for point in points:  # validate every point before spending any time, and fill the truth cache
         compute_truth(replace_in(scenario, **point))
-    jobs = [(point, seed) for point in points for seed in seeds]
     table = scenario_to_dict(scenario)
+    jobs = [(table, point, seed, backend, str(logs_dir)) for point in points for seed in seeds]
     rows: list[dict] = []
+    retried = 0
     with tqdm(total=len(jobs), unit="run", disable=not show_progress, desc="sweep") as bar:
-        if backend == "processes" or workers <= 1:
-            for point, seed in jobs:
-                rows.append(run_point(table, point, seed, backend, str(logs_dir)))
-                bar.update()
-            return rows
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_point, table, point, seed, backend, str(logs_dir)) for point, seed in jobs]
-            for future in as_completed(futures):
-                rows.append(future.result())
-                bar.update()
+        def arrived(row: dict) -> None:
+            bar.update()
+            if on_row is not None:
+                on_row(row)
+
+        if scheduler is not None:
+            from world.experiments.distributed import dask_client, run_on_dask
+
+            with dask_client(scheduler) as client:
+                rows, retried = run_on_dask(client, run_point, jobs, on_row=arrived)
+            if retried:
+                bar.set_postfix_str(f"{retried} re-run after a worker died")
+        else:
+            at_once = workers if backend == "lockstep" else points_at_once(scenario, cores=os.cpu_count() or 1,
+                                                                          limit=workers)
+            rows = _run_local(jobs, at_once, backend, arrived)
+    if stats is not None:
+        stats.update(runs=len(rows), retried=retried)
     return sorted(rows, key=lambda r: (tuple(_order(r.get(a.key)) for a in axes), r["seed"]))
+
+
+def _run_local(jobs: list[tuple], at_once: int, backend: str, arrived: Callable[[dict], None]) -> list[dict]:
+    """Lockstep points in a pool of spawned processes; process-backend points in threads (each thread
+    launches a whole run of OS processes, on its own router with its own run id)."""
+    rows = []
+    if at_once <= 1:
+        for job in jobs:
+            rows.append(run_point(*job))
+            arrived(rows[-1])
+        return rows
+    pool: Executor = (ProcessPoolExecutor(max_workers=at_once, mp_context=multiprocessing.get_context("spawn"))
+                      if backend == "lockstep" else ThreadPoolExecutor(max_workers=at_once))
+    with pool:
+        for future in as_completed([pool.submit(run_point, *job) for job in jobs]):
+            rows.append(future.result())
+            arrived(rows[-1])
+    return rows
 
 
 def label(value: Any) -> Any:
