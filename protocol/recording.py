@@ -83,6 +83,12 @@ class SequenceTracker:
                               restarts={k: v for k, v in self.restarts.items() if v})
 
 
+def topic_schema(kind: Any) -> tuple[str, bytes]:
+    """The schema of the channels carrying ``kind``: its name (``rac.RobotState``, ``foxglove.Grid``) and its
+    JSON Schema as bytes. The log and the live view (``world.nodes.live``) both register it this way."""
+    return schema_name(kind), msgspec.json.encode(json_schema(kind))
+
+
 def npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.asarray(array, dtype="<f8"), allow_pickle=False)
@@ -116,11 +122,10 @@ class RunLogWriter:
     def _channel(self, topic: str, kind: Any) -> int:
         channel = self.channels.get(topic)
         if channel is None:
-            name = schema_name(kind)
+            name, data = topic_schema(kind)
             sid = self.schemas.get(name)
             if sid is None:
-                sid = self.writer.register_schema(name=name, encoding="jsonschema",
-                                                  data=msgspec.json.encode(json_schema(kind)))
+                sid = self.writer.register_schema(name=name, encoding="jsonschema", data=data)
                 self.schemas[name] = sid
             channel = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self.channels[topic] = channel

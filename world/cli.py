@@ -18,7 +18,8 @@ from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
 
 NODES = {"robot": ("agents", "one robot process"), "world": ("world.nodes.world_process", "the world process of a run"),
          "recorder": ("world.nodes.recorder", "the recorder of a run"),
-         "router": ("world.nodes.router", "a loopback Zenoh router")}
+         "router": ("world.nodes.router", "the Zenoh router of a host"),
+         "live": ("world.nodes.live", "a run's live Foxglove WebSocket view")}
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -99,7 +100,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from world.nodes.launcher import Launcher, print_report
 
     launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id,
-                        local_robots=tuple(args.robots) if args.robots is not None else None)
+                        local_robots=tuple(args.robots) if args.robots is not None else None,
+                        live_port=args.live)
     report = launcher.run()
     print_report(report)
     return report.exit_code
@@ -268,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--logs", default="logs", help="where the MCAP log and process logs go (default logs/)")
     p.add_argument("--run-id", help="run id (default: time and a random suffix)")
+    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the run live to Foxglove over its WebSocket protocol on 127.0.0.1:PORT (default 8765)")
     p.add_argument("--robots", type=_parse_seeds, metavar="IDS",
                    help="start only these robots here, e.g. 0-3 (the others run on other hosts and join the router "
                         "named by network.connect; see docs/deployment.md)")

@@ -103,11 +103,14 @@ class Launcher:
     def __init__(self, scenario: Scenario, *, logs_dir: Path = Path("logs"), base_dir: Path | None = None,
                  run_id: str | None = None, progress: Callable[[str], None] | None = print,
                  extra_robot_args: dict[int, list[str]] | None = None,
-                 local_robots: tuple[int, ...] | None = None) -> None:
+                 local_robots: tuple[int, ...] | None = None, live_port: int | None = None) -> None:
         if scenario.run.algorithm == "clairvoyant":
             raise ConfigError("run.algorithm", "robust or standard for multi-process runs "
                               "(the clairvoyant baseline runs with rac compare)", "clairvoyant")
         self.local_robots = check_local_robots(scenario, local_robots)
+        if live_port is not None and not 0 <= live_port <= 65535:
+            raise ConfigError("--live", "a port in 0-65535", live_port)
+        self.live_port = live_port
         self.scenario = scenario
         self.logs_dir = logs_dir
         self.base_dir = base_dir
@@ -156,6 +159,10 @@ class Launcher:
         self.group.spawn("world", ["-m", "world.nodes.world_process", *self._common(), "--scenario",
                                    str(scenario_file)])
         self.group.spawn("recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)])
+        if self.live_port is not None:
+            self.group.spawn("live", ["-m", "world.nodes.live", *self._common(), "--port", str(self.live_port)])
+            self.progress(f"live view on ws://127.0.0.1:{self.live_port} (Foxglove WebSocket; layout: "
+                          f"world/foxglove/layout.json)")
         for i in self.local_robots:
             self.spawn_robot(i)
 
@@ -228,7 +235,7 @@ class Launcher:
                                   seq=0, stamp_ns=wall_ns())
             robots = [c.name for c in self.group.children if c.name.startswith("robot")]
             self.group.stop([*robots, "world"])
-            self.group.stop(["recorder"], grace=15.0)
+            self.group.stop(["recorder", "live"], grace=15.0)
             self.group.stop(["router"], grace=0.0)  # a router stops on SIGTERM
         self.report.children = self.group.exit_statuses()
         self.report.usage = {c.name: c.usage for c in self.group.children if c.usage is not None}
