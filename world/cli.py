@@ -180,6 +180,18 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from world.experiments.bench import bench_core, bench_inspect, bench_processes
 
+    if args.suite == "links":
+        from world.experiments.link_study import LOSSES, run_link_study
+
+        losses = tuple(float(x) for x in args.loss.split(",")) if args.loss else LOSSES
+        out = Path(args.logs) / f"links-{time.strftime('%Y%m%d-%H%M%S')}"
+        try:
+            result = run_link_study(out, losses=losses, link=args.link)
+        except RuntimeError as exc:
+            print(f"rac: error: {exc}", file=sys.stderr)
+            return ExitStatus.USAGE
+        print(f"\n{result['table']}\nwrote {out}/links.md and {result['figure']}")
+        return ExitStatus.OK
     if args.suite == "inspect":
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
@@ -331,10 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
+    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "all"),
                    help="which benchmark (inspect takes a log in place of the scenario)")
     _scenario_args(p)
     p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
+    p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
+    p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
     p.set_defaults(func=cmd_bench)
     return parser
