@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from protocol.config import decode_scenario
-from protocol.errors import WireError
+from protocol.errors import RuntimeFailure, WireError
 from protocol.keys import Keys, decode_topic, topic_of
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.recording import topic_schema
@@ -110,8 +110,11 @@ async def serve(transport: Transport, keys: Keys, limits: Limits, *, port: int,
     on_stop_signals(lambda: inbox.deliver(_STOP))
     context = foxglove.Context()
     view = LiveView(keys, limits, context)
-    server = foxglove.start_server(name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context,
-                                   server_listener=_Listener(inbox))
+    try:
+        server = foxglove.start_server(name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context,
+                                       server_listener=_Listener(inbox))
+    except RuntimeError as exc:  # the SDK's FoxgloveError: the port is taken, say
+        raise RuntimeFailure(f"cannot serve on 127.0.0.1:{port} ({exc})") from None
     handle = transport.subscribe(keys.everything, inbox.deliver)
     watcher = None
     if parent_pid is not None:
@@ -160,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     pin_blas()
     args = build_parser().parse_args(argv)
     configure_logging("live")
-    from protocol.errors import ConfigError, RuntimeFailure
+    from protocol.errors import ConfigError
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
 
     try:
@@ -189,8 +192,8 @@ def main(argv: list[str] | None = None) -> int:
             return ExitStatus.FAILED
         try:
             counts = asyncio.run(serve(transport, keys, limits, port=args.port, parent_pid=args.parent_pid))
-        except RuntimeError as exc:  # the SDK cannot bind the port
-            print(f"rac live: error: cannot serve on 127.0.0.1:{args.port} ({exc})", file=sys.stderr)
+        except RuntimeFailure as exc:
+            print(f"rac live: error: {exc}", file=sys.stderr)
             return ExitStatus.FAILED
     finally:
         transport.close()
