@@ -31,9 +31,11 @@ pytestmark = [pytest.mark.processes, pytest.mark.skipif(cannot_make_hosts() is n
 # SMALL with 10 robots, its dead zone off and a stronger consensus gain: with the dead zone, SMALL's
 # coarse basis leaves a wide band in which each run's estimate settles wherever its path took it (two
 # one-host process runs measured 1.273 and 1.240 of the k-means optimum); without it every run descends
-# to the optimum (lockstep: 1.006 at 19.7 s).
-MULTIHOST = [*SMALL, "robots.count=10", "network.speedup=2", "estimator.dead_zone=off", "estimator.zeta=15",
-             "run.convergence.consensus_tol=0.02", "run.convergence.position_tol=0.01"]
+# to the optimum (lockstep: 1.0005 of it at 25.7 s). Convergence is asked for at a consensus spread of
+# 0.01 (not 0.005, which needs over 40 s here). At real time: at speed-up 2 on this loaded 2-core machine
+# the cost ratio measured 1.006, 1.015 and once beyond 2%; at 1, 1.0004 with a load average of 11.
+MULTIHOST = [*SMALL, "robots.count=10", "network.speedup=1", "estimator.dead_zone=off", "estimator.zeta=15",
+             "run.convergence.consensus_tol=0.01"]
 USER, PASSWORD = "lab", "c0verage"
 
 
