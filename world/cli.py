@@ -268,6 +268,18 @@ def cmd_plot(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- the parser
 
 
+def _bench_parser(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario)")
+    _scenario_args(p)
+    p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
+    p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
+    p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
+    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
+    p.set_defaults(func=cmd_bench)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rac", description="Robust adaptive coverage for robot networks.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
@@ -342,15 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", type=int, help="whose phi_hat Fig. 3 shows (default: the first with a state)")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "all"),
-                   help="which benchmark (inspect takes a log in place of the scenario)")
-    _scenario_args(p)
-    p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
-    p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
-    p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
-    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
-    p.set_defaults(func=cmd_bench)
+    _bench_parser(sub)
     return parser
 
 
