@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import logging
+import math
 import os
 import signal
 import time
@@ -12,6 +13,25 @@ from collections.abc import Callable
 
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 LEASE_S = 1.0  # a Zenoh session's lease: a hung process is seen gone in about a second
+LEASE_ENV = "RAC_ZENOH_LEASE_S"  # the launcher's choice for a run's processes (see ``lease_for``)
+ROBOTS_PER_LEASE_SECOND = 25
+
+
+def lease_for(robots: int) -> float:
+    """A run's session lease (s): 1 s up to 25 robots, then longer in proportion. With 100 processes on two
+    cores a process can wait more than a second for the CPU at times; its session must not lapse then
+    (measured: one lapse in a 100-robot run at 1 s). A hung process is seen gone that much later."""
+    return max(LEASE_S, robots / ROBOTS_PER_LEASE_SECOND)
+
+
+def session_lease() -> float:
+    """This process's session lease: $RAC_ZENOH_LEASE_S when the launcher set it (0.2 to 60 s), else LEASE_S."""
+    raw = os.environ.get(LEASE_ENV)
+    try:
+        value = float(raw) if raw else LEASE_S
+    except ValueError:
+        value = LEASE_S
+    return min(60.0, max(0.2, value)) if math.isfinite(value) else LEASE_S
 
 
 class ExitStatus(enum.IntEnum):

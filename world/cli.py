@@ -18,13 +18,30 @@ from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
 
 NODES = {"robot": ("agents", "one robot process"), "world": ("world.nodes.world_process", "the world process of a run"),
          "recorder": ("world.nodes.recorder", "the recorder of a run"),
-         "router": ("world.nodes.router", "a loopback Zenoh router")}
+         "router": ("world.nodes.router", "the Zenoh router of a host"),
+         "live": ("world.nodes.live", "a run's live Foxglove WebSocket view")}
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the built-in defaults)")
     p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. -s robots.count=25 (repeatable)")
+
+
+def _scheduler(text: str) -> str:
+    from protocol.errors import ConfigError
+    from world.experiments.distributed import check_scheduler
+
+    try:
+        return check_scheduler(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--scheduler: ")) from None
+
+
+def _scheduler_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", type=_scheduler, metavar="tcp://HOST:PORT",
+                   help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
+                        "cluster of N worker processes on this machine, made for the sweep)")
 
 
 def _load(args: argparse.Namespace):
@@ -49,7 +66,7 @@ def _parse_seeds(text: str) -> list[int]:
     except ValueError:
         out = []
     if not out or min(out) < 0:
-        raise argparse.ArgumentTypeError(f"expected seeds like 0-4 or 0,2,5, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected numbers like 0-4 or 0,2,5, got {text!r}")
     return out
 
 
@@ -82,7 +99,9 @@ def cmd_config(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from world.nodes.launcher import Launcher, print_report
 
-    launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id)
+    launcher = Launcher(_load(args), logs_dir=Path(args.logs), base_dir=_base_dir(args), run_id=args.run_id,
+                        local_robots=tuple(args.robots) if args.robots is not None else None,
+                        live_port=args.live)
     report = launcher.run()
     print_report(report)
     return report.exit_code
@@ -137,9 +156,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     scenario = _load(args)
     axes = [parse_axis(text) for text in args.param]
     out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
-    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs")
+    stats: dict[str, int] = {}
+    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs",
+                     scheduler=args.scheduler, stats=stats)
     result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
     print(result["table"])
+    if args.scheduler:
+        print(f"{stats['runs']} runs on {args.scheduler}; {stats['retried']} run again after a worker died")
     print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
     return ExitStatus.OK
 
@@ -148,8 +171,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     from world.experiments.study import run_study
 
     out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
-    result = run_study(out, seeds=args.seeds, workers=args.workers)
-    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
+    result = run_study(out, seeds=args.seeds, workers=args.workers, scheduler=args.scheduler)
+    retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
+    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures")
     return ExitStatus.OK
 
 
@@ -157,6 +181,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from protocol.wire import dumps
     from world.experiments.bench import bench_core, bench_inspect, bench_processes
 
+    if args.suite == "links":
+        from world.experiments.link_study import LOSSES, run_link_study
+
+        losses = tuple(float(x) for x in args.loss.split(",")) if args.loss else LOSSES
+        out = Path(args.logs) / f"links-{time.strftime('%Y%m%d-%H%M%S')}"
+        try:
+            result = run_link_study(out, losses=losses, link=args.link)
+        except RuntimeError as exc:
+            print(f"rac: error: {exc}", file=sys.stderr)
+            return ExitStatus.USAGE
+        print(f"\n{result['table']}\nwrote {out}/links.md and {result['figure']}")
+        return ExitStatus.OK
     if args.suite == "inspect":
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
@@ -247,6 +283,21 @@ def cmd_plot(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- the parser
 
 
+def _bench_parser(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario)")
+    _scenario_args(p)
+    p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
+    p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
+    p.add_argument("--duration", type=float, help="simulated seconds per processes run (default: the scenario's)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
+    p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
+    p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
+    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
+    p.set_defaults(func=cmd_bench)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rac", description="Robust adaptive coverage for robot networks.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
@@ -261,6 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--logs", default="logs", help="where the MCAP log and process logs go (default logs/)")
     p.add_argument("--run-id", help="run id (default: time and a random suffix)")
+    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the run live to Foxglove over its WebSocket protocol on 127.0.0.1:PORT (default 8765)")
+    p.add_argument("--robots", type=_parse_seeds, metavar="IDS",
+                   help="start only these robots here, e.g. 0-3 (the others run on other hosts and join the router "
+                        "named by network.connect; see docs/deployment.md)")
     p.set_defaults(func=cmd_run)
 
     for name, (_module, text) in NODES.items():  # handled before parsing (see main); listed for --help
@@ -285,13 +341,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)")
     p.add_argument("--seeds", type=_parse_seeds, default=[0, 1, 2, 3, 4])
     p.add_argument("--backend", choices=("lockstep", "processes"), default="lockstep")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel lockstep runs")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="parallel lockstep runs; at most this many process runs at once, as the cores allow")
+    _scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("study", help="the documented fault study (loss, bursts, skew, drift, partition, crash)")
     p.add_argument("--seeds", type=_parse_seeds, default=list(range(12)))
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    _scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/study-<time>)")
     p.set_defaults(func=cmd_study)
 
@@ -313,16 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", type=int, help="whose phi_hat Fig. 3 shows (default: the first with a state)")
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
-                   help="which benchmark (inspect takes a log in place of the scenario)")
-    _scenario_args(p)
-    p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
-    p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
-    p.add_argument("--duration", type=float, help="simulated seconds per processes run (default: the scenario's)")
-    p.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
-    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
-    p.set_defaults(func=cmd_bench)
+    _bench_parser(sub)
     return parser
 
 

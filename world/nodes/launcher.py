@@ -26,7 +26,7 @@ from pathlib import Path
 from protocol.config import replace_in, scenario_to_toml
 from protocol.errors import ConfigError, RuntimeFailure, WireError
 from protocol.keys import Keys
-from protocol.lifecycle import ExitStatus
+from protocol.lifecycle import LEASE_ENV, ExitStatus, lease_for
 from protocol.reading import finished_summary, last_log_time
 from protocol.records import RecorderSummary, StopMsg, WorldSummary
 from protocol.scenario import Scenario
@@ -42,6 +42,7 @@ from world.sim.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
 
+ROBOT_NICENESS = 5  # robot processes yield the CPU to the world, router and recorder (the run's clock and log)
 ROUTER_DEAD_TEARDOWN_S = 2.0  # after a router's death nothing can be told: SIGTERM at once, then SIGKILL
 
 
@@ -66,6 +67,24 @@ def wait_for_port(endpoint: str, timeout: float) -> bool:
     return False
 
 
+def check_local_robots(scenario: Scenario, local: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The robots this launcher starts: all by default; a subset only when the run joins a router
+    (``network.connect``) that the other robots, started on other hosts, join too."""
+    n = scenario.robots.count
+    if local is None:
+        return tuple(range(n))
+    bad = [i for i in local if not 0 <= i < n]
+    if bad or len(set(local)) != len(local):
+        raise ConfigError("--robots", f"distinct robot ids in [0, {n})", list(local))
+    if len(local) < n and not scenario.network.connect:
+        raise ConfigError("--robots", "every robot, unless network.connect names a router the others join",
+                          list(local))
+    remote = sorted({f.robot for f in scenario.faults.processes} - set(local))
+    if remote:
+        raise ConfigError("faults.processes", "robots this launcher starts (it signals them by pid)", remote)
+    return tuple(local)
+
+
 @dataclass
 class RunReport:
     run_id: str
@@ -87,10 +106,15 @@ class RunReport:
 class Launcher:
     def __init__(self, scenario: Scenario, *, logs_dir: Path = Path("logs"), base_dir: Path | None = None,
                  run_id: str | None = None, progress: Callable[[str], None] | None = print,
-                 extra_robot_args: dict[int, list[str]] | None = None) -> None:
+                 extra_robot_args: dict[int, list[str]] | None = None,
+                 local_robots: tuple[int, ...] | None = None, live_port: int | None = None) -> None:
         if scenario.run.algorithm == "clairvoyant":
             raise ConfigError("run.algorithm", "robust or standard for multi-process runs "
                               "(the clairvoyant baseline runs with rac compare)", "clairvoyant")
+        self.local_robots = check_local_robots(scenario, local_robots)
+        if live_port is not None and not 0 <= live_port <= 65535:
+            raise ConfigError("--live", "a port in 0-65535", live_port)
+        self.live_port = live_port
         self.scenario = scenario
         self.logs_dir = logs_dir
         self.base_dir = base_dir
@@ -128,9 +152,16 @@ class Launcher:
     def _common(self) -> list[str]:
         return ["--connect", self.endpoint, "--run-id", self.run_id, "--parent-pid", str(os.getpid())]
 
+    def _env(self) -> dict[str, str]:
+        return {LEASE_ENV: f"{lease_for(self.scenario.robots.count):g}"}
+
     def spawn_robot(self, i: int) -> None:
-        self.group.spawn(f"robot{i}", ["-m", "agents", *self._common(), "--robot", str(i),
-                                       *self.extra_robot_args.get(i, [])])
+        child = self.group.spawn(f"robot{i}", ["-m", "agents", *self._common(), "--robot", str(i),
+                                               *self.extra_robot_args.get(i, [])], env=self._env())
+        try:  # the world, the router and the recorder go first when every robot steps at once
+            os.setpriority(os.PRIO_PROCESS, child.pid, ROBOT_NICENESS)
+        except OSError as exc:  # it has already exited: the monitor will say so
+            log.debug("renice robot %d: %s", i, exc)
 
     def _start(self, scenario_file: Path) -> None:
         endpoint = self.scenario.network.connect
@@ -139,14 +170,19 @@ class Launcher:
         else:
             endpoint = free_loopback_endpoint()
             self.group.spawn("router", ["-m", "world.nodes.router", "--listen", endpoint, "--parent-pid",
-                                        str(os.getpid())])
+                                        str(os.getpid())], env=self._env())
             if not wait_for_port(endpoint, 20.0):
                 raise RuntimeFailure(f"the router did not come up on {endpoint}")
         self.endpoint = endpoint
         self.group.spawn("world", ["-m", "world.nodes.world_process", *self._common(), "--scenario",
-                                   str(scenario_file)])
-        self.group.spawn("recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)])
-        for i in range(self.scenario.robots.count):
+                                   str(scenario_file)], env=self._env())
+        self.group.spawn("recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)],
+                         env=self._env())
+        if self.live_port is not None:
+            self.group.spawn("live", ["-m", "world.nodes.live", *self._common(), "--port", str(self.live_port)])
+            self.progress(f"live view on ws://127.0.0.1:{self.live_port} (Foxglove WebSocket; layout: "
+                          f"world/foxglove/layout.json)")
+        for i in self.local_robots:
             self.spawn_robot(i)
 
     # -- the run
@@ -176,7 +212,9 @@ class Launcher:
             assert self.truth is not None
             monitor = RunMonitor(self.scenario, self.keys, transport, self.group, faults, progress=self.progress,
                                  kmeans_cost=self.truth.kmeans_cost, launched_at=started)
-            self.progress(f"run {self.run_id}: {self.scenario.robots.count} robots on {self.endpoint}; "
+            n = self.scenario.robots.count
+            here = "" if len(self.local_robots) == n else f" ({len(self.local_robots)} started here)"
+            self.progress(f"run {self.run_id}: {n} robots{here} on {self.endpoint}; "
                           f"logs in {self.run_dir}/, traffic to {self.mcap_path}")
             vital = ("world", "recorder") if self.scenario.network.connect else ("router", "world", "recorder")
             watched = asyncio.run(monitor.watch(vital=vital))
@@ -218,7 +256,7 @@ class Launcher:
                                   seq=0, stamp_ns=wall_ns())
             robots = [c.name for c in self.group.children if c.name.startswith("robot")]
             self.group.stop([*robots, "world"])
-            self.group.stop(["recorder"], grace=15.0)
+            self.group.stop(["recorder", "live"], grace=15.0)
             self.group.stop(["router"], grace=0.0)  # a router stops on SIGTERM
         self.report.children = self.group.exit_statuses()
         self.report.usage = {c.name: c.usage for c in self.group.children if c.usage is not None}

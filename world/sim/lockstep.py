@@ -25,7 +25,7 @@ import numpy as np
 from agents import core
 from protocol.clock import ClockModel, clock_models
 from protocol.faults import FaultModel, ReceiverFaults
-from protocol.lifecycle import LEASE_S
+from protocol.lifecycle import lease_for
 from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink
 from protocol.records import (
     CommandMsg,
@@ -277,8 +277,9 @@ class Lockstep:
         if what == "pause":
             self.running[i] = False
             self._process_fault("pause", i, t)
-            if duration > LEASE_S:  # its session lapses: the world sees it gone, until it resumes
-                self.push(t + LEASE_S, TIMER, "process", i, ("lapse", 0.0))
+            lease = lease_for(self.world.n)
+            if duration > lease:  # its session lapses: the world sees it gone, until it resumes
+                self.push(t + lease, TIMER, "process", i, ("lapse", 0.0))
             self.push(t + duration, TIMER, "process", i, ("resume", 0.0))
         elif what == "lapse":
             if not self.running[i] and world.alive[i]:

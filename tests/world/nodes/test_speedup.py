@@ -1,0 +1,57 @@
+"""network.speedup = "auto": the choice from measured costs, and the lease that grows with the team."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import small_scenario
+
+from protocol.config import load_scenario
+from protocol.errors import ConfigError
+from protocol.lifecycle import LEASE_ENV, lease_for, session_lease
+from world.nodes.speedup import UTILISATION, Costs, choose_speedup, messages_per_tick
+
+
+def costs(robots: int, *, step_ms: float = 1.0, world_ms: float = 5.0, cores: int = 2) -> Costs:
+    return Costs(robots=robots, cores=cores, dt=0.05, step_ms=step_ms, world_ms=world_ms)
+
+
+def test_the_speedup_is_the_one_that_fills_the_planned_share_of_the_cores():
+    from world.nodes.speedup import IDLE_CORES_PER_ROBOT, MESSAGE_MS, RUNTIME_MS_PER_TICK
+
+    c = costs(100, step_ms=0.6, world_ms=25.0)
+    speedup, why = choose_speedup(c)
+    per_tick = 100 * (0.6 + RUNTIME_MS_PER_TICK) + 25.0 + messages_per_tick(100) * MESSAGE_MS
+    used = speedup / c.dt * per_tick / 1e3 + 100 * IDLE_CORES_PER_ROBOT  # cores busy at that speed-up
+    assert used == pytest.approx(c.cores * UTILISATION, rel=0.05)
+    assert "100 robots" in why and "2 cores" in why
+
+
+def test_it_never_runs_faster_than_real_time_and_slows_with_the_team_and_the_step():
+    assert choose_speedup(costs(2))[0] == 1.0
+    assert "real time" in choose_speedup(costs(2))[1]
+    assert choose_speedup(costs(100))[0] < choose_speedup(costs(50))[0] < choose_speedup(costs(25))[0]
+    assert choose_speedup(costs(50, step_ms=3.0))[0] < choose_speedup(costs(50))[0]
+    assert choose_speedup(costs(50, cores=8))[0] > choose_speedup(costs(50))[0]
+    assert choose_speedup(costs(5000))[0] == 0.01  # a floor, not zero or negative
+
+
+def test_auto_is_a_valid_setting_and_the_world_refuses_it_unresolved():
+    from world.nodes.world_process import WorldProcess
+    from world.sim.truth import compute_truth
+
+    s = small_scenario("network.speedup=auto")
+    assert s.network.speedup == "auto"
+    with pytest.raises(ConfigError, match="network.speedup"):
+        WorldProcess(s, compute_truth(s), transport=None, keys=None)
+    with pytest.raises(ConfigError, match="above 0 or one of 'auto'"):
+        load_scenario(None, ["network.speedup=0"])
+
+
+def test_the_lease_grows_with_the_team_and_the_environment_sets_it(monkeypatch):
+    assert lease_for(10) == lease_for(25) == 1.0
+    assert lease_for(100) == 4.0
+    monkeypatch.setenv(LEASE_ENV, "4")
+    assert session_lease() == 4.0
+    for bad, expected in (("nonsense", 1.0), ("inf", 1.0), ("1e9", 60.0), ("0", 0.2)):
+        monkeypatch.setenv(LEASE_ENV, bad)
+        assert session_lease() == expected
