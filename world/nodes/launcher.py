@@ -36,9 +36,9 @@ from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopba
 from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
-from world.nodes.speedup import choose_speedup, measure_costs
+from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
 from world.sim.resolve import resolve_scenario
-from world.sim.truth import Truth, compute_truth
+from world.sim.truth import Truth, cache_dir, compute_truth
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +141,10 @@ class Launcher:
         path = self.logs_dir / f"{self.run_id}.toml"
         path.write_text(scenario_to_toml(resolved))
         if resolved.network.speedup == "auto":
-            speedup, why = choose_speedup(measure_costs(path))
-            self.progress(f"network.speedup auto: {speedup:g} ({why})")
+            cache = calibration_cache(scenario_to_toml(resolved, with_docs=False), cache_dir(resolved.truth.cache_dir))
+            costs, cached = measure_costs(path, cache=cache)
+            speedup, why = choose_speedup(costs)
+            self.progress(f"network.speedup auto: {speedup:g} ({why}; {'cached' if cached else 'measured'})")
             self.scenario = replace_in(self.scenario, **{"network.speedup": speedup})
             resolved = replace_in(resolved, **{"network.speedup": speedup})
             path.write_text(scenario_to_toml(resolved))

@@ -9,11 +9,17 @@ The speed-up is the one at which the whole run would use ``UTILISATION`` of the 
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import os
+import platform
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 RUNTIME_MS_PER_TICK = 1.4
 """A robot process's CPU per tick beyond its control step: taking in ~6 messages, publishing 2, its loop
@@ -58,13 +64,32 @@ def choose_speedup(costs: Costs) -> tuple[float, str]:
     return speedup, why
 
 
-def measure_costs(scenario_toml: Path, *, timeout: float = 120.0) -> Costs:
-    """Run the calibration in a child process pinned like a robot process."""
+def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: float = 120.0) -> tuple[Costs, bool]:
+    """(costs, whether they came from ``cache``): the calibration runs in a child process pinned like a
+    robot process, once per scenario and machine; a damaged cache entry is measured again."""
     from protocol.errors import RuntimeFailure
     from protocol.lifecycle import child_env
 
+    if cache is not None:
+        try:
+            return Costs(**json.loads(cache.read_text())), True
+        except (OSError, ValueError, TypeError):
+            pass
     proc = subprocess.run([sys.executable, "-m", "world.sim.calibrate", str(scenario_toml)], capture_output=True,
                           text=True, timeout=timeout, env=child_env())
     if proc.returncode != 0:
         raise RuntimeFailure(f"network.speedup auto: the calibration failed: {proc.stderr.strip()[-500:]}")
-    return Costs(**json.loads(proc.stdout))
+    costs = Costs(**json.loads(proc.stdout))
+    if cache is not None:
+        try:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps(asdict(costs)))
+        except OSError as exc:
+            log.warning("could not cache the calibration in %s: %s", cache, exc)
+    return costs, False
+
+
+def calibration_cache(scenario_toml: str, cache_dir: Path) -> Path:
+    """Where the costs of this scenario (its resolved TOML) on this machine are kept."""
+    key = hashlib.sha256(f"{platform.node()}|{os.cpu_count()}|{scenario_toml}".encode()).hexdigest()[:20]
+    return cache_dir / f"calibration-{key}.json"

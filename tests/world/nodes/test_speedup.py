@@ -55,3 +55,20 @@ def test_the_lease_grows_with_the_team_and_the_environment_sets_it(monkeypatch):
     for bad, expected in (("nonsense", 1.0), ("inf", 1.0), ("1e9", 60.0), ("0", 0.2)):
         monkeypatch.setenv(LEASE_ENV, bad)
         assert session_lease() == expected
+
+
+def test_the_calibration_runs_once_and_a_damaged_cache_entry_is_measured_again(tmp_path):
+    from protocol.config import scenario_to_toml
+    from world.nodes.speedup import calibration_cache, measure_costs
+
+    scenario = tmp_path / "small.toml"
+    toml = scenario_to_toml(small_scenario("network.speedup=auto"))
+    scenario.write_text(toml)
+    cache = calibration_cache(toml, tmp_path / "cache")
+    cache.parent.mkdir()
+    cache.write_text('{"robots": "many"')  # damaged
+    measured, cached = measure_costs(scenario, cache=cache)
+    assert not cached and measured.robots == 4 and measured.step_ms > 0 and measured.cores >= 1
+    again, cached = measure_costs(scenario, cache=cache)
+    assert cached and again == measured
+    assert calibration_cache(toml + "# another scenario\n", tmp_path) != cache
