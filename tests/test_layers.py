@@ -106,3 +106,36 @@ def test_the_checker_fails_on_planted_wrong_way_imports(tmp_path):
     assert violations("world.experiments.study", {"world.cli"})  # nothing imports the CLI
     assert violations("world.sim.truth", {"agents.runtime"})  # the robot's runtime is a process
     assert violations("world.sim.truth", {"agents.geometry"}) == []
+
+
+# ----------------------------------------------------------------------------- sizes
+
+MAX_FILE_LINES = 500
+MAX_FUNCTION_LINES = 80
+
+
+def oversized(source: str, name: str) -> list[str]:
+    """What in one source file is too big to hold in one's head: the file, or any function in it."""
+    found = []
+    lines = source.count("\n") + (0 if source.endswith("\n") else 1)
+    if lines > MAX_FILE_LINES:
+        found.append(f"{name}: {lines} lines (at most {MAX_FILE_LINES})")
+    for node in ast.walk(ast.parse(source, filename=name)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            length = node.end_lineno - node.lineno + 1
+            if length > MAX_FUNCTION_LINES:
+                found.append(f"{name}:{node.lineno} {node.name}: {length} lines (at most {MAX_FUNCTION_LINES})")
+    return found
+
+
+def test_no_source_file_or_function_is_too_big():
+    sources = sorted(p for room in (*OURS, "tests") for p in (ROOT / room).rglob("*.py") if ".venv" not in p.parts)
+    assert len(sources) > 50
+    assert [problem for p in sources for problem in oversized(p.read_text(), str(p.relative_to(ROOT)))] == []
+
+
+def test_the_size_rule_fails_on_planted_giants():
+    giant = "def f():\n" + "    x = 1\n" * 90
+    assert oversized(giant, "f.py") == [f"f.py:1 f: 91 lines (at most {MAX_FUNCTION_LINES})"]
+    assert oversized("x = 1\n" * 501, "big.py") == [f"big.py: 501 lines (at most {MAX_FILE_LINES})"]
+    assert oversized("x = 1\n" * 500, "ok.py") == []
