@@ -22,6 +22,7 @@ pytestmark = pytest.mark.processes
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 PROMPT = re.compile(r"^(?:[\w-]+)?\$ ")  # "$ rac ..." and "host-a$ rac ..."
+ENV_PREFIX = re.compile(r"^(?:[A-Z_][A-Z0-9_]*=\S+ )+")  # "RAC_ZENOH_CLIENT_EXTRA=client.json rac ..."
 QUICK = ["-s", "run.duration=10", "-s", "network.speedup=2"]
 COMMANDS = ("rac ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
 
@@ -40,7 +41,7 @@ def readme_commands() -> list[str]:
         if line.endswith("\\"):
             pending = line[:-1] + " "
             continue
-        line = line.split("  #")[0].strip()
+        line = ENV_PREFIX.sub("", line.split("  #")[0].strip())
         if line.startswith(COMMANDS):
             out.append(line)
     return out
@@ -55,7 +56,7 @@ def covered(command: str) -> str:
         return "hosts"
     if words[0] != "rac":
         return ""
-    if words[1] in ("router", "world", "recorder", "robot"):
+    if words[1] in ("router", "world", "recorder", "robot") or "--robots" in words:
         return "hosts"
     return words[1] if words[1] in RUNNERS else ""
 
@@ -74,7 +75,8 @@ def workspace(tmp_path_factory, lockstep_log):
                 "lp_resolution = 30", "verify_resolution = 90", "kmeans_restarts = 5", "[control]", "tdma_period = 0.4"]
     (root / "my.toml").write_text("\n".join([*(f"# {o}" for o in SMALL), *scenario]) + "\n")
     (root / "logs").mkdir()
-    (root / "logs" / "example.mcap").write_bytes(lockstep_log.read_bytes())
+    for name in ("example", "lockstep"):  # logs/<run-id>.mcap, and the one `rac lockstep --log` writes
+        (root / "logs" / f"{name}.mcap").write_bytes(lockstep_log.read_bytes())
     return root
 
 
@@ -118,6 +120,8 @@ def test_the_run_commands(workspace):
     for command in by("run"):
         if command == "rac run":
             continue  # the quick start's main job: the session's real run (tests/conftest.py real_run) is it
+        if command.endswith("--live"):  # a port of its own, so parallel runs cannot collide
+            command += " " + free_loopback_endpoint().rsplit(":", 1)[1]
         assert_clean(run(command, workspace, *small(), *QUICK), (0, 3))
 
 
@@ -134,42 +138,66 @@ def test_the_compare_commands(workspace):
 
 def test_the_sweep_commands(workspace):
     for command in by("sweep"):
-        command = command.replace("--seeds 0-9", "--seeds 0")
+        command = command.replace("--seeds 0-9", "--seeds 0").replace("--seeds 0-5", "--seeds 0")
+        command = re.sub(r"--scheduler tcp://\S+", "--scheduler local:1", command)  # a cluster of this machine
         assert_clean(run(command, workspace, *small(), "-s", "run.duration=8", "--workers", "1",
                          "--out", str(workspace / "sweep")), (0,))
 
 
 def test_the_lockstep_commands(workspace):
-    for command in by("lockstep"):
+    commands = by("lockstep")
+    assert commands
+    for command in commands:
         assert_clean(run(command, workspace, *small(), "-s", "run.duration=10"), (0, 3))
+        for log in re.findall(r"--log (\S+)", command):
+            assert (workspace / log).stat().st_size > 10_000
+
+
+def on_loopback(command: str, ports: dict[str, str]) -> list[str]:
+    """A multi-host README command as one host runs it: each host's router on a port of its own, the
+    routers' link on loopback TCP (no certificates here; TLS and passwords are tested in network
+    namespaces by tests/world/nodes/test_multihost.py), and no client extra file."""
+    words = shlex.split(command)
+    host = ports["b"] if "--link-connect" in words or words[1] == "robot" else ports["a"]
+    out, skip = [], False
+    for w in words[1:]:
+        if skip:
+            skip = False
+            continue
+        if w == "--extra":
+            skip = True
+            continue
+        w = re.sub(r"(tls|tcp)/10\.0\.0\.1:7448", f"tcp/127.0.0.1:{ports['link']}", w)
+        out.append(w.replace("127.0.0.1:7447", f"127.0.0.1:{host}"))
+    return out
 
 
 def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
-    """The README's router, world, recorder and robot commands, on one host: the SSH tunnel's end is the
-    router's own port here."""
-    endpoint = free_loopback_endpoint()
-    port = endpoint.rsplit(":", 1)[1]
-    recipe = [c.replace("7447", port) for c in by("hosts") if not c.startswith("ssh")]
-    robot = next(c for c in recipe if c.startswith("rac robot"))
-    recipe += [robot.replace("--robot 0", f"--robot {i}") for i in range(1, 4)]
+    """The README's two routers, linked, with the run's world, recorder and robots 0-3 on the first and
+    the other robots joining through the second."""
+    ports = {k: free_loopback_endpoint().rsplit(":", 1)[1] for k in ("a", "b", "link")}
+    recipe = [on_loopback(c, ports) for c in by("hosts")]
+    assert [w[0] for w in recipe] == ["router", "router", "run", "robot"]
+    robot = recipe[3]
+    recipe += [[*robot[:-1], str(i)] for i in range(5, 6)]
     spawned = Spawned()
     try:
         procs = {}
-        for command in recipe:
-            words = shlex.split(command)
-            name = words[1] + (words[-1] if words[1] == "robot" else "")
-            if words[1] == "world":
-                words += [*small(), *QUICK]
-            procs[name] = spawned.start(["-m", "world.cli", *words[1:]], log=tmp_path / f"{name}.log", cwd=workspace)
-            if words[1] == "router":
-                assert wait_for_port(endpoint, 20), (tmp_path / "router.log").read_text()
-        world = procs["world"].wait(timeout=120)
-        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "router"}
+        for k, words in enumerate(recipe):
+            name = f"{words[0]}{k}"
+            if words[0] == "run":
+                words = [*words, *small(), *QUICK, "-s", "robots.count=6", "--logs", str(workspace / "logs")]
+            procs[name] = spawned.start(["-m", "world.cli", *words], log=tmp_path / f"{name}.log", cwd=workspace)
+            if words[0] == "router":
+                assert wait_for_port(f"tcp/127.0.0.1:{ports['a' if k == 0 else 'b']}", 20), \
+                    (tmp_path / f"{name}.log").read_text()
+        run_code = procs["run2"].wait(timeout=180)
+        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name.startswith("robot")}
     finally:
         spawned.reap()
     logs = {p.name: p.read_text()[-1500:] for p in tmp_path.glob("*.log")}
-    assert world in (0, 3), logs
-    assert all(code == 0 for name, code in codes.items() if name != "world"), (codes, logs)
+    assert run_code in (0, 3), logs
+    assert all(code == 0 for code in codes.values()), (codes, logs)
     assert (workspace / "logs" / "lab1.mcap").stat().st_size > 10_000
 
 
