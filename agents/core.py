@@ -111,7 +111,7 @@ def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry:
             a_min=e.a_min, a_max=e.a_max, lambda0=e.lambda0, gamma=e.gamma, zeta=e.zeta,
             gain=scenario.control.gain, adaptation_gain=e.adaptation_gain,
             dead_zone=(algorithm == "robust" and e.dead_zone == "verbatim"), phi_eps_max=phi_eps_max,
-            courant=e.substep_courant, max_substeps=e.max_substeps),
+            courant=e.substep_courant, max_substeps=e.max_substeps, consensus_weights=e.consensus_weights),
         gain=scenario.control.gain, v_max=scenario.control.v_max, eps_partition=scenario.control.eps_partition,
         tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt,
         tour_centres=centres,
@@ -196,8 +196,9 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
     if params.algorithm != "clairvoyant" and state.last_time is not None:
         lengths = cell.edge_lengths()
         pairs = [(lengths[j], known[j].a_hat) for j in used if lengths.get(j, 0.0) > 0.0]
-        a_hat, _ = est.adapt(state.a_hat, info, moments, est.Neighbours.of(pairs, a_hat.size),
-                                    params.estimator, obs.stamp - state.last_time)
+        neighbours_eq9 = est.consensus_neighbours(pairs, a_hat.size, params.estimator.consensus_weights)
+        a_hat, _ = est.adapt(state.a_hat, info, moments, neighbours_eq9, params.estimator,
+                             obs.stamp - state.last_time)
     state = replace(state, info=info, position=position, last_sample=samples[-1].copy(), neighbours=neighbours,
                     known=known, a_hat=a_hat, last_time=obs.stamp)
 

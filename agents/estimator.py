@@ -46,6 +46,7 @@ class EstimatorParams:
     phi_eps_max: float
     courant: float
     max_substeps: int
+    consensus_weights: str = "edge"  # "edge": l_ij (eq 9); "perimeter": l_ij / sum_k l_ik (an option, not the paper's)
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,6 +207,24 @@ class Neighbours:
         if not pairs:
             return cls(np.zeros(0), np.zeros((0, m)))
         return cls(np.array([length for length, _ in pairs]), np.array([a for _, a in pairs]))
+
+
+def perimeter_weights(neighbours: Neighbours) -> Neighbours:
+    """The option ``estimator.consensus_weights = "perimeter"``: each l_ij divided by the robot's shared perimeter
+    sum_k l_ik, so a robot's weights sum to one whatever the size of its cell (eq 9's l_ij shrink like
+    1/sqrt(n)). The weights are no longer symmetric (l_ij / P_i against l_ij / P_j): consensus still holds on a
+    connected graph, since P^-1 L has the spectrum of the symmetric P^-1/2 L P^-1/2, but the proof of Theorem 1,
+    which needs the symmetric Laplacian L in (19), no longer covers the consensus term."""
+    total = float(neighbours.lengths.sum())
+    if total <= 0.0:
+        return neighbours
+    return Neighbours(neighbours.lengths / total, neighbours.params)
+
+
+def consensus_neighbours(pairs: Sequence[tuple[float, np.ndarray]], m: int, weights: str) -> Neighbours:
+    """The neighbours of eq 9 from (l_ij, a_j) pairs, weighted as ``estimator.consensus_weights`` says."""
+    neighbours = Neighbours.of(pairs, m)
+    return perimeter_weights(neighbours) if weights == "perimeter" else neighbours
 
 
 def consensus_term(a_hat: np.ndarray, neighbours: Neighbours) -> np.ndarray:

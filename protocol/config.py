@@ -9,6 +9,7 @@ expect, and the value given. Checks that involve more than one key follow.
 4
 """
 
+import functools
 import json
 import math
 import re
@@ -294,8 +295,36 @@ def replace_in(scenario: Scenario, **changes: Any) -> Scenario:
 
 
 def scenario_to_dict(obj: Any) -> Any:
-    """Nested tables and lists of plain values (TOML's and JSON's types)."""
-    return msgspec.to_builtins(obj)
+    """Nested tables and lists of plain values (TOML's and JSON's types), without the opt-in keys that keep
+    their defaults (``protocol.scenario.doc``)."""
+    return _without_unset(obj, msgspec.to_builtins(obj))
+
+
+@functools.cache
+def _opt_in_fields(cls: type) -> tuple[str, ...]:
+    out = []
+    for name, tp in _hints(cls).items():
+        if typing.get_origin(tp) is Annotated:
+            metas = [m for m in typing.get_args(tp)[1:] if isinstance(m, msgspec.Meta)]
+            if any((m.extra or {}).get("opt_in") for m in metas):
+                out.append(name)
+    return tuple(out)
+
+
+def _without_unset(obj: Any, table: Any) -> Any:
+    """``table`` (the builtins of ``obj``) with each opt-in key at its default removed, at any depth."""
+    if isinstance(obj, Section):
+        default = None
+        for name in _opt_in_fields(type(obj)):
+            default = default or type(obj)()
+            if getattr(obj, name) == getattr(default, name):
+                table.pop(name, None)
+        for name in obj.__struct_fields__:
+            if name in table:
+                table[name] = _without_unset(getattr(obj, name), table[name])
+    elif isinstance(obj, (list, tuple)) and isinstance(table, list):
+        return [_without_unset(o, t) for o, t in zip(obj, table)]
+    return table
 
 
 def scenario_to_json(scenario: Scenario) -> str:

@@ -12,9 +12,15 @@ import msgspec
 Vec2 = tuple[float, float]
 
 
-def doc(tp: Any, text: str, **bounds: float) -> Any:
-    """A scenario field's type with its description and numeric bounds (ge, gt, le, lt)."""
-    return Annotated[tp, msgspec.Meta(description=text, **bounds)]
+def doc(tp: Any, text: str, *, opt_in: bool = False, **bounds: float) -> Any:
+    """A scenario field's type with its description and numeric bounds (ge, gt, le, lt).
+
+    ``opt_in``: an optional variant, off by default, that the scenario's tables (JSON, the logs' scenario
+    record, metrics.json) leave out while it keeps its default, so a run that does not use it writes the
+    scenario it wrote before the key existed (and a reader that predates the key still reads it).
+    """
+    extra = {"opt_in": True} if opt_in else None
+    return Annotated[tp, msgspec.Meta(description=text, extra=extra, **bounds)]
 
 
 class Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -106,6 +112,10 @@ class EstimatorConfig(Section):
     substep_courant: doc(float, "adaptation sub-step: rate * h stays below this", gt=0, le=1.5) = 0.5
     max_substeps: doc(int, "cap on adaptation sub-steps per tick (a long gap between observations, e.g. after a "
                            "pause, needs many)", ge=1) = 1000
+    consensus_weights: doc(Literal["edge", "perimeter"],
+                           "l_ij of eq 9: edge = the shared edge length (the paper); perimeter = l_ij / sum_k l_ik, "
+                           "weights that sum to 1 however small the cells (an optional remedy for large n, not the "
+                           "paper's: asymmetric, outside Theorem 1's proof)", opt_in=True) = "edge"
 
 
 class ControlConfig(Section):
