@@ -145,11 +145,41 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    if args.form == "scale":
+        return cmd_study_scale(args)
     from world.experiments.study import run_study
 
     out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
-    result = run_study(out, seeds=args.seeds, workers=args.workers)
+    result = run_study(out, seeds=args.seeds or list(range(12)), workers=args.workers)
     print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min; wrote {out}/study.md and figures")
+    return ExitStatus.OK
+
+
+def cmd_study_scale(args: argparse.Namespace) -> int:
+    from protocol.config import load_scenario
+    from world.experiments.scale import SCALE_SCENARIO, run_scale, write_scale
+
+    try:
+        robots = [int(c) for c in args.robots.split(",")]
+    except ValueError:
+        robots = []
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not robots or min(robots) < 1:
+        print(f"rac: error: --robots: expected counts like 10,25,50,100, got {args.robots!r}", file=sys.stderr)
+        return ExitStatus.USAGE
+    out = Path(args.out or f"logs/scale-{time.strftime('%Y%m%d-%H%M%S')}")
+    scenario = load_scenario(None, [*SCALE_SCENARIO, *args.overrides])
+    started = time.perf_counter()
+    try:
+        rows = run_scale(scenario, robots=robots, seeds=args.seeds or [0, 1], variants=variants, workers=args.workers,
+                         cap_base=args.cap_base, cap_per_robot=args.cap_per_robot)
+    except ValueError as exc:
+        print(f"rac: error: --{exc}", file=sys.stderr)
+        return ExitStatus.USAGE
+    minutes = (time.perf_counter() - started) / 60
+    result = write_scale(out, rows, minutes=minutes)
+    print(result["table"])
+    print(f"\n{len(rows)} runs in {minutes:.1f} min; wrote " + ", ".join(str(p) for p in result["paths"].values()))
     return ExitStatus.OK
 
 
@@ -289,10 +319,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("study", help="the documented fault study (loss, bursts, skew, drift, partition, crash)")
-    p.add_argument("--seeds", type=_parse_seeds, default=list(range(12)))
+    p = sub.add_parser("study", help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
+                                     "or scale (how the algorithm's times grow with n)")
+    p.add_argument("form", nargs="?", choices=("faults", "scale"), default="faults",
+                   help="which study (default faults)")
+    p.add_argument("--seeds", type=_parse_seeds, default=None, help="default 0-11 (faults), 0,1 (scale)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", help="output folder (default logs/study-<time>)")
+    p.add_argument("--out", help="output folder (default logs/study-<time> or logs/scale-<time>)")
+    p.add_argument("--robots", default="10,25,50,100", help="scale: team sizes n")
+    p.add_argument("--variants", default="default,perimeter,zeta",
+                   help="scale: default (the paper), perimeter (the remedy: consensus weights l_ij / sum_k l_ik), "
+                        "zeta (the paper's gain zeta sqrt(n / 10))")
+    p.add_argument("--cap-base", type=float, default=60.0, help="scale: each run's time limit is this ...")
+    p.add_argument("--cap-per-robot", type=float, default=6.0, help="scale: ... plus this times n (simulated s)")
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="scale: override a key of the study's scenario (repeatable)")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("inspect", help="summarise a recorded run (MCAP log)")
