@@ -182,7 +182,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from world.analysis.runlog import read_run
     from world.analysis.summary import render, summarize
 
-    summary = summarize(read_run(args.log))
+    summary = summarize(read_run(args.log, strict=args.strict))
     _write(dumps(summary.as_json(), indent=1) + "\n" if args.json else render(summary, everything=args.all))
     return ExitStatus.OK
 
@@ -198,7 +198,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"rac: error: --only: expected names among {', '.join(CHECKS)}, got {', '.join(unknown)}",
               file=sys.stderr)
         return ExitStatus.USAGE
-    run = read_run(args.log)
+    run = read_run(args.log, strict=args.strict)
     verdicts = run_checks(run, only=only)
     if args.json:
         _write(dumps({"log": str(args.log), "damage": run.damage.describe(),
@@ -284,12 +284,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
     p.add_argument("--json", action="store_true", help="the same summary as JSON")
     p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
+    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
+                                                         "and an observation's samples too): slower")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
     p.add_argument("log", help="a run's MCAP file")
     p.add_argument("--json", action="store_true", help="verdicts as JSON")
     p.add_argument("--only", help="comma-separated checker names")
+    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
+                                                         "and an observation's samples too): slower")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")

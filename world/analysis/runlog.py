@@ -2,10 +2,11 @@
 Python API for notebooks.
 
 A ``RunLog`` is filled by a ``RunLogBuilder`` one record at a time, from either runtime: ``read_run``
-streams an MCAP file through it (every payload decoded with its topic's strict decoder; one that does
-not decode is counted, not read), and the lockstep runner can hand it its records directly
-(``RunLogBuilder`` is a log sink). Only what the analysis uses is kept, in columns, so reading a log
-takes memory in proportion to the run's size, not to its bytes.
+streams an MCAP file through it (every payload decoded with its topic's decoder, leanly for robot
+states, observations and commands unless ``strict``; one that does not decode is counted, not read),
+and the lockstep runner can hand it its records directly (``RunLogBuilder`` is a log sink). Only what
+the analysis uses is kept, in compact columns, so reading a log takes memory in proportion to the run's
+length at a few percent of its bytes (``world.analysis.collect``).
 
 >>> run = read_run("logs/<run-id>.mcap")                    # doctest: +SKIP
 >>> run.damage.describe()                                    # doctest: +SKIP
@@ -23,80 +24,32 @@ seconds; events and observations carry their tick, and tick * dt is the true (wo
 
 from __future__ import annotations
 
-import io
-import math
-import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from agents.basis import GaussianBasis
-from protocol import foxglove
 from protocol.clock import clock_models
-from protocol.config import scenario_from_dict
-from protocol.errors import ConfigError, LogReadError, WireError
-from protocol.keys import REJECTED_TOPIC, decode_topic
+from protocol.errors import LogReadError, WireError
 from protocol.reading import Damage, LogFile, RawMessage, scan_log
-from protocol.recording import SequenceTracker
 from protocol.records import (
     BasisInfo,
-    EventMsg,
-    FaultBatch,
-    FloodMsg,
     ModeEvent,
-    Observation,
     PhaseEvent,
-    ProcessFaultMsg,
     RecorderSummary,
-    RobotStateMsg,
-    RunContext,
     SequenceCounts,
-    StartMsg,
     StatusMsg,
     TourEvent,
     TruthMsg,
 )
-from protocol.scenario import Scenario
-from protocol.wire import MODE_NAMES, Limits, decode
-from world.analysis.tables import (
-    FaultColumns,
-    FaultTable,
-    FloodColumns,
-    FloodTable,
-    NeighbourCheck,
-    ObservationColumns,
-    StateColumns,
-    StateTable,
-    Trajectories,
-    TruthSeries,
-)
+from protocol.wire import MODE_NAMES, decode
+from world.analysis.collect import ChannelStats, Collector, EventRecord
+from world.analysis.tables import FaultTable, FloodTable, StateTable, Trajectories, TruthSeries
 
 __all__ = ["MODE_NAMES", "ChannelStats", "EventRecord", "ModeChange", "RunLog", "RunLogBuilder", "read_run",
            "sender_of"]
-
-
-@dataclass
-class ChannelStats:
-    """One topic's traffic: count, payload bytes, first and last log_time (Unix ns)."""
-
-    topic: str
-    schema: str
-    count: int = 0
-    bytes: int = 0
-    first_ns: int = 0
-    last_ns: int = 0
-
-
-@dataclass(frozen=True)
-class EventRecord:
-    """A robot event with its true time (tick * dt of the observation it acted on) and its receive time."""
-
-    t: float
-    log_time: int
-    event: EventMsg
 
 
 @dataclass(frozen=True)
@@ -123,132 +76,11 @@ def sender_of(topic: str) -> str:
     return "world"
 
 
-class RunLogBuilder:
-    """Collects a run's records into a RunLog; a log sink (``add``) and the reader's consumer (``raw``)."""
-
-    def __init__(self, *, scenario: Scenario | None = None, context: RunContext | None = None) -> None:
-        self.file = LogFile(path=Path(""))
-        self.scenario = scenario
-        self.basis = None if context is None else context.basis
-        self.grids: dict[str, np.ndarray] = {} if context is None else {
-            "phi": context.phi.array, "phi_optimal": context.phi_optimal.array}
-        self.limits = Limits.of(scenario) if scenario is not None else Limits(n=10_000, m=-1)
-        self.channels: dict[str, ChannelStats] = {}
-        self.sequences = SequenceTracker()
-        self.truth: list[TruthMsg] = []
-        self.states = StateColumns()
-        self.first_state: dict[int, RobotStateMsg] = {}
-        self.last_state: dict[int, RobotStateMsg] = {}
-        self.events: list[EventRecord] = []
-        self.floods = FloodColumns()
-        self.observations = ObservationColumns()
-        self.neighbour_check = NeighbourCheck()
-        self.faults = FaultColumns()
-        self.process_faults: list[ProcessFaultMsg] = []
-        self.world_log: list[foxglove.LogLine] = []
-        self.statuses: list[StatusMsg] = []
-        self.start: StartMsg | None = None
-        self.rejected = 0
-        self.records = 0
-        self.max_robot = -1
-
-    # -- in
-
-    def raw(self, message: RawMessage) -> None:
-        """A message as stored: decoded with its topic's record, or counted as undecodable."""
-        self._count(message.topic, message.schema, len(message.data), message.log_time)
-        if message.topic == REJECTED_TOPIC:
-            self.rejected += 1
-            return
-        self.sequences.see(message.topic, message.sequence)
-        try:
-            record = decode_topic(message.topic, message.data, self.limits)
-        except WireError as exc:
-            self.file.damage.note_undecodable(message.topic, str(exc))
-            return
-        self._take(message.topic, record, message.log_time, message.publish_time)
-
-    def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
-        """A record of a run in progress (a lockstep run's): taken as it is."""
-        self._count(topic, "", 0, log_time)
-        self.sequences.see(topic, sequence)
-        self._take(topic, record, log_time, publish_time)
-
-    def _count(self, topic: str, schema: str, size: int, log_time: int) -> None:
-        stats = self.channels.get(topic)
-        if stats is None:
-            stats = self.channels[topic] = ChannelStats(topic=topic, schema=schema, first_ns=log_time, last_ns=log_time)
-        stats.count += 1
-        stats.bytes += size
-        stats.first_ns = min(stats.first_ns, log_time)
-        stats.last_ns = max(stats.last_ns, log_time)
-
-    def _take(self, topic: str, record: Any, log_time: int, publish_time: int) -> None:
-        self.records += 1
-        robot = getattr(record, "robot", -1)
-        if isinstance(robot, int) and robot > self.max_robot and not isinstance(record, ProcessFaultMsg):
-            self.max_robot = robot
-        if isinstance(record, RobotStateMsg):
-            self.states.add(record, log_time, publish_time)
-            self.first_state.setdefault(record.robot, record)
-            previous = self.last_state.get(record.robot)
-            if previous is None or record.seq >= previous.seq or record.seq == 0:
-                self.last_state[record.robot] = record
-            self.neighbour_check.add(record, self.observations)
-        elif isinstance(record, Observation):
-            self.observations.add(record)
-        elif isinstance(record, TruthMsg):
-            self.truth.append(record)
-        elif isinstance(record, EventMsg):
-            tick = getattr(record, "tick", None)
-            dt = self.scenario.run.dt if self.scenario is not None else None
-            t = tick * dt if tick is not None and dt is not None else math.nan
-            self.events.append(EventRecord(t=t, log_time=log_time, event=record))
-        elif isinstance(record, FloodMsg):
-            self.floods.add(record, log_time)
-        elif isinstance(record, FaultBatch):
-            self.faults.add(record)
-        elif isinstance(record, ProcessFaultMsg):
-            self.process_faults.append(record)
-        elif isinstance(record, foxglove.LogLine):
-            if len(self.world_log) < 10_000:
-                self.world_log.append(record)
-        elif isinstance(record, StatusMsg):
-            self.statuses.append(record)
-        elif isinstance(record, StartMsg) and self.start is None:
-            self.start = record
-
-    def metadata(self, log: LogFile) -> None:
-        """The scenario, the basis and the grids a file carries, as far as they are not known yet."""
-        self.file = log
-        toml = log.metadata.get("scenario", {}).get("toml")
-        if toml is not None and self.scenario is None:
-            try:
-                self.scenario = scenario_from_dict(tomllib.loads(toml))
-                self.limits = Limits.of(self.scenario)
-            except (tomllib.TOMLDecodeError, ConfigError, RecursionError) as exc:
-                log.damage.note_undecodable("metadata scenario", str(exc))
-        raw = log.attachments.get("basis.json")
-        if raw is not None and self.basis is None:
-            try:
-                self.basis = decode(BasisInfo, raw, None)
-            except WireError as exc:
-                log.damage.note_undecodable("attachment basis.json", str(exc))
-        for name in ("phi", "phi_optimal"):
-            blob = log.attachments.get(f"{name}.npy")
-            if blob is not None and name not in self.grids:
-                try:
-                    grid = np.load(io.BytesIO(blob), allow_pickle=False)
-                except (ValueError, OSError, EOFError) as exc:
-                    log.damage.note_undecodable(f"attachment {name}.npy", str(exc))
-                    continue
-                if grid.ndim == 2 and grid.dtype.kind == "f":
-                    self.grids[name] = grid
-
-    # -- out
+class RunLogBuilder(Collector):
+    """Collects a run's records into a RunLog (see ``world.analysis.collect``)."""
 
     def finish(self) -> RunLog:
-        self.neighbour_check.settle(self.observations)
+        self.settle()
         return RunLog(self)
 
 
@@ -269,8 +101,8 @@ class RunLog:
         self.sequences: SequenceCounts = b.sequences.counts()
         self.records = b.records
         self.rejected = b.rejected
-        self.truth = TruthSeries.of(b.truth, self.n)
-        self.last_truth: TruthMsg | None = b.truth[-1] if b.truth else None
+        self.truth: TruthSeries = b.truth.series(self.n)
+        self.last_truth: TruthMsg | None = b.last_truth
         self.states: StateTable = b.states.table()
         self.first_states = [b.first_state.get(i) for i in range(self.n)]
         self.final_states = [b.last_state.get(i) for i in range(self.n)]
@@ -476,11 +308,13 @@ class RunLog:
         return lambda robot, stamp: clocks[robot].true_at(stamp) if 0 <= robot < len(clocks) else stamp
 
 
-def read_run(path: str | Path, *, check_crcs: bool = True) -> RunLog:
+def read_run(path: str | Path, *, check_crcs: bool = True, strict: bool = False) -> RunLog:
     """Read a run's MCAP file, whatever state it is in; ``damage`` says what could not be read.
 
-    Raises LogReadError for a file that is not a run's log at all."""
-    builder = RunLogBuilder()
+    One pass, in bounded memory but for the columns (see ``world.analysis.tables``). ``strict``: decode
+    every payload whole (slower); else robot states, observations and commands are read leanly
+    (``world.analysis.lean``). Raises LogReadError for a file that is not a run's log at all."""
+    builder = RunLogBuilder(strict=strict)
     seen: list[LogFile] = []
 
     def take(message: RawMessage, log: LogFile) -> None:

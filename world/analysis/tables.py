@@ -1,12 +1,17 @@
 """The columns a run's log is read into: one table per kind of record, filled one record at a time and
 turned into numpy arrays at the end, so reading a log keeps only what the analysis uses.
 
+Rows are kept compact as they come: a column of scalars is an ``array.array`` (8 bytes a number, against
+dozens for a Python object in a list), per-robot rows are 2-D numpy blocks, so what a log costs in memory
+is a small fraction of its bytes (tests/world/analysis/test_log_memory.py holds it to that).
+
 Times: ``log_time`` is the recorder's receive time (Unix ns); ``t`` is true (simulated) time in seconds.
 """
 
 from __future__ import annotations
 
 import bisect
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,13 +19,69 @@ import numpy as np
 from protocol.records import FaultBatch, FloodMsg, Observation, RobotStateMsg, TruthMsg
 from protocol.wire import PHASES
 
+BLOCK = 256  # per-robot rows per 2-D block
+_CODES = {"i1": "b", "?": "b", "i4": "i", "i8": "q", "f8": "d", "2f8": "d"}  # 2f8: (x, y) pairs
 
-def _grow(rows: list[np.ndarray], width: int) -> np.ndarray:
-    """Stack (k,) rows that may be shorter than ``width`` (a sample naming fewer robots), padding with NaN."""
-    out = np.full((len(rows), width), np.nan)
-    for k, row in enumerate(rows):
-        out[k, :min(width, len(row))] = row[:width]
-    return out
+
+class _Columns:
+    """Rows of scalars appended one by one, each column an ``array.array`` (8 bytes a float, amortised
+    growth); numpy arrays over the same memory at the end, so no copy is ever made of them."""
+
+    def __init__(self, dtype: list[tuple[str, str]]) -> None:
+        self.dtype = dict(dtype)
+        self.columns = {name: array(_CODES[code]) for name, code in dtype}
+        self.appends = [column.extend if self.dtype[name] == "2f8" else column.append
+                        for name, column in self.columns.items()]
+
+    def add(self, *values: float | int) -> None:
+        for append, value in zip(self.appends, values):
+            append(value)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The columns as numpy arrays (views of the columns, which take no more rows)."""
+        self.appends = []
+        out = {}
+        for name, column in self.columns.items():
+            code = self.dtype[name]
+            a = np.frombuffer(column, dtype=_CODES[code]) if len(column) else np.zeros(0, dtype=_CODES[code])
+            out[name] = a.view(bool) if code == "?" else a.reshape(-1, 2) if code == "2f8" else a
+        return out
+
+
+class _Rows:
+    """Per-robot rows of one width (a sample naming fewer robots is padded with ``fill``, more are cut),
+    packed into 2-D blocks of ``dtype``."""
+
+    def __init__(self, dtype: str, fill: float | int | bool, shape: tuple[int, ...] = ()) -> None:
+        self.dtype, self.fill, self.shape = np.dtype(dtype), fill, shape
+        self.width: int | None = None
+        self.current: np.ndarray | None = None
+        self.used = 0
+        self.blocks: list[np.ndarray] = []
+
+    def add(self, row: np.ndarray, width: int) -> None:
+        if self.width is None:
+            self.width = width
+        if self.current is None or self.used == len(self.current):
+            if self.current is not None:
+                self.blocks.append(self.current)
+            self.current = np.full((BLOCK, self.width, *self.shape), self.fill, dtype=self.dtype)
+            self.used = 0
+        k = min(self.width, len(row))
+        self.current[self.used, :k] = row[:k]
+        self.used += 1
+
+    def array(self, width: int) -> np.ndarray:
+        """(rows, width, *shape): padded with ``fill`` or cut to ``width``."""
+        parts = self.blocks + ([self.current[:self.used]] if self.current is not None else [])
+        self.blocks, self.current = [], None
+        have = self.width or 0
+        whole = np.concatenate(parts) if parts else np.zeros((0, have, *self.shape), dtype=self.dtype)
+        if have == width:
+            return whole
+        out = np.full((len(whole), width, *self.shape), self.fill, dtype=self.dtype)
+        out[:, :min(have, width)] = whole[:, :width]
+        return out
 
 
 @dataclass
@@ -45,41 +106,50 @@ class TruthSeries:
 
     @classmethod
     def of(cls, samples: list[TruthMsg], n: int) -> TruthSeries:
-        def scalar(name: str) -> np.ndarray:
-            return np.array([np.nan if getattr(s, name) is None else getattr(s, name) for s in samples], dtype=float)
-
-        positions = np.full((len(samples), n, 2), np.nan)
-        for k, s in enumerate(samples):
-            positions[k, :min(n, len(s.positions))] = s.positions[:n]
-        modes = _grow([s.modes.astype(float) for s in samples], n)
-        alive = np.ones((len(samples), n), dtype=bool)  # a robot the sample does not mention counts as alive
-        for k, s in enumerate(samples):
-            alive[k, :min(n, len(s.alive))] = s.alive[:n]
-        return cls(t=scalar("t"), cost=scalar("cost"), cost_model=scalar("cost_model"), lyapunov=scalar("lyapunov"),
-                   positions=positions, centroid_error=_grow([s.centroid_error for s in samples], n),
-                   consensus=scalar("consensus"), param_error=_grow([s.param_error for s in samples], n),
-                   bound=scalar("bound"), min_eig_sum=scalar("min_eig_sum"),
-                   errors={k: _grow([getattr(s.errors, k) for s in samples], n) for k in ("linf", "l2", "linf_opt",
-                                                                                         "l2_opt")},
-                   modes=np.nan_to_num(modes, nan=-1).astype(int), alive=alive, missed_ticks=scalar("missed_ticks"),
-                   converged=np.array([s.converged for s in samples], dtype=bool))
+        columns = TruthColumns()
+        for s in samples:
+            columns.add(s, n)
+        return columns.series(n)
 
 
-class _Columns:
-    """Rows of scalars appended one by one; arrays at the end."""
+_ERRORS = ("linf", "l2", "linf_opt", "l2_opt")
+_TRUTH_SCALARS = ("t", "cost", "cost_model", "lyapunov", "consensus", "bound", "min_eig_sum", "missed_ticks")
 
-    def __init__(self, names: tuple[str, ...]) -> None:
-        self.names = names
-        self.rows: list[tuple] = []
 
-    def add(self, *values: float | int) -> None:
-        self.rows.append(values)
+def _number(value: float | None) -> float:
+    return np.nan if value is None else value
 
-    def arrays(self, dtypes: dict[str, type]) -> dict[str, np.ndarray]:
-        if not self.rows:
-            return {name: np.zeros(0, dtype=dtypes.get(name, float)) for name in self.names}
-        columns = list(zip(*self.rows))
-        return {name: np.array(col, dtype=dtypes.get(name, float)) for name, col in zip(self.names, columns)}
+
+class TruthColumns:
+    """Ground-truth samples as they come: scalars in columns, per-robot arrays in (T, n) blocks."""
+
+    def __init__(self) -> None:
+        self.scalars = _Columns([(name, "f8") for name in _TRUTH_SCALARS] + [("converged", "?")])
+        self.positions = _Rows("f8", np.nan, (2,))
+        self.per_robot = {name: _Rows("f8", np.nan) for name in ("centroid_error", "param_error", *_ERRORS)}
+        self.modes = _Rows("i1", -1)
+        self.alive = _Rows("?", True)  # a robot the sample does not mention counts as alive
+
+    def add(self, s: TruthMsg, width: int) -> None:
+        self.scalars.add(s.t, _number(s.cost), _number(s.cost_model), _number(s.lyapunov), _number(s.consensus),
+                         _number(s.bound), _number(s.min_eig_sum), s.missed_ticks, s.converged)
+        self.positions.add(s.positions, width)
+        self.per_robot["centroid_error"].add(s.centroid_error, width)
+        self.per_robot["param_error"].add(s.param_error, width)
+        for name in _ERRORS:
+            self.per_robot[name].add(getattr(s.errors, name), width)
+        self.modes.add(np.clip(s.modes, -1, 2), width)
+        self.alive.add(s.alive, width)
+
+    def series(self, n: int) -> TruthSeries:
+        a = self.scalars.arrays()
+        rows = {name: r.array(n) for name, r in self.per_robot.items()}
+        return TruthSeries(t=a["t"], cost=a["cost"], cost_model=a["cost_model"], lyapunov=a["lyapunov"],
+                           positions=self.positions.array(n), centroid_error=rows["centroid_error"],
+                           consensus=a["consensus"], param_error=rows["param_error"], bound=a["bound"],
+                           min_eig_sum=a["min_eig_sum"], errors={k: rows[k] for k in _ERRORS},
+                           modes=self.modes.array(n).astype(int), alive=self.alive.array(n),
+                           missed_ticks=a["missed_ticks"], converged=a["converged"])
 
 
 @dataclass(frozen=True)
@@ -106,26 +176,25 @@ class StateTable:
 
 
 class StateColumns:
-    NAMES = ("robot", "tick", "seq", "stamp", "log_time", "publish_time", "mode", "phase", "x", "y", "cx", "cy",
-             "lam_max", "lam_min", "beta_norm")
-    INTS = {"robot": np.int32, "tick": np.int64, "seq": np.int64, "log_time": np.int64, "publish_time": np.int64,
-            "mode": np.int8, "phase": np.int8}
+    DTYPE = [("robot", "i4"), ("tick", "i8"), ("seq", "i8"), ("stamp", "f8"), ("log_time", "i8"),
+             ("publish_time", "i8"), ("mode", "i1"), ("phase", "i1"), ("position", "2f8"), ("centroid", "2f8"),
+             ("lam_max", "f8"), ("lam_min", "f8"), ("beta_norm", "f8")]
+    PHASE = {name: k for k, name in enumerate(PHASES)}
 
     def __init__(self) -> None:
-        self.columns = _Columns(self.NAMES)
+        self.columns = _Columns(self.DTYPE)
 
     def add(self, msg: RobotStateMsg, log_time: int, publish_time: int) -> None:
+        """A state (or a lean one: the same fields, tuples for arrays)."""
         self.columns.add(msg.robot, msg.tick, msg.seq, msg.stamp, log_time, publish_time, msg.mode,
-                         PHASES.index(msg.phase), msg.position[0], msg.position[1], msg.centroid[0], msg.centroid[1],
-                         msg.lam_max, msg.lam_min, msg.beta_norm)
+                         self.PHASE[msg.phase], msg.position, msg.centroid, msg.lam_max, msg.lam_min, msg.beta_norm)
 
     def table(self) -> StateTable:
-        a = self.columns.arrays(self.INTS)
+        a = self.columns.arrays()
         return StateTable(robot=a["robot"], tick=a["tick"], seq=a["seq"], stamp=a["stamp"], log_time=a["log_time"],
                           publish_time=a["publish_time"], mode=a["mode"], phase=a["phase"],
-                          position=np.column_stack([a["x"], a["y"]]) if a["x"].size else np.zeros((0, 2)),
-                          centroid=np.column_stack([a["cx"], a["cy"]]) if a["cx"].size else np.zeros((0, 2)),
-                          lam_max=a["lam_max"], lam_min=a["lam_min"], beta_norm=a["beta_norm"])
+                          position=a["position"], centroid=a["centroid"], lam_max=a["lam_max"], lam_min=a["lam_min"],
+                          beta_norm=a["beta_norm"])
 
 
 @dataclass(frozen=True)
@@ -142,18 +211,24 @@ class FloodTable:
 
 class FloodColumns:
     def __init__(self) -> None:
-        self.columns = _Columns(("robot", "seq", "stamp", "log_time"))
-        self.modes: list[tuple[int, ...]] = []
+        self.columns = _Columns([("robot", "i4"), ("seq", "i8"), ("stamp", "f8"), ("log_time", "i8")])
+        self.modes = array("b")  # every tuple, end to end
+        self.lengths = array("q")
 
     def add(self, msg: FloodMsg, log_time: int) -> None:
         self.columns.add(msg.robot, msg.seq, msg.stamp, log_time)
-        self.modes.append(msg.modes)
+        self.modes.extend(msg.modes)
+        self.lengths.append(len(msg.modes))
 
     def table(self, n: int, true_time) -> FloodTable:
-        a = self.columns.arrays({"robot": np.int32, "seq": np.int64, "log_time": np.int64})
-        modes = np.full((len(self.modes), n), -1, dtype=np.int8)
-        for k, m in enumerate(self.modes):
-            modes[k, :min(n, len(m))] = m[:n]
+        a = self.columns.arrays()
+        lengths = np.frombuffer(self.lengths, dtype=np.int64) if self.lengths else np.zeros(0, np.int64)
+        flat = np.frombuffer(self.modes, dtype=np.int8) if self.modes else np.zeros(0, np.int8)
+        rows = np.repeat(np.arange(lengths.size), lengths)
+        cols = np.arange(flat.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+        keep = cols < n
+        modes = np.full((lengths.size, n), -1, dtype=np.int8)
+        modes[rows[keep], cols[keep]] = flat[keep]
         t = np.array([true_time(int(r), float(s)) for r, s in zip(a["robot"], a["stamp"])], dtype=float)
         return FloodTable(robot=a["robot"], seq=a["seq"], stamp=a["stamp"], log_time=a["log_time"], modes=modes, t=t)
 
@@ -180,17 +255,31 @@ class FaultTable:
 
 
 class FaultColumns:
+    """Fault decisions; their kind and reason as small codes until the end."""
+
     def __init__(self) -> None:
-        self.columns = _Columns(("t", "kind", "sender", "receiver", "seq", "reason", "copies"))
+        self.columns = _Columns([("t", "f8"), ("kind", "i1"), ("sender", "i4"), ("receiver", "i4"), ("seq", "i8"),
+                                 ("reason", "i1"), ("copies", "i4")])
+        self.kinds: dict[str, int] = {}
+        self.reasons: dict[str, int] = {}
 
     def add(self, batch: FaultBatch) -> None:
+        kinds, reasons = self.kinds, self.reasons
         for d in batch.decisions:
-            self.columns.add(d.t, d.kind, d.sender, d.receiver, d.seq, d.reason, len(d.delays))
+            kind = kinds.setdefault(d.kind, len(kinds))
+            reason = reasons.setdefault(d.reason, len(reasons))
+            self.columns.add(d.t, kind, d.sender, d.receiver, d.seq, reason, len(d.delays))
 
     def table(self) -> FaultTable:
-        a = self.columns.arrays({"kind": str, "reason": str, "sender": np.int32, "receiver": np.int32,
-                                 "seq": np.int64, "copies": np.int32})
-        return FaultTable(**a)
+        a = self.columns.arrays()
+        return FaultTable(t=a["t"], kind=_named(self.kinds, a["kind"]), sender=a["sender"], receiver=a["receiver"],
+                          seq=a["seq"], reason=_named(self.reasons, a["reason"]), copies=a["copies"])
+
+
+def _named(codes: dict[str, int], values: np.ndarray) -> np.ndarray:
+    """Codes back to their names, as a numpy str array."""
+    names = np.array(sorted(codes, key=codes.get)) if codes else np.zeros(0, dtype=str)
+    return names[values] if values.size else np.zeros(0, dtype=names.dtype)
 
 
 @dataclass(frozen=True)
@@ -203,24 +292,27 @@ class Trajectories:
 
 
 class ObservationColumns:
-    """Positions per tick, and each robot's neighbours as change points (they change rarely)."""
+    """Positions per tick in columns, and each robot's neighbours as change points (they change rarely)."""
 
     def __init__(self) -> None:
-        self.positions: dict[int, dict[int, tuple[float, float]]] = {}
-        self.stamps: dict[int, float] = {}
+        self.columns = _Columns([("tick", "i8"), ("robot", "i4"), ("x", "f8"), ("y", "f8"), ("stamp", "f8")])
         self.neighbour_ticks: dict[int, list[int]] = {}
         self.neighbour_sets: dict[int, list[tuple[int, ...]]] = {}
+        self.last_seen: dict[int, int] = {}  # each robot's latest observed tick
 
     def add(self, obs: Observation) -> None:
-        self.positions.setdefault(obs.tick, {})[obs.robot] = (float(obs.position[0]), float(obs.position[1]))
-        self.stamps[obs.tick] = obs.stamp
-        ticks = self.neighbour_ticks.setdefault(obs.robot, [])
-        sets = self.neighbour_sets.setdefault(obs.robot, [])
-        at = bisect.bisect_right(ticks, obs.tick)  # observations come in tick order but for rare reorderings
+        """An observation (or a lean one: the same fields, a tuple for its position)."""
+        robot, tick, position = obs.robot, obs.tick, obs.position
+        self.columns.add(tick, robot, position[0], position[1], obs.stamp)
+        if tick > self.last_seen.get(robot, -1):
+            self.last_seen[robot] = tick
+        ticks = self.neighbour_ticks.setdefault(robot, [])
+        sets = self.neighbour_sets.setdefault(robot, [])
+        at = bisect.bisect_right(ticks, tick)  # observations come in tick order but for rare reorderings
         if at and sets[at - 1] == obs.neighbours:
             return  # no change since the change point before it
-        ticks.insert(at, obs.tick)
-        sets.insert(at, obs.neighbours)
+        ticks.insert(at, tick)
+        sets.insert(at, tuple(obs.neighbours))
 
     def neighbours_at(self, robot: int, tick: int) -> tuple[int, ...] | None:
         """The neighbours robot was told at ``tick`` (None before its first observation)."""
@@ -231,18 +323,29 @@ class ObservationColumns:
         return self.neighbour_sets[robot][at - 1] if at else None
 
     def last_tick(self, robot: int) -> int:
-        ticks = self.neighbour_ticks.get(robot)
-        return ticks[-1] if ticks else -1
+        return self.last_seen.get(robot, -1)
 
     def trajectories(self, n: int) -> Trajectories:
-        ticks = np.array(sorted(self.positions), dtype=int)
-        positions = np.full((ticks.size, n, 2), np.nan)
-        for j, tick in enumerate(ticks):
-            for i, p in self.positions[int(tick)].items():
-                if i < n:
-                    positions[j, i] = p
-        t = np.array([self.stamps[int(k)] for k in ticks], dtype=float)
-        return Trajectories(tick=ticks, t=t, positions=positions)
+        """(T, n, 2) positions by tick; of two observations of one robot at one tick, the later in the log.
+        The position columns are let go."""
+        a = self.columns.arrays()
+        self.columns = _Columns([])
+        ticks, row = np.unique(a["tick"], return_inverse=True)
+        t = np.full(ticks.size, np.nan)
+        rows, last = _last_of(row)
+        t[rows] = a["stamp"][last]
+        positions = np.full((ticks.size * n, 2), np.nan)
+        keep = np.flatnonzero((a["robot"] >= 0) & (a["robot"] < n))
+        cells, last = _last_of(row[keep] * n + a["robot"][keep])
+        positions[cells, 0] = a["x"][keep[last]]
+        positions[cells, 1] = a["y"][keep[last]]
+        return Trajectories(tick=ticks.astype(int), t=t, positions=positions.reshape(ticks.size, n, 2))
+
+
+def _last_of(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct keys, index of each one's last occurrence in ``keys``)."""
+    distinct, first_from_end = np.unique(keys[::-1], return_index=True)
+    return distinct, keys.size - 1 - first_from_end
 
 
 @dataclass
