@@ -156,6 +156,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from world.experiments.bench import bench_core, bench_inspect, bench_processes
 
+    if args.suite == "large-log":
+        return _bench_large_log(args)
     if args.suite == "inspect":
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
@@ -171,6 +173,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for row in bench_processes(scenario, counts, logs_dir=Path(args.logs)):
             _print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
             sys.stdout.flush()
+    return ExitStatus.OK
+
+
+def _bench_large_log(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from protocol.wire import dumps
+    from world.experiments.bench import bench_large_log
+
+    if args.gb <= 0:
+        print(f"rac: error: --gb: expected a positive size, got {args.gb:g}", file=sys.stderr)
+        return ExitStatus.USAGE
+    log = Path(args.log) if args.log else Path(tempfile.gettempdir()) / f"rac-large-log-{args.gb:g}gb.mcap"
+    tools = tuple(args.tools.split(","))
+    unknown = sorted(set(tools) - {"inspect", "check", "plot"})
+    if unknown:
+        print(f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}",
+              file=sys.stderr)
+        return ExitStatus.USAGE
+    figures = bench_large_log(_load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s, tools=tools,
+                              progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True))
+    _write(dumps(figures, indent=1) + "\n")
     return ExitStatus.OK
 
 
@@ -303,11 +327,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "all"),
-                   help="which benchmark (inspect takes a log in place of the scenario)")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "large-log", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
+                        "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
+                        "check and plot on it)")
     _scenario_args(p)
     p.add_argument("--robots", default="10,25,50", help="team sizes for the processes benchmark")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
+    p.add_argument("--gb", type=float, default=1.0, help="large-log: the log's size in GB (default 1)")
+    p.add_argument("--log", metavar="MCAP", help="large-log: the log to measure, generated there if it does not exist "
+                                               "(default: rac-large-log-<gb>gb.mcap in the temporary folder)")
+    p.add_argument("--keep", action="store_true", help="large-log: keep a log it generated (default: deleted)")
+    p.add_argument("--real-s", type=float, help="large-log: simulated seconds of the real lockstep run before the "
+                                                "steady state is continued (default: the scenario's run.duration)")
+    p.add_argument("--tools", default="inspect,check,plot", help="large-log: which tools to measure")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -6,8 +6,13 @@ same run: a 225 x 225 Cholesky factorisation, the single most expensive operatio
 
 from __future__ import annotations
 
+import json
 import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -117,8 +122,6 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50), 
 def bench_inspect(path: str | Path) -> dict[str, Any]:
     """How long ``rac inspect`` takes on one log, and its peak memory: reading, summarising (with the
     checkers), rendering."""
-    import resource
-
     from world.analysis.runlog import read_run
     from world.analysis.summary import checkers_section, render, summarize
 
@@ -140,3 +143,104 @@ def bench_inspect(path: str | Path) -> dict[str, Any]:
             "inspect_s": total, "s_per_gb": total / (run.file_bytes / 1e9) if run.file_bytes else None,
             "read_s": read_s, "summary_s": summary_s, "checkers_s": checks_s, "render_s": render_s,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+# ----------------------------------------------------------------------------- the log tools on a large log
+
+GOAL_RSS_MB = 1024.0  # issue 13: rac inspect and rac check on a log of 1 GB or more peak at or below 1 GB RSS
+GOAL_S_PER_GB = 60.0  # ... and take at most 60 s per GB
+BARE_READ = "import sys; from protocol.reading import scan_log; scan_log(sys.argv[1], lambda message, log: None)"
+
+
+# Runs one command and prints its usage as JSON. A small process of its own stands between this one and
+# the command: Linux carries a process's peak RSS across fork and exec, so a child forked from a large
+# benchmark process would report the benchmark's peak as its own.
+_MEASURE = """import json, os, subprocess, sys, time
+started = time.perf_counter()
+proc = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL)
+_pid, status, usage = os.wait4(proc.pid, 0)
+print(json.dumps({"wall_s": time.perf_counter() - started, "cpu_s": usage.ru_utime + usage.ru_stime,
+                  "peak_rss_mb": usage.ru_maxrss / 1024, "exit": os.waitstatus_to_exitcode(status)}))
+"""
+
+
+def measure(args: list[str]) -> dict[str, Any]:
+    """One command in a process of its own: wall and CPU seconds, peak RSS and exit status."""
+    with tempfile.TemporaryFile() as err:
+        done = subprocess.run([sys.executable, "-I", "-c", _MEASURE, *args], stdout=subprocess.PIPE, stderr=err,
+                              check=True)
+        err.seek(0)
+        tail = err.read()[-400:].decode("utf-8", errors="replace").strip()
+    row = json.loads(done.stdout)
+    if tail and row["exit"] not in (0, 1, 2):
+        row["stderr_tail"] = tail
+    return row
+
+
+def tool_commands(log: Path, plots: Path) -> dict[str, list[str]]:
+    """The commands measured: the bare pass of the reader (the reference), then each log tool."""
+    python = [sys.executable]
+    return {"bare_read": [*python, "-c", BARE_READ, str(log)],
+            "inspect": [*python, "-m", "world.cli", "inspect", str(log)],
+            "check": [*python, "-m", "world.cli", "check", str(log)],
+            "plot": [*python, "-m", "world.cli", "plot", str(log), "--out", str(plots)]}
+
+
+def _with_rates(row: dict[str, Any], gb: float, bare: dict[str, Any] | None) -> dict[str, Any]:
+    row = dict(row, s_per_gb=row["wall_s"] / gb, cpu_s_per_gb=row["cpu_s"] / gb)
+    if bare is not None:
+        row.update(wall_over_bare_read=row["wall_s"] / bare["wall_s"], cpu_over_bare_read=row["cpu_s"] / bare["cpu_s"])
+    return row
+
+
+def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", "plot")) -> dict[str, Any]:
+    """Each log tool on ``log`` in its own process, with the reader's bare pass as the reference measured in
+    the same run (the machine is shared: ratios to it say more than seconds)."""
+    from protocol.reading import finished_summary
+
+    size = log.stat().st_size
+    gb = size / 1e9
+    recorder, _problem = finished_summary(log)
+    messages = None
+    if recorder is not None and "summary" in recorder:
+        messages = json.loads(recorder["summary"]).get("messages")
+    out: dict[str, Any] = {"log": str(log), "file_bytes": size, "file_gb": gb, "messages": messages,
+                           "cpus": os.cpu_count(), "load_before": list(os.getloadavg())}
+    with tempfile.TemporaryDirectory(prefix="rac-bench-plots-") as plots:
+        commands = tool_commands(log, Path(plots))
+        bare = _with_rates(measure(commands["bare_read"]), gb, None)
+        out["bare_read"] = bare
+        for name in tools:
+            out[name] = _with_rates(measure(commands[name]), gb, bare)
+    out["load_after"] = list(os.getloadavg())
+    out["goal"] = {"peak_rss_mb": GOAL_RSS_MB, "s_per_gb": GOAL_S_PER_GB, "min_file_gb": 1.0}
+    out["meets_goal"] = {name: bool(gb >= 1.0 and out[name]["peak_rss_mb"] <= GOAL_RSS_MB
+                                    and out[name]["s_per_gb"] <= GOAL_S_PER_GB and out[name]["exit"] in (0, 1, 2))
+                         for name in tools if name in ("inspect", "check")}
+    return out
+
+
+def bench_large_log(scenario: Scenario, *, gb: float, log: Path, keep: bool, real_s: float | None = None,
+                    tools: tuple[str, ...] = ("inspect", "check", "plot"),
+                    progress=None) -> dict[str, Any]:
+    """``rac bench large-log``: a log of ``gb`` GB at ``log`` (generated unless it exists: see
+    ``world.experiments.large_log``), then the log tools on it. The log is deleted after unless ``keep``
+    or it was there before."""
+    from world.experiments.large_log import write_large_log
+
+    generated = None
+    existed = log.exists()
+    if not existed:
+        started = time.process_time()
+        generated = write_large_log(scenario, log, target_bytes=int(gb * 1e9), real_s=real_s, progress=progress)
+        generated["generate_cpu_s"] = time.process_time() - started
+        generated["generate_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    try:
+        out = bench_log_tools(log, tools=tools)
+    finally:
+        if not existed and not keep:
+            log.unlink(missing_ok=True)
+    out["generated"] = generated
+    out["kept"] = existed or keep
+    out["reference_cholesky_ms"] = reference_cholesky_ms()
+    return out
