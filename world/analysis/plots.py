@@ -24,6 +24,7 @@ from matplotlib.ticker import MaxNLocator
 from agents.geometry import make_region
 from protocol.records import LOST_REASONS
 from world.analysis.checkers import flood_latencies as latencies_from_events
+from world.analysis.decimate import by_travel, envelope
 from world.analysis.figures import field_panels, trajectory_panels
 from world.analysis.runlog import RunLog, sender_of
 from world.sim.topology import voronoi_graph
@@ -252,6 +253,7 @@ def plot_trajectories(run: RunLog, path: Path) -> Path:
         raise Skip("no observation messages in the log")
     traj = _filled(tr.positions)
     final = traj[-1]
+    traj = traj[by_travel(traj)]  # the picture needs no more points than it has pixels
     alive = np.isfinite(final[:, 0])
     last_alive = run.truth.alive[-1] if run.truth.alive.size else None
     if last_alive is not None and last_alive.shape == alive.shape:
@@ -385,7 +387,8 @@ def plot_clock_offsets(run: RunLog, path: Path) -> Path:
     cmap = matplotlib.colormaps["tab10" if len(curves) <= 10 else "viridis"]
     for k, (i, (t, offset)) in enumerate(curves.items()):
         colour = cmap(k % 10) if len(curves) <= 10 else cmap(k / max(1, len(curves) - 1))
-        started = t >= 0  # before the start, robots have no run clock to stamp with
+        started = np.flatnonzero(t >= 0)  # before the start, robots have no run clock to stamp with
+        started = started[envelope(offset[started])]
         ax.plot(t[started], 1e3 * offset[started], lw=0.8, color=colour,
                 label=f"robot {i}" if len(curves) <= 10 else None)
     s = run.scenario
