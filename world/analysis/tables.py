@@ -330,22 +330,30 @@ class ObservationColumns:
         The position columns are let go."""
         a = self.columns.arrays()
         self.columns = _Columns([])
-        ticks, row = np.unique(a["tick"], return_inverse=True)
-        t = np.full(ticks.size, np.nan)
-        rows, last = _last_of(row)
-        t[rows] = a["stamp"][last]
+        ticks, row = _distinct(a["tick"])
+        order = np.arange(row.size)
+        last = np.full(ticks.size, -1, dtype=np.int64)  # each tick's last observation: its time
+        np.maximum.at(last, row, order)
+        t = a["stamp"][last] if row.size else np.zeros(0)
+        cell = row * n + a["robot"]
+        cell[(a["robot"] < 0) | (a["robot"] >= n)] = -1
+        latest = np.full(ticks.size * n, -1, dtype=np.int64)  # the last observation of each (tick, robot)
+        np.maximum.at(latest, cell[cell >= 0], order[cell >= 0])
+        have = np.flatnonzero(latest >= 0)
         positions = np.full((ticks.size * n, 2), np.nan)
-        keep = np.flatnonzero((a["robot"] >= 0) & (a["robot"] < n))
-        cells, last = _last_of(row[keep] * n + a["robot"][keep])
-        positions[cells, 0] = a["x"][keep[last]]
-        positions[cells, 1] = a["y"][keep[last]]
+        positions[have, 0] = a["x"][latest[have]]
+        positions[have, 1] = a["y"][latest[have]]
         return Trajectories(tick=ticks.astype(int), t=t, positions=positions.reshape(ticks.size, n, 2))
 
 
-def _last_of(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(distinct keys, index of each one's last occurrence in ``keys``)."""
-    distinct, first_from_end = np.unique(keys[::-1], return_index=True)
-    return distinct, keys.size - 1 - first_from_end
+def _distinct(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct values, each value's index among them), without a sort when ``values`` is already
+    in order (observations come tick by tick)."""
+    if values.size and np.all(values[1:] >= values[:-1]):
+        new = np.empty(values.size, dtype=bool)
+        new[0], new[1:] = True, values[1:] != values[:-1]
+        return values[new], np.cumsum(new) - 1
+    return np.unique(values, return_inverse=True)
 
 
 @dataclass
