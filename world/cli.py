@@ -192,7 +192,8 @@ def _bench_large_log(args: argparse.Namespace) -> int:
         print(f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}",
               file=sys.stderr)
         return ExitStatus.USAGE
-    figures = bench_large_log(_load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s, tools=tools,
+    figures = bench_large_log(_load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s,
+                              window_s=args.window_s, tools=tools,
                               progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True))
     _write(dumps(figures, indent=1) + "\n")
     return ExitStatus.OK
@@ -340,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", action="store_true", help="large-log: keep a log it generated (default: deleted)")
     p.add_argument("--real-s", type=float, help="large-log: simulated seconds of the real lockstep run before the "
                                                 "steady state is continued (default: the scenario's run.duration)")
+    p.add_argument("--window-s", type=float, default=10.0, help="large-log: seconds of the real run's end repeated "
+                                                                "to continue it (default 10)")
     p.add_argument("--tools", default="inspect,check,plot", help="large-log: which tools to measure")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -178,8 +178,9 @@ def measure(args: list[str]) -> dict[str, Any]:
 
 
 def tool_commands(log: Path, plots: Path) -> dict[str, list[str]]:
-    """The commands measured: the bare pass of the reader (the reference), then each log tool."""
-    python = [sys.executable]
+    """The commands measured: the bare pass of the reader (the reference), then each log tool (with -P: the
+    installed code, not a ``world`` folder that happens to be in the current directory)."""
+    python = [sys.executable, "-P"]
     return {"bare_read": [*python, "-c", BARE_READ, str(log)],
             "inspect": [*python, "-m", "world.cli", "inspect", str(log)],
             "check": [*python, "-m", "world.cli", "check", str(log)],
@@ -221,7 +222,7 @@ def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", 
 
 
 def bench_large_log(scenario: Scenario, *, gb: float, log: Path, keep: bool, real_s: float | None = None,
-                    tools: tuple[str, ...] = ("inspect", "check", "plot"),
+                    window_s: float = 10.0, tools: tuple[str, ...] = ("inspect", "check", "plot"),
                     progress=None) -> dict[str, Any]:
     """``rac bench large-log``: a log of ``gb`` GB at ``log`` (generated unless it exists: see
     ``world.experiments.large_log``), then the log tools on it. The log is deleted after unless ``keep``
@@ -232,7 +233,8 @@ def bench_large_log(scenario: Scenario, *, gb: float, log: Path, keep: bool, rea
     existed = log.exists()
     if not existed:
         started = time.process_time()
-        generated = write_large_log(scenario, log, target_bytes=int(gb * 1e9), real_s=real_s, progress=progress)
+        generated = write_large_log(scenario, log, target_bytes=int(gb * 1e9), real_s=real_s, window_s=window_s,
+                                    progress=progress)
         generated["generate_cpu_s"] = time.process_time() - started
         generated["generate_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     try:

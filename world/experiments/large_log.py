@@ -13,7 +13,8 @@ One-off records (events, process faults, the start and the world's status) are n
 world's final status closes the log at the new end.
 
 The window must lie in the fault-free tail, and be a whole number of ticks, TDMA periods and truth
-sampling intervals; clock jumps must come before it (a drifting clock shifts by its own rate).
+sampling intervals; clock jumps must come before it (a drifting clock shifts by its own rate). The
+scenario the log carries is the real run's (its ``run.duration`` is ``real_s``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import numpy as np
 
 from protocol.clock import clock_models
 from protocol.config import replace_in, scenario_to_json, scenario_to_toml
@@ -186,6 +188,7 @@ def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s
     rates = [c.rate for c in clock_models(resolved.clocks, resolved.robots.count, resolved.run.seed)]
     window = Window(start_ns=_ns(real_s - window_s), end_ns=_ns(real_s), seconds=window_s,
                     ticks=round(window_s / s.run.dt), rates=rates)
+    check_continuable(resolved, real_s, window_s)  # before the run, which may take minutes
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as stream:
         writer = RunLogWriter(stream, limits=Limits.of(resolved))
@@ -198,8 +201,6 @@ def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s
         real_wall = time.perf_counter() - started
         real_bytes = stream.tell()
         copies = 0
-        if real_bytes < target_bytes:
-            check_continuable(resolved, real_s, window_s)
         while stream.tell() < target_bytes:
             copies += 1
             _write_copy(writer, window, copies)
@@ -207,7 +208,10 @@ def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s
                 progress(f"{stream.tell() / 1e9:.2f} GB, t = {real_s + copies * window_s:.0f} s")
         end_s = result.end_time + copies * window_s
         _close(writer, tee.final, window, copies, end_s, path)
+    last = result.samples[-1] if result.samples else None
     return {"path": str(path), "file_bytes": path.stat().st_size, "messages": sum(writer.counts.values()),
-            "robots": resolved.robots.count, "real_s": real_s, "real_converged": bool(result.samples[-1].converged)
-            if result.samples else False, "real_bytes": real_bytes, "real_wall_s": real_wall, "window_s": window_s,
-            "copies": copies, "simulated_s": end_s, "generate_wall_s": time.perf_counter() - started}
+            "robots": resolved.robots.count, "real_s": real_s, "real_bytes": real_bytes, "real_wall_s": real_wall,
+            "real_final_consensus": None if last is None else last.consensus,
+            "real_final_max_centroid_error": None if last is None else float(np.nanmax(last.centroid_error)),
+            "window_s": window_s, "copies": copies, "simulated_s": end_s,
+            "generate_wall_s": time.perf_counter() - started}

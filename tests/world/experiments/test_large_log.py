@@ -69,15 +69,18 @@ def test_every_checker_holds_on_the_continued_log(continued):
     (('faults.processes=[{kind="pause", robot=1, at=25.0, duration=2.0}]',), 4.0, "after the last fault"),
     (('clocks.steps=[{robot=0, at=28.0, jump=0.1}]',), 4.0, "after every clock jump"),
 ])
-def test_a_window_that_cannot_be_repeated_faithfully_is_refused(overrides, window, message):
+def test_a_window_that_cannot_be_repeated_faithfully_is_refused(overrides, window, message, tmp_path):
     scenario = small_scenario("run.duration=30.0", *overrides)
     with pytest.raises(ConfigError, match=message):
         check_continuable(scenario, 30.0, window)
+    with pytest.raises(ConfigError, match=message):  # before any run
+        write_large_log(scenario, tmp_path / "never.mcap", target_bytes=10**9, window_s=window)
+    assert not (tmp_path / "never.mcap").exists()
 
 
 def test_a_real_run_long_enough_is_not_continued(tmp_path):
-    scenario = replace_in(small_scenario(), **{"run.duration": 2.0})
-    figures = write_large_log(scenario, tmp_path / "short.mcap", target_bytes=1000, window_s=0.8)
+    scenario = replace_in(small_scenario(), **{"run.duration": 4.0})
+    figures = write_large_log(scenario, tmp_path / "short.mcap", target_bytes=1000, window_s=2.0)
     assert figures["copies"] == 0 and read_run(tmp_path / "short.mcap").damage.ok
 
 
