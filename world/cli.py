@@ -223,6 +223,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             return ExitStatus.USAGE
         print(f"\n{result['table']}\nwrote {out}/links.md and {result['figure']}")
         return ExitStatus.OK
+    if args.suite == "large-log":
+        return _bench_large_log(args)
     if args.suite == "inspect":
         if not args.scenario:
             print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
@@ -255,6 +257,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return ExitStatus.OK
 
 
+def _bench_large_log(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from protocol.wire import dumps
+    from world.experiments.bench import bench_large_log
+
+    if args.gb <= 0:
+        print(f"rac: error: --gb: expected a positive size, got {args.gb:g}", file=sys.stderr)
+        return ExitStatus.USAGE
+    log = Path(args.log) if args.log else Path(tempfile.gettempdir()) / f"rac-large-log-{args.gb:g}gb.mcap"
+    tools = tuple(args.tools.split(","))
+    unknown = sorted(set(tools) - {"inspect", "check", "plot"})
+    if unknown:
+        print(f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}",
+              file=sys.stderr)
+        return ExitStatus.USAGE
+    figures = bench_large_log(_load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s,
+                              window_s=args.window_s, tools=tools,
+                              progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True))
+    _write(dumps(figures, indent=1) + "\n")
+    return ExitStatus.OK
+
+
 # ----------------------------------------------------------------------------- reading logs
 
 
@@ -263,7 +288,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from world.analysis.runlog import read_run
     from world.analysis.summary import render, summarize
 
-    summary = summarize(read_run(args.log))
+    summary = summarize(read_run(args.log, strict=args.strict))
     _write(dumps(summary.as_json(), indent=1) + "\n" if args.json else render(summary, everything=args.all))
     return ExitStatus.OK
 
@@ -279,7 +304,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"rac: error: --only: expected names among {', '.join(CHECKS)}, got {', '.join(unknown)}",
               file=sys.stderr)
         return ExitStatus.USAGE
-    run = read_run(args.log)
+    run = read_run(args.log, strict=args.strict)
     verdicts = run_checks(run, only=only)
     if args.json:
         _write(dumps({"log": str(args.log), "damage": run.damage.describe(),
@@ -315,8 +340,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def _bench_parser(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "all"),
-                   help="which benchmark (inspect takes a log in place of the scenario)")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "large-log", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
+                        "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
+                        "check and plot on it)")
     _scenario_args(p)
     p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
     p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
@@ -325,6 +352,15 @@ def _bench_parser(sub) -> None:
     p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
     p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
+    p.add_argument("--gb", type=float, default=1.0, help="large-log: the log's size in GB (default 1)")
+    p.add_argument("--log", metavar="MCAP", help="large-log: the log to measure, generated there if it does not exist "
+                                               "(default: rac-large-log-<gb>gb.mcap in the temporary folder)")
+    p.add_argument("--keep", action="store_true", help="large-log: keep a log it generated (default: deleted)")
+    p.add_argument("--real-s", type=float, help="large-log: simulated seconds of the real lockstep run before the "
+                                                "steady state is continued (default: the scenario's run.duration)")
+    p.add_argument("--window-s", type=float, default=10.0, help="large-log: seconds of the real run's end repeated "
+                                                                "to continue it (default 10)")
+    p.add_argument("--tools", default="inspect,check,plot", help="large-log: which tools to measure")
     p.set_defaults(func=cmd_bench)
 
 
@@ -399,12 +435,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
     p.add_argument("--json", action="store_true", help="the same summary as JSON")
     p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
+    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
+                                                         "and an observation's samples too): slower")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
     p.add_argument("log", help="a run's MCAP file")
     p.add_argument("--json", action="store_true", help="verdicts as JSON")
     p.add_argument("--only", help="comma-separated checker names")
+    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
+                                                         "and an observation's samples too): slower")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")
