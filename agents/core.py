@@ -110,8 +110,8 @@ def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry:
         estimator=est.EstimatorParams(
             a_min=e.a_min, a_max=e.a_max, lambda0=e.lambda0, gamma=e.gamma, zeta=e.zeta,
             gain=scenario.control.gain, adaptation_gain=e.adaptation_gain,
-            dead_zone=(algorithm == "robust" and e.dead_zone == "verbatim"), phi_eps_max=phi_eps_max,
-            courant=e.substep_courant, max_substeps=e.max_substeps),
+            dead_zone=e.dead_zone if algorithm == "robust" else "off", phi_eps_max=phi_eps_max,
+            courant=e.substep_courant, max_substeps=e.max_substeps, leakage=e.leakage),
         gain=scenario.control.gain, v_max=scenario.control.v_max, eps_partition=scenario.control.eps_partition,
         tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt,
         tour_centres=centres,

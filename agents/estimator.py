@@ -1,6 +1,11 @@
 """Online function approximation: path integrals (eq 7), the dead zone (eq 12), the adaptation law (eq 9)
 and its projection (eqs 10-11). Pure functions over numpy arrays.
 
+The dead zone comes in variants (``EstimatorParams.dead_zone``), each a threshold function below:
+``verbatim`` (eq 12 as printed, the default), ``safe`` (a threshold that follows from a correct argument),
+``l2`` (sized from the L2 residual of the robot's own fit), ``leakage`` (no dead zone, sigma-modification
+towards a_min) and ``off`` (B(x) = x, projection alone). docs/dead-zone.md derives them.
+
 The dead zone needs |Lambda^-1/2 x| and the spectral norms |Lambda^1/2| and |Lambda^-1/2 Lambda_0|.
 With Lambda = L L^T (Cholesky), |Lambda^-1/2 x| = |L^-1 x|: one triangular solve. With
 Lambda_0 = lambda0 I the norms need only the extreme eigenvalues of Lambda, found by power and inverse
@@ -11,7 +16,7 @@ never by a full eigensolve.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +47,11 @@ class EstimatorParams:
     zeta: float
     gain: float  # k of eq 9
     adaptation_gain: float  # Gamma = adaptation_gain * I
-    dead_zone: bool  # False: B_dz(x) = x, the standard algorithm
+    dead_zone: str  # one of DEAD_ZONES; "off" (B_dz(x) = x) is also the standard algorithm's
     phi_eps_max: float
     courant: float
     max_substeps: int
-
+    leakage: float = 0.0  # sigma of the leakage variant
 
 @dataclass(frozen=True, eq=False)
 class Information:
@@ -63,6 +68,9 @@ class Information:
     beta_norm: float  # |Lambda^-1/2 beta|
     since_exact: int = 0  # refreshes since the extremes were last solved exactly
     trace_at_exact: float = 0.0
+    length: float = 0.0  # l_i, the path length integrated so far (the sum of the path weights)
+    energy: float = 0.0  # the integral of phi^2 along the path
+    lam_norm: float = 0.0  # |Lambda^-1/2 lambda|
 
 
 def initial_information(m: int, lambda0: float) -> Information:
@@ -96,7 +104,8 @@ def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray,
     Lambda = info.Lambda + K.T @ Kw
     lam = info.lam + Kw.T @ values
     beta = info.beta + Kw.sum(axis=0)
-    return _refresh(info, Lambda, lam, beta)
+    return _refresh(info, Lambda, lam, beta, length=info.length + float(w.sum()),
+                    energy=info.energy + float(w @ (values * values)))
 
 
 def cholesky(Lambda: np.ndarray) -> np.ndarray:
@@ -116,7 +125,8 @@ def whitened_norm(chol: np.ndarray, x: np.ndarray) -> float:
     return math.sqrt(float(z @ z))
 
 
-def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.ndarray) -> Information:
+def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.ndarray, *,
+             length: float | None = None, energy: float | None = None) -> Information:
     chol = cholesky(Lambda)
     since, trace_at = info.since_exact + 1, info.trace_at_exact
     trace = float(np.trace(Lambda))
@@ -128,7 +138,9 @@ def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.nd
         lam_min, v_min = _inverse_min(chol, info.v_min)
     beta_norm = whitened_norm(chol, beta)
     return Information(Lambda=Lambda, lam=lam, beta=beta, chol=chol, lam_max=lam_max, lam_min=lam_min,
-                       v_max=v_max, v_min=v_min, beta_norm=beta_norm, since_exact=since, trace_at_exact=trace_at)
+                       v_max=v_max, v_min=v_min, beta_norm=beta_norm, since_exact=since, trace_at_exact=trace_at,
+                       length=info.length if length is None else length,
+                       energy=info.energy if energy is None else energy, lam_norm=whitened_norm(chol, lam))
 
 
 def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
@@ -172,25 +184,85 @@ def _inverse_min(chol: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def dead_zone_threshold(info: Information, params: EstimatorParams) -> float:
-    """|Lambda^-1/2 beta| phi_eps_max + |Lambda^-1/2 Lambda_0| a_max, the offset inside C(x)."""
+    """eq 12 verbatim: |Lambda^-1/2 beta| phi_eps_max + |Lambda^-1/2 Lambda_0| a_max, the offset inside C(x).
+
+    Guarantees nothing by itself: the paper's argument that a_tilde^T B_dz >= 0 above it needs
+    |Lambda^-1/2 (int K phi_eps + Lambda_0 a)| below it, and two steps of that do not follow
+    (|a| <= a_max holds only as |a| <= sqrt(m) a_max; a phi_eps that changes sign along the path can make
+    |Lambda^-1/2 int K phi_eps| exceed |Lambda^-1/2 beta| phi_eps_max). The default, kept as printed.
+    """
     return info.beta_norm * params.phi_eps_max + params.lambda0 * params.a_max / math.sqrt(info.lam_min)
 
 
+def prior_term(info: Information, params: EstimatorParams) -> float:
+    """sqrt(m) a_max |Lambda^-1/2 Lambda_0| = sqrt(m) a_max lambda0 / sqrt(lambda_min): a bound on
+    |Lambda^-1/2 Lambda_0 a| for every a in [a_min, a_max]^m (m = the basis size)."""
+    return math.sqrt(info.lam.size) * params.a_max * params.lambda0 / math.sqrt(info.lam_min)
+
+
+def safe_threshold(info: Information, params: EstimatorParams) -> float:
+    """The smaller of two bounds on |Lambda^-1/2 (int K phi_eps ds + Lambda_0 a)|, l_i the path length so far:
+    sqrt(l_i) phi_eps_max + sqrt(m) a_max |Lambda^-1/2 Lambda_0| and sqrt(l_i phi_eps_max^2 + m lambda0 a_max^2).
+
+    Guarantee: if |phi_eps| <= phi_eps_max at every point the robot sampled, then C(x) >= 0 implies
+    a_tilde^T x >= 0, so the dead-zone term of the Lyapunov derivative (19) is non-negative and V does not
+    increase (docs/dead-zone.md). Never below the verbatim threshold's first term (|Lambda^-1/2 beta| <=
+    sqrt(l_i)): safety costs a wider band, and like verbatim it needs phi_eps_max.
+    """
+    eps2 = info.length * params.phi_eps_max * params.phi_eps_max
+    joint = math.sqrt(eps2 + info.lam.size * params.lambda0 * params.a_max * params.a_max)
+    return min(math.sqrt(eps2) + prior_term(info, params), joint)
+
+
+def l2_threshold(info: Information, params: EstimatorParams) -> float:
+    """r_i, the L2 residual of the robot's own regularised fit along its path:
+    r_i^2 = min_a int (K^T a - phi)^2 ds + a^T Lambda_0 a = int phi^2 ds - lambda^T Lambda^-1 lambda.
+
+    A threshold T is safe for a comparison vector a when T^2 >= int phi_eps^2 ds + a^T Lambda_0 a, the
+    regularised path residual of a (docs/dead-zone.md); ``safe`` bounds that by its worst case, this variant
+    puts in its smallest value, which the robot measures. No phi_eps_max is needed. Guarantee: parameters
+    in [a_min, a_max]^m (projection), and the sign argument for the robot's own fit only; adaptation stops
+    once the path's excess residual over that fit is below r_i^2, so the path error settles within about
+    sqrt(2) of the fit's, and the consensus term then has nothing to fight.
+    """
+    return math.sqrt(max(0.0, info.energy - info.lam_norm * info.lam_norm))
+
+
+THRESHOLDS: dict[str, Callable[[Information, EstimatorParams], float]] = {
+    "verbatim": dead_zone_threshold, "safe": safe_threshold, "l2": l2_threshold}
+DEAD_ZONES = (*THRESHOLDS, "leakage", "off")
+
+
+def leakage_term(a_hat: np.ndarray, params: EstimatorParams) -> np.ndarray:
+    """sigma (a_hat - a_min 1) (m,): the sigma-modification of the leakage variant, subtracted from eq 9.
+
+    Guarantee, with B_dz(x) = x: the Lyapunov derivative gains -sigma a_tilde^T (a_tilde + a - a_min) and
+    the parameter term -gamma a_tilde^T (Lambda a_tilde + lambda_eps), so V decreases whenever
+    |a_tilde| > (gamma |lambda_eps| + sigma |a - a_min|) / (gamma lambda_min(Lambda) + sigma): the errors are
+    ultimately bounded without knowing phi_eps_max. With Lambda held fixed the law is a strictly stable
+    linear system, converging to the minimiser of the path's fit error plus (sigma / gamma) |a - a_min|^2:
+    its cost is that bias, small where the path excites the basis (gamma lambda >> sigma).
+    """
+    return params.leakage * (a_hat - params.a_min)
+
+
 def dead_zone(x: np.ndarray, info: Information, params: EstimatorParams) -> np.ndarray:
-    """B_dz(x) of eq 12 (verbatim), or x itself when the dead zone is off."""
-    if not params.dead_zone:
+    """B_dz(x) (m,) -> (m,) of eq 12 with the variant's threshold, or x itself for "off" and "leakage"."""
+    if params.dead_zone not in THRESHOLDS:
         return x
     scale = dead_zone_gain(x, info, params)
     return x * scale if scale > 0.0 else np.zeros_like(x)
 
 
-
 def dead_zone_gain(x: np.ndarray, info: Information, params: EstimatorParams) -> float:
-    """C(x) / |x| when C(x) >= 0, else 0; exactly zero below the threshold."""
+    """C(x) / |x| when C(x) >= 0, else 0; exactly zero below the threshold.
+
+    C(x) = |Lambda^1/2| (|Lambda^-1/2 x| - threshold), the variant's threshold.
+    """
     xn = math.sqrt(float(x @ x))
     if xn == 0.0:
         return 0.0
-    c = math.sqrt(info.lam_max) * (whitened_norm(info.chol, x) - dead_zone_threshold(info, params))
+    c = math.sqrt(info.lam_max) * (whitened_norm(info.chol, x) - THRESHOLDS[params.dead_zone](info, params))
     return c / xn if c >= 0.0 else 0.0
 
 
@@ -229,9 +301,12 @@ def pre_law(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbou
             params: EstimatorParams) -> tuple[np.ndarray, float]:
     """a_hat_pre_dot of eq 9, and the dead zone's gain C(x)/|x| (1 when the dead zone is off)."""
     x = info.Lambda @ a_hat - info.lam
-    gain = dead_zone_gain(x, info, params) if params.dead_zone else 1.0
+    gain = dead_zone_gain(x, info, params) if params.dead_zone in THRESHOLDS else 1.0
     pre = (-params.gamma * gain) * x - params.zeta * consensus_term(a_hat, neighbours)
-    return pre - params.gain * centroid_term(a_hat, moments), gain
+    pre = pre - params.gain * centroid_term(a_hat, moments)
+    if params.dead_zone == "leakage":
+        pre = pre - leakage_term(a_hat, params)
+    return pre, gain
 
 
 def projected_rate(a_hat: np.ndarray, pre: np.ndarray, params: EstimatorParams) -> np.ndarray:
@@ -250,7 +325,10 @@ def stiffness(info: Information, moments: CellMoments, neighbours: Neighbours, p
     centroid = 0.0
     if moments.mass > 0:
         centroid = float(moments.wx @ moments.wx + moments.wy @ moments.wy) / moments.mass
-    return params.adaptation_gain * (params.gamma * dz + params.zeta * consensus + params.gain * centroid)
+    rate = params.gamma * dz + params.zeta * consensus + params.gain * centroid
+    if params.dead_zone == "leakage":
+        rate += params.leakage
+    return params.adaptation_gain * rate
 
 
 def adapt(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours,

@@ -167,6 +167,8 @@ def validate_relations(s: Scenario) -> None:
     if s.estimator.a_min >= s.estimator.a_max:
         raise ConfigError("estimator.a_max", f"a value above estimator.a_min = {s.estimator.a_min}",
                           s.estimator.a_max)
+    if isinstance(s.basis.per_side, int) and not 1 <= s.basis.per_side <= 60:
+        raise ConfigError("basis.per_side", "'auto' or an integer from 1 to 60", s.basis.per_side)
     if isinstance(s.basis.sigma, float) and s.basis.sigma <= 0:
         raise ConfigError("basis.sigma", "'auto' or a positive number", s.basis.sigma)
     if isinstance(s.estimator.phi_eps_max, float) and s.estimator.phi_eps_max < 0:

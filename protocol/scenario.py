@@ -62,9 +62,19 @@ class GaussianComponentConfig(Section):
     weight: doc(float, "height of the bump", gt=0) = 1.0
 
 
+class RoughFieldConfig(Section):
+    seed: doc(int, "seed of the rough field's random phases (the field, not the run: run.seed leaves it alone)",
+              ge=0) = 0
+    hurst: doc(float, "Hurst exponent of the fractal surface: amplitude ~ |k|^-(hurst + 1); lower is rougher",
+               gt=0, lt=1) = 0.3
+    resolution: doc(int, "grid per side on which the surface is synthesised, then interpolated linearly",
+                    ge=8, le=2048) = 256
+
+
 class FieldConfig(Section):
-    kind: doc(Literal["lamps", "mixture", "raster", "samples"],
-              "lamps (modelled light), mixture (Gaussian bumps), raster or samples (measured file)") = "lamps"
+    kind: doc(Literal["lamps", "mixture", "raster", "samples", "rough"],
+              "lamps (modelled light), mixture (Gaussian bumps), raster or samples (measured file), rough "
+              "(a seeded fractal surface, finer than any basis)") = "lamps"
     floor: doc(float, "phi = floor + (1 - floor) * v / max v, so phi > 0 and its peak is 1", gt=0, lt=1) = 0.05
     lamps: doc(tuple[LampConfig, ...],
                "point lamps; irradiance P h / (d^2 + h^2)^1.5 (inverse square with incidence cosine)") = (
@@ -79,11 +89,18 @@ class FieldConfig(Section):
     columns: doc(tuple[str, str, str], "sample CSV columns for x, y and value") = ("x", "y", "value")
     select: doc(tuple[str, ...], "sample CSV row filters, each 'column=value'") = ()
     extent: doc(tuple[float, ...], "data extent (xmin, xmax, ymin, ymax); empty = from the data") = ()
+    rough: doc(RoughFieldConfig, "the rough field (kind = rough)") = section(RoughFieldConfig)
 
 
 class BasisConfig(Section):
-    per_side: doc(int, "basis centres per side, on a regular grid over Q's bounding box", ge=1, le=60) = 15
+    per_side: doc(int | Literal["auto"], "basis centres per side (1 to 60), on a regular grid over Q's bounding "
+                  "box; auto = the smallest from 5 to 40 that fits phi within auto_target and auto_step_budget "
+                  "(rac basis shows the choice)") = 15
     sigma: doc(float | Literal["auto"], "Gaussian width; auto = half the centre spacing") = "auto"
+    auto_target: doc(float, "per_side = auto: phi_eps_max at most this fraction of phi's range over Q", gt=0,
+                     lt=1) = 0.1
+    auto_step_budget: doc(float, "per_side = auto: a robot's control step (median, measured here) at most this "
+                                 "many seconds", gt=0) = 0.01
 
 
 class RobotsConfig(Section):
@@ -100,7 +117,12 @@ class EstimatorConfig(Section):
     gamma: doc(float, "dead-zone (learning) gain", ge=0) = 5.0
     zeta: doc(float, "consensus gain", ge=0) = 5.0
     adaptation_gain: doc(float, "Gamma = adaptation_gain * I", gt=0) = 1.0
-    dead_zone: doc(Literal["verbatim", "off"], "eq 12 as printed, or off (B(x) = x)") = "verbatim"
+    dead_zone: doc(Literal["verbatim", "safe", "l2", "leakage", "off"],
+                   "verbatim (eq 12 as printed); safe (a provable threshold, sqrt(path length) phi_eps_max + "
+                   "sqrt(m) a_max |Lambda^-1/2 Lambda_0|); l2 (sized from the L2 residual of the robot's own fit); "
+                   "leakage (no dead zone, sigma-modification towards a_min); off (B(x) = x, projection alone). "
+                   "docs/dead-zone.md") = "verbatim"
+    leakage: doc(float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", ge=0) = 0.005
     phi_eps_max: doc(float | Literal["auto"],
                      "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid") = "auto"
     substep_courant: doc(float, "adaptation sub-step: rate * h stays below this", gt=0, le=1.5) = 0.5

@@ -88,6 +88,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     return report.exit_code
 
 
+def _warn_at_start(scenario, truth) -> None:
+    """The one-line warning of a poorly fitting basis (world.sim.resolve.start_warning), on stderr."""
+    from world.sim.resolve import start_warning
+
+    warning = start_warning(scenario, truth)
+    if warning:
+        print(f"rac: {warning}", file=sys.stderr, flush=True)
+
+
 def cmd_lockstep(args: argparse.Namespace) -> int:
     from protocol.wire import dumps
     from world.sim.lockstep import run_lockstep, summary
@@ -95,6 +104,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
     scenario = _load(args)
     truth = compute_truth(scenario, base_dir=_base_dir(args))
+    _warn_at_start(scenario, truth)
     last = [-float("inf")]
 
     def progress(world, states) -> None:
@@ -115,20 +125,51 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from world.experiments.compare import claims, metrics_table, run_comparison, write_outputs
+    from world.experiments.estimators import estimator_table, parse_estimators, write_estimators
+    from world.sim.truth import compute_truth
 
     scenario = _load(args)
+    estimators = parse_estimators(args.estimators) if args.estimators else ()
     out = Path(args.out or f"logs/compare-{time.strftime('%Y%m%d-%H%M%S')}")
     started = time.perf_counter()
-    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers)
+    truth = compute_truth(scenario)
+    _warn_at_start(scenario, truth)
+    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers, estimators=estimators, truth=truth)
     paths = write_outputs(out, scenario, truth, outcomes)
-    print(metrics_table(truth, outcomes))
+    print(metrics_table(truth, outcomes, scenario))
     print()
     found = claims(truth, outcomes)
     for c in found:
         print(f"[{'ok' if c.holds else 'NO'}] {c.text}: {c.value}")
+    if estimators:
+        paths.update(write_estimators(out, scenario, truth, outcomes, estimators))
+        print()
+        print(estimator_table(truth, outcomes, estimators))
     print(f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote " +
           ", ".join(str(p) for p in paths.values()))
     return ExitStatus.OK if all(c.holds for c in found) else ExitStatus.FAILED
+
+
+def cmd_basis(args: argparse.Namespace) -> int:
+    from world.experiments.basis import run_basis
+
+    scenario = _load(args)
+    out = Path(args.out or f"logs/basis-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = run_basis(scenario, args.sizes, out, base_dir=_base_dir(args))
+    print(result["table"])
+    print(f"\nbasis.per_side = auto picks {result['why']}")
+    print(f"wrote {result['markdown']}, {result['figure']}")
+    return ExitStatus.OK
+
+
+def _parse_sizes(text: str) -> list[int]:
+    try:
+        sizes = _parse_seeds(text)
+    except argparse.ArgumentTypeError:
+        sizes = []
+    if not sizes or min(sizes) < 1 or max(sizes) > 60:
+        raise argparse.ArgumentTypeError(f"expected basis sizes from 1 to 60 like 5-40 or 5,10,20, got {text!r}")
+    return sorted(set(sizes))
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -262,7 +303,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
+    p.add_argument("--estimators", metavar="LIST",
+                   help="also run the robust algorithm with these estimator.dead_zone variants, e.g. "
+                        "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("basis", help="how well each basis size fits the field, and what per_side = auto picks")
+    _scenario_args(p)
+    p.add_argument("--sizes", type=_parse_sizes, default=list(range(5, 41, 5)),
+                   help="centres per side to fit (default 5,10,...,40; e.g. 5-40 for every one)")
+    p.add_argument("--out", help="output folder for basis.md and basis.png (default: logs/basis-<time>)")
+    p.set_defaults(func=cmd_basis)
 
     p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
     _scenario_args(p)

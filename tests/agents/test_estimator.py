@@ -19,7 +19,7 @@ M = BASIS.m
 
 def params(**changes) -> est.EstimatorParams:
     base = dict(a_min=1e-3, a_max=1.0, lambda0=1e-6, gamma=5.0, zeta=5.0, gain=3.0, adaptation_gain=1.0,
-                dead_zone=True, phi_eps_max=0.05, courant=0.5, max_substeps=64)
+                dead_zone="verbatim", phi_eps_max=0.05, courant=0.5, max_substeps=64)
     base.update(changes)
     return est.EstimatorParams(**base)
 
@@ -111,8 +111,8 @@ def test_dead_zone_off_is_the_identity_in_the_law_itself():
     info = toured_information()
     a = np.full(M, 0.3)
     x = info.Lambda @ a - info.lam
-    assert est.dead_zone(x, info, params(dead_zone=False)) is x
-    pre, gain = est.pre_law(a, info, no_moments(), est.Neighbours.of([], M), params(dead_zone=False, zeta=0.0))
+    assert est.dead_zone(x, info, params(dead_zone="off")) is x
+    pre, gain = est.pre_law(a, info, no_moments(), est.Neighbours.of([], M), params(dead_zone="off", zeta=0.0))
     assert gain == 1.0 and np.allclose(pre, -5.0 * x, rtol=1e-12)  # the standard law: -gamma (Lambda a - lambda)
     on, _ = est.pre_law(a, info, no_moments(), est.Neighbours.of([], M), params(zeta=0.0))
     assert np.allclose(on, -5.0 * est.dead_zone(x, info, params()), rtol=1e-12)
@@ -207,7 +207,62 @@ def test_standard_law_descends_to_the_least_squares_fit():
                 seg = pts[k - 1:k + 1]
                 info = est.accumulate_path(info, BASIS, seg, BASIS.evaluate(seg) @ a_true)
     a = np.full(M, 0.5)
-    p = params(dead_zone=False, zeta=0.0, gain=0.0, gamma=1.0)
+    p = params(dead_zone="off", zeta=0.0, gain=0.0, gamma=1.0)
     for _ in range(400):
         a, _ = est.adapt(a, info, no_moments(), est.Neighbours.of([], M), p, 0.5)
     assert np.abs(a - a_true).max() < 1e-3
+
+
+# ----------------------------------------------------------------------------- eq 8
+
+
+def triangle_rule(vertices: np.ndarray, order: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Points (k, 2) and weights (k,) integrating smooth functions over a convex polygon (v, 2): a fan of
+    triangles, each the image of the unit square under the collapsed (Duffy) map with Gauss-Legendre
+    nodes. Independent of the grid and masks the code integrates with."""
+    g, gw = np.polynomial.legendre.leggauss(order)
+    u, uw = (g + 1) / 2, gw / 2
+    pts, wts = [], []
+    a = vertices[0]
+    for b, c in zip(vertices[1:-1], vertices[2:]):
+        area2 = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+        s, t = np.meshgrid(u, u, indexing="ij")
+        ws, wt = np.meshgrid(uw, uw, indexing="ij")
+        # (s, t) in the square -> a + s (b - a) + s t (c - b), Jacobian s |det|
+        p = a[None, None, :] + s[..., None] * (b - a) + (s * t)[..., None] * (c - b)
+        pts.append(p.reshape(-1, 2))
+        wts.append((ws * wt * s * area2).ravel())
+    return np.vstack(pts), np.concatenate(wts)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_centroid_term_is_F_a_of_eq_8_by_brute_force_integrals(seed):
+    """F_i = int K (q - p)^T dq int (q - p) K^T dq / int phi_hat dq over the Voronoi cell, formed as a matrix
+    from quadrature over the polygon, against the code's F a (never formed) from its grid moments."""
+    from agents.geometry import estimated_moments, make_grid
+
+    rng = np.random.default_rng(seed)
+    region = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
+    pts = rng.uniform(0, 1, (6, 2))
+    cell = voronoi_cell(region, pts[0], {j: pts[j] for j in range(1, 6)})
+    a = rng.uniform(0.05, 1.0, M)
+    q, w = triangle_rule(cell.vertices)
+    assert w.sum() == pytest.approx(cell.area, rel=1e-12)
+    coarse_q, coarse_w = triangle_rule(cell.vertices, order=16)  # the rule has converged: a finer one agrees
+    assert float(coarse_w @ BASIS.evaluate(coarse_q)[:, 7]) == pytest.approx(float(w @ BASIS.evaluate(q)[:, 7]),
+                                                                              rel=1e-9, abs=1e-12)
+    K = BASIS.evaluate(q)  # (k, m)
+    d = q - pts[0]
+    W = K.T @ (d * w[:, None])  # (m, 2): int K (q - p)^T
+    mass = float(w @ (K @ a))
+    F = W @ W.T / mass  # eq 8
+    expected = F @ a
+    errors = []
+    for resolution in (100, 400):
+        grid = make_grid(region, BASIS, resolution)
+        moments = estimated_moments(grid, grid.window(cell), a, pts[0])
+        assert moments.mass == pytest.approx(mass, rel=5e-2 if resolution == 100 else 1e-2)
+        errors.append(float(np.linalg.norm(est.centroid_term(a, moments) - expected) / np.linalg.norm(expected)))
+    assert errors[1] < 5e-3
+    assert errors[1] < errors[0]  # the grid's integrals converge to the brute-force ones
+    assert float(a @ expected) >= 0.0  # F is positive semi-definite: the term a^T k F a of (19) is >= 0

@@ -22,6 +22,7 @@ from protocol.faults import network_fault_end
 from protocol.flooding import Mode
 from protocol.records import ModeEvent, TourEvent
 from world.analysis.runlog import RunLog
+from world.sim.truth import largest_param_error
 
 TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness
@@ -364,9 +365,14 @@ def check_bound(run: RunLog) -> Verdict:
     if not errors.size or not np.isfinite(errors).all():
         return Verdict("bound-17", prop, UNKNOWN, "no parameter error for every live robot")
     worst = float(errors.max())
-    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst}
+    e = run.scenario.estimator
+    largest = largest_param_error(run.scenario.basis.per_side ** 2, a_min=e.a_min, a_max=e.a_max)
+    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst, "largest_possible": largest,
+             "vacuous": bound >= largest}
     if worst <= bound:
-        return Verdict("bound-17", prop, TRUE, f"max |a_i - a| = {worst:.3f} <= {bound:.3f}", stats=stats)
+        note = (f" (vacuous: the bound is above {largest:.3f}, the largest error possible in the box)"
+                if bound >= largest else "")
+        return Verdict("bound-17", prop, TRUE, f"max |a_i - a| = {worst:.3f} <= {bound:.3f}{note}", stats=stats)
     return Verdict("bound-17", prop, FALSE, f"max |a_i - a| = {worst:.3f} > {bound:.3f}",
                    [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), errors)
                     if e > bound], stats)

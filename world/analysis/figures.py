@@ -75,3 +75,21 @@ def trajectory_panels(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequen
         fig.suptitle(title, fontsize=11)
     fig.savefig(path, dpi=110)
     return path
+
+
+def spectrum_plot(path: Path, series: Sequence[tuple[str, np.ndarray]], *, title: str = "") -> Path:
+    """Sorted eigenvalues (m,) of sum_i Lambda_i, one line per (label, eigenvalues), on a log scale: bound
+    (17) divides by the smallest, so a long tail of weak directions makes the bound large."""
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for label, values in series:
+        v = np.sort(np.asarray(values, dtype=float))[::-1]
+        line, = ax.semilogy(np.arange(1, len(v) + 1), np.maximum(v, 1e-300), lw=1.4,
+                            label=f"{label}: min {v[-1]:.2g}, max {v[0]:.2g}")
+        ax.plot([len(v)], [max(v[-1], 1e-300)], "o", color=line.get_color())
+    ax.set_xlabel("eigenvalue rank")
+    ax.set_ylabel("eigenvalue of sum_i Lambda_i")
+    ax.set_title(title or "the spectrum behind bound (17): it divides by the smallest eigenvalue", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    return path

@@ -21,6 +21,7 @@ import numpy as np
 from protocol.wire import MODE_NAMES, to_builtins
 from world.analysis.checkers import run_checks
 from world.analysis.runlog import RunLog, sender_of
+from world.sim.truth import describe_bound, largest_param_error
 
 CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
 TOP_LINKS = 8  # links shown in the terminal's fault table
@@ -214,6 +215,10 @@ def _metrics_section(run: RunLog) -> dict[str, Any]:
                    l2_optimal=None if basis is None else basis.optimal_l2,
                    phi_eps_max=None if basis is None else basis.phi_eps_max, converged=last.converged,
                    missed_ticks=last.missed_ticks, alive=int(last.alive.sum()))
+        s = run.scenario
+        if s is not None and isinstance(s.basis.per_side, int):
+            out["largest_param_error"] = largest_param_error(s.basis.per_side ** 2, a_min=s.estimator.a_min,
+                                                             a_max=s.estimator.a_max)
     if final is not None and final.summary is not None:
         w = final.summary
         out["final_status"] = {"outcome": w.outcome, "t": w.t, "ticks": w.ticks, "missed_ticks": w.missed_ticks,
@@ -378,12 +383,20 @@ def _render_metrics(m: dict[str, Any]) -> list[str]:
              f"  cost H {_num(m.get('cost'))}{ratio}; under K^T a {_num(m.get('cost_model'))}",
              f"  consensus spread {_num(m.get('consensus'))}, max |p - C_hat| {_num(m.get('max_centroid_error'))}, "
              f"max |a_hat - a| {_num(m.get('max_param_error'))} (bound (17): {_num(m.get('bound'))})",
+             *_bound_line(m),
              f"  L2(phi_hat - phi) mean {_num(m.get('l2_mean'))} (optimal reconstruction {_num(m.get('l2_optimal'))}),"
              f" Linf max {_num(m.get('linf_max'))}, Lyapunov V {_num(m.get('lyapunov'))}"]
     fs = m.get("final_status")
     if fs:
         lines.append("  world: " + ", ".join(f"{k} {_num(v) if isinstance(v, float) else v}" for k, v in fs.items()))
     return lines
+
+
+def _bound_line(m: dict[str, Any]) -> list[str]:
+    bound, error, largest = m.get("bound"), m.get("max_param_error"), m.get("largest_param_error")
+    if bound is None or error is None or largest is None or not math.isfinite(bound):
+        return []
+    return [f"  {describe_bound(bound, error, largest)}"]
 
 
 def _render_checkers(c: dict[str, Any]) -> list[str]:

@@ -12,7 +12,7 @@ import math
 import multiprocessing
 import statistics
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,13 +39,38 @@ class RunOutcome:
     trajectory: np.ndarray  # (ticks, n, 2)
     toured: list[int]  # basis centres in some robot's tour
     tour_counts: list[int]  # how many tours each centre is in
+    variant: str = ""  # the estimator.dead_zone of an estimator comparison's run; "" for the paper's runs
+    eigenvalues: np.ndarray | None = None  # (m,) of sum_i Lambda_i once every robot covers (after the tours)
+    final_eigenvalues: np.ndarray | None = None  # (m,) of sum_i Lambda_i at the end
 
 
-def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
-    """One lockstep run (in a worker process)."""
-    scenario = replace_in(scenario_from_dict(table), **{"run.algorithm": algorithm, "run.seed": seed})
+class _Spectrum:
+    """on_tick: the eigenvalues of the world's sum of Lambda_i at the first tick every live robot covers;
+    ``final()`` gives them at the end."""
+
+    def __init__(self) -> None:
+        self.eigenvalues: np.ndarray | None = None
+        self.world = None
+
+    def __call__(self, world, states) -> None:
+        self.world = world
+        if self.eigenvalues is None and all(s.phase == "cover" for s, a in zip(states, world.alive) if a):
+            self.eigenvalues = np.linalg.eigvalsh(world.lambdas[world.alive].sum(axis=0))
+
+    def final(self) -> np.ndarray | None:
+        w = self.world
+        return None if w is None else np.linalg.eigvalsh(w.lambdas[w.alive].sum(axis=0))
+
+
+def run_one(table: dict, algorithm: str, seed: int, variant: str = "") -> RunOutcome:
+    """One lockstep run (in a worker process); ``variant``: this estimator.dead_zone instead of the table's."""
+    changes: dict = {"run.algorithm": algorithm, "run.seed": seed}
+    if variant:
+        changes["estimator.dead_zone"] = variant
+    scenario = replace_in(scenario_from_dict(table), **changes)
     truth = compute_truth(scenario)
-    result = run_lockstep(scenario, truth)
+    spectrum = _Spectrum()
+    result = run_lockstep(scenario, truth, on_tick=spectrum)
     m = truth.geometry.basis.m
     counts = np.zeros(m, dtype=int)
     for ids in result.tours.values():
@@ -61,20 +86,36 @@ def run_one(table: dict, algorithm: str, seed: int) -> RunOutcome:
             metrics[key] = math.nan
     return RunOutcome(algorithm=algorithm, seed=seed, metrics=metrics, a_hat=result.final_states[0].a_hat,
                       trajectory=result.trajectory, toured=[int(i) for i in np.flatnonzero(counts)],
-                      tour_counts=counts.tolist())
+                      tour_counts=counts.tolist(), variant=variant, eigenvalues=spectrum.eigenvalues,
+                      final_eigenvalues=spectrum.final())
 
 
 def run_comparison(scenario: Scenario, seeds: list[int], *, workers: int = 2,
-                   algorithms: tuple[str, ...] = ALGORITHMS) -> tuple[Truth, list[RunOutcome]]:
-    truth = compute_truth(scenario)  # fills the cache before the workers start
+                   algorithms: tuple[str, ...] = ALGORITHMS, estimators: tuple[str, ...] = (),
+                   truth: Truth | None = None) -> tuple[Truth, list[RunOutcome]]:
+    """The paper's runs (algorithms x seeds) and, for each of ``estimators`` (estimator.dead_zone values), the
+    robust algorithm with that dead zone (``RunOutcome.variant`` set). The scenario's own dead zone reuses
+    the robust runs: the same scenario gives the same run."""
+    truth = truth or compute_truth(scenario)  # fills the cache before the workers start
     table = scenario_to_dict(scenario)
-    jobs = [(a, s) for a in algorithms for s in seeds]
+    own = scenario.estimator.dead_zone if "robust" in algorithms else None
+    jobs = [(a, s, "") for a in algorithms for s in seeds]
+    jobs += [("robust", s, v) for v in estimators if v != own for s in seeds]
     if workers <= 1:
-        return truth, [run_one(table, a, s) for a, s in jobs]
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(run_one, table, a, s) for a, s in jobs]
-        return truth, [f.result() for f in futures]
+        done = [run_one(table, a, s, v) for a, s, v in jobs]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(run_one, table, a, s, v) for a, s, v in jobs]
+            done = [f.result() for f in futures]
+    if own in estimators:
+        done += [replace(o, variant=own) for o in done if o.algorithm == "robust" and not o.variant]
+    return truth, done
+
+
+def paper_runs(outcomes: list[RunOutcome]) -> list[RunOutcome]:
+    """The runs of the paper's comparison (not an estimator comparison's)."""
+    return [o for o in outcomes if not o.variant]
 
 
 # ----------------------------------------------------------------------------- the claims
@@ -97,6 +138,7 @@ def _sd(values: list[float]) -> float:
 
 def claims(truth: Truth, outcomes: list[RunOutcome]) -> list[Claim]:
     """The paper's claims as figures, on the runs given (issue 2's thresholds)."""
+    outcomes = paper_runs(outcomes)
     by = {a: [o for o in outcomes if o.algorithm == a] for a in ALGORITHMS}
     robust, standard = by["robust"], by["standard"]
     out: list[Claim] = []
@@ -125,8 +167,9 @@ def claims(truth: Truth, outcomes: list[RunOutcome]) -> list[Claim]:
     return out
 
 
-def metrics_table(truth: Truth, outcomes: list[RunOutcome]) -> str:
-    """Markdown: mean +- sd over seeds per algorithm."""
+def metrics_table(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | None = None) -> str:
+    """Markdown: mean +- sd over seeds per algorithm, and bound (17) beside the true error."""
+    outcomes = paper_runs(outcomes)
     rows = [("cost / k-means optimum", "cost_ratio", 3), ("L2(phi_hat - phi)", "l2", 4),
             ("L2 / optimal reconstruction's", "l2_over_optimal", 2), ("Linf(phi_hat - phi)", "linf", 3),
             ("max abs(p_i - C_hat_i)", "max_centroid_error", 4), ("consensus spread", "consensus", 4),
@@ -145,10 +188,36 @@ def metrics_table(truth: Truth, outcomes: list[RunOutcome]) -> str:
     lines.append("")
     lines.append(f"Optimal reconstruction (LP, eq 5): phi_eps_max = {truth.optimal.phi_eps_max:.4f}, "
                  f"L2 = {truth.optimal.l2:.4f}. Weighted k-means optimum (50 restarts): H = {truth.kmeans_cost:.6f}.")
+    lines += bound_lines(truth, outcomes, scenario)
     return "\n".join(lines)
 
 
+def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | None = None) -> list[str]:
+    """Bound (17) next to the true error, said plainly when it is not small, with what makes it large."""
+    robust = [o for o in outcomes if o.algorithm == "robust" and math.isfinite(o.metrics["bound"])]
+    if not robust:
+        return []
+    bound = _mean([o.metrics["bound"] for o in robust])
+    error = _mean([o.metrics["max_param_error"] for o in robust])
+    out = ["", f"Bound (17), robust runs: {bound:.3g} against a true max |a_hat_i - a| of {error:.3g} "
+               f"({bound / error:.0f}x the true error)."]
+    if scenario is not None:
+        e = scenario.estimator
+        largest = math.sqrt(truth.geometry.basis.m) * (e.a_max - e.a_min)
+        if bound >= largest:
+            out[-1] += (f" It is not small: above {largest:.3g}, the largest error any a_hat in "
+                        f"[a_min, a_max]^m can have, so it certifies nothing.")
+    eig = [o.eigenvalues for o in robust if o.eigenvalues is not None]
+    if eig:
+        low, high = _mean([float(v[0]) for v in eig]), _mean([float(v[-1]) for v in eig])
+        out[-1] += (f" Once every robot covers, the eigenvalues of sum_i Lambda_i run from {low:.3g} to {high:.3g}: "
+                    f"the bound divides by the smallest (fig_bound_eigenvalues.png).")
+    return out
+
+
 def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict[str, Path]:
+    """Figures 3 and 4, the spectrum behind bound (17), and metrics.md/.csv/.json, of the paper's runs."""
+    outcomes = paper_runs(outcomes)
     out_dir.mkdir(parents=True, exist_ok=True)
     g = truth.geometry
     first = {a: next((o for o in outcomes if o.algorithm == a), None) for a in ALGORITHMS}
@@ -167,7 +236,15 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
     if traj_panels:
         paths["fig4"] = figures.trajectory_panels(out_dir / "fig4_trajectories.png", traj_panels, g.region,
                                                   centres=g.basis.centres)
-    table = metrics_table(truth, outcomes)
+    spectra = []
+    for o in (first["robust"], first["standard"]):
+        if o is not None and o.algorithm == "robust" and o.eigenvalues is not None:
+            spectra.append((f"robust, seed {o.seed}, every robot covering", o.eigenvalues))
+        if o is not None and o.final_eigenvalues is not None:
+            spectra.append((f"{o.algorithm}, seed {o.seed}, at the end", o.final_eigenvalues))
+    if spectra:
+        paths["bound"] = figures.spectrum_plot(out_dir / "fig_bound_eigenvalues.png", spectra)
+    table = metrics_table(truth, outcomes, scenario)
     found = claims(truth, outcomes)
     md = [f"# Paper comparison: {scenario.run.name}", "", table, "", "## Claims", ""]
     md += [f"- [{'x' if c.holds else ' '}] {c.text}: {c.value}" for c in found]

@@ -36,7 +36,7 @@ from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopba
 from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
-from world.sim.resolve import resolve_scenario
+from world.sim.resolve import resolve_scenario, start_warning
 from world.sim.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
@@ -108,6 +108,9 @@ class Launcher:
         """Resolve the scenario (LP and k-means from the cache, computed on first use) into logs/<id>.toml."""
         self.truth = compute_truth(self.scenario, base_dir=self.base_dir)
         resolved = resolve_scenario(self.scenario, self.truth)
+        warning = start_warning(self.scenario, self.truth)
+        if warning:
+            self.progress(warning)
         if resolved.field.path and self.base_dir is not None and not Path(resolved.field.path).is_absolute():
             resolved = replace_in(resolved, **{"field.path": str((self.base_dir / resolved.field.path).resolve())})
         self.logs_dir.mkdir(parents=True, exist_ok=True)

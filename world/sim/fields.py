@@ -1,4 +1,5 @@
-"""Weighting functions phi over Q: modelled (lamps, Gaussian mixture) and measured (raster, samples).
+"""Weighting functions phi over Q: modelled (lamps, Gaussian mixture), measured (raster, samples) and
+generated (rough: a seeded fractal surface whose detail is finer than any basis a robot can afford).
 
 Every field is normalised the same way, phi = floor + (1 - floor) * max(v, 0) / max v, so its peak is
 1 and it stays strictly positive, as the paper requires.
@@ -51,6 +52,32 @@ def gaussian_mixture(points: np.ndarray, means: np.ndarray, sigmas: np.ndarray, 
     return (weights[None, :] * np.exp(-d2 / (2 * sigmas[None, :] ** 2))).sum(axis=1)
 
 
+def fractal_surface(resolution: int, hurst: float, seed: int) -> np.ndarray:
+    """A periodic fractional-Brownian surface (resolution, resolution) by spectral synthesis, shifted to min 0.
+
+    Each Fourier mode k != 0 gets a Gaussian random coefficient of amplitude |k|^-(hurst + 1) (so the power
+    spectrum falls as |k|^-(2 hurst + 2), the spectrum of fBm in two dimensions); the constant mode is 0.
+    Every scale carries detail: however fine a basis, some of the surface stays beyond it.
+    """
+    rng = np.random.default_rng([seed, 0x520F])
+    k = np.fft.fftfreq(resolution) * resolution
+    kk = np.hypot(k[:, None], k[None, :])
+    amplitude = np.zeros_like(kk)
+    amplitude[kk > 0] = kk[kk > 0] ** -(hurst + 1.0)
+    coefficients = amplitude * (rng.standard_normal(kk.shape) + 1j * rng.standard_normal(kk.shape))
+    surface = np.fft.ifft2(coefficients).real
+    return surface - surface.min()
+
+
+def _rough(config: FieldConfig, region: Region) -> Callable[[np.ndarray], np.ndarray]:
+    r = config.rough
+    surface = fractal_surface(r.resolution, r.hurst, r.seed)  # rows = y, columns = x, over Q's box
+    xmin, xmax, ymin, ymax = region.bounds
+    xs, ys = np.linspace(xmin, xmax, r.resolution), np.linspace(ymin, ymax, r.resolution)
+    interp = RegularGridInterpolator((ys, xs), surface, method="linear", bounds_error=False, fill_value=None)
+    return lambda q: interp(q[:, ::-1])
+
+
 def build_field(config: FieldConfig, region: Region, *, base_dir: Path | None = None) -> Field:
     """The scenario's field. Relative file paths resolve against ``base_dir`` (the scenario's folder)."""
     if config.kind == "lamps":
@@ -66,6 +93,10 @@ def build_field(config: FieldConfig, region: Region, *, base_dir: Path | None = 
         raw = lambda q: gaussian_mixture(q, means, sigmas, weights)  # noqa: E731
         extra = means
         text = f"mixture of {len(means)} Gaussians"
+    elif config.kind == "rough":
+        raw = _rough(config, region)
+        extra = np.zeros((0, 2))
+        text = f"rough fractal surface (Hurst {config.rough.hurst}, seed {config.rough.seed})"
     else:
         path = Path(config.path)
         if base_dir is not None and not path.is_absolute():

@@ -1,5 +1,6 @@
 """The scenario as the robots get it: what the world fills in before a run starts.
 
+- ``basis.per_side = "auto"`` becomes the size ``compute_truth`` chose (``world.sim.basis_fit``);
 - ``estimator.phi_eps_max = "auto"`` becomes the number (the robots know the bound);
 - each partition's ``members`` (whom it cuts off) is taken from the start positions' Voronoi graph.
 """
@@ -13,6 +14,7 @@ from scipy.sparse.csgraph import connected_components
 
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import PartitionConfig, Scenario
+from world.sim.basis_fit import basis_warning
 from world.sim.model import initial_positions
 from world.sim.topology import voronoi_graph
 from world.sim.truth import Truth
@@ -55,6 +57,8 @@ def partition_members(part: PartitionConfig, positions: np.ndarray, adj: list[tu
 
 def resolve_scenario(scenario: Scenario, truth: Truth) -> Scenario:
     s = scenario
+    if s.basis.per_side == "auto":
+        s = replace_in(s, **{"basis.per_side": truth.geometry.basis.nx})
     if s.estimator.phi_eps_max == "auto":
         s = replace_in(s, **{"estimator.phi_eps_max": truth.optimal.phi_eps_max})
     if s.faults.partitions and any(not p.members for p in s.faults.partitions):
@@ -65,3 +69,13 @@ def resolve_scenario(scenario: Scenario, truth: Truth) -> Scenario:
         table["faults"]["partitions"] = [scenario_to_dict(p) for p in parts]
         s = scenario_from_dict(table)
     return s
+
+
+def start_warning(scenario: Scenario, truth: Truth) -> str | None:
+    """The one line a run prints at its start when the basis fits phi poorly (phi_eps_max over 10% of phi's
+    range), saying what that does to the dead zone and what to try; None when it fits."""
+    resolved = resolve_scenario(scenario, truth)
+    inside = truth.phi_grid[truth.inside]
+    dead_zone = resolved.estimator.dead_zone if resolved.run.algorithm == "robust" else "off"
+    return basis_warning(float(resolved.estimator.phi_eps_max), float(inside.max() - inside.min()),
+                         per_side=truth.geometry.basis.nx, dead_zone=dead_zone)

@@ -21,9 +21,10 @@ from scipy.spatial import cKDTree
 
 from agents.basis import GaussianBasis
 from agents.core import Geometry, make_geometry
-from agents.geometry import Region
+from agents.geometry import Region, make_region
 from protocol.records import BasisInfo, GridF64, RunContext
 from protocol.scenario import Scenario
+from world.sim.basis_fit import resolve_basis
 from world.sim.fields import Field, build_field
 
 log = logging.getLogger(__name__)
@@ -217,8 +218,14 @@ class Truth:
 
 def compute_truth(scenario: Scenario, *, base_dir: Path | None = None, geometry: Geometry | None = None,
                   with_kmeans: bool = True) -> Truth:
-    geometry = geometry or make_geometry(scenario)
-    field = build_field(scenario.field, geometry.region, base_dir=base_dir)
+    """Everything a run needs to know that the robots do not; ``basis.per_side = "auto"`` is chosen here
+    (``world.sim.basis_fit``), and ``resolve_scenario`` then writes the choice into the scenario."""
+    if geometry is None:
+        field = build_field(scenario.field, make_region(scenario.region.vertices), base_dir=base_dir)
+        scenario = resolve_basis(scenario, field=field)
+        geometry = make_geometry(scenario)
+    else:
+        field = build_field(scenario.field, geometry.region, base_dir=base_dir)
     grid = geometry.grid
     phi_grid = field.on_grid(grid.xs, grid.ys)
     optimal = reconstruction(scenario, field, geometry)
@@ -291,6 +298,24 @@ def theorem_bound(lam_max: np.ndarray, lam_min: np.ndarray, beta_norm: np.ndarra
     """Right side of (17) from each robot's |Lambda^1/2|^2, lambda_min and |Lambda^-1/2 beta| (n,)."""
     numer = np.sum(2.0 * np.sqrt(lam_max) * (beta_norm * phi_eps_max + lambda0 * a_max / np.sqrt(lam_min)))
     return float(numer / min_eig_sum) if min_eig_sum > 0 else math.inf
+
+
+def largest_param_error(m: int, *, a_min: float, a_max: float) -> float:
+    """sqrt(m) (a_max - a_min): the largest |a_hat - a| two vectors of [a_min, a_max]^m can have. A bound (17)
+    at or above it says nothing."""
+    return math.sqrt(m) * (a_max - a_min)
+
+
+def describe_bound(bound: float, error: float, largest: float) -> str:
+    """Bound (17) beside the true error, in words: how many times the error, and whether it says anything."""
+    if not (math.isfinite(bound) and math.isfinite(error)):
+        return f"bound (17) {bound:.4g}, true max |a_hat - a| {error:.4g}"
+    ratio = f"{bound / error:.0f}x the true error" if error > 0 else "the true error is 0"
+    text = f"bound (17) {bound:.4g} against the true max |a_hat - a| {error:.4g} ({ratio})"
+    if bound >= largest:
+        return text + (f"; not small: above {largest:.4g}, the largest error possible in [a_min, a_max]^m, "
+                       "so it certifies nothing here")
+    return text + f"; informative: below {largest:.4g}, the largest error possible in [a_min, a_max]^m"
 
 
 def run_context(truth: Truth) -> RunContext:

@@ -155,6 +155,11 @@ def test_convergence_checkers_fail_on_planted_final_values(clean):
                                                           t.centroid_error))
     assert verdict(_last_truth_changed(clean, errors), "centroids").status == FALSE
     assert verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1e-3)), "bound-17").status == FALSE
+    informative = verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1.0)), "bound-17")
+    vacuous = verdict(_last_truth_changed(clean, lambda t: replace(t, bound=100.0)), "bound-17")
+    assert informative.status == vacuous.status == TRUE
+    assert not informative.stats["vacuous"] and "vacuous" not in informative.detail
+    assert vacuous.stats["vacuous"] and "vacuous: the bound is above 5.994" in vacuous.detail
 
 
 def test_cost_and_lyapunov_checkers_fail_on_a_rise(clean):

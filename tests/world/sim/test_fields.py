@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 
 from agents.geometry import make_region
 from protocol.config import load_scenario
@@ -120,3 +121,40 @@ def test_the_measured_chamber_light_map_loads_as_raster_and_as_samples(shared_da
     a, b = raster.on_grid(xs, xs), samples.on_grid(xs, xs)
     assert a.min() > 0.05 and a.max() == pytest.approx(1.0, abs=0.05)
     assert np.abs(a - b).max() < 0.15  # bilinear on the grid versus triangulated samples
+
+
+def test_the_rough_field_is_seeded_and_rough_at_every_scale():
+    from world.sim.fields import fractal_surface
+
+    a, b = fractal_surface(128, 0.3, 0), fractal_surface(128, 0.3, 0)
+    assert np.array_equal(a, b) and a.min() == 0.0
+    assert not np.allclose(a, fractal_surface(128, 0.3, 1))
+    # the power spectrum falls as |k|^-(2 H + 2): fit the slope over radial shells
+    power = np.abs(np.fft.fft2(a - a.mean())) ** 2
+    k = np.hypot(*np.meshgrid(np.fft.fftfreq(128) * 128, np.fft.fftfreq(128) * 128))
+    shells = np.arange(2, 50)
+    mean = [power[(k >= s - 0.5) & (k < s + 0.5)].mean() for s in shells]
+    slope = np.polyfit(np.log(shells), np.log(mean), 1)[0]
+    assert slope == pytest.approx(-(2 * 0.3 + 2), abs=0.25)
+    phi = field_of("field.kind=rough")
+    grid = phi.on_grid(np.linspace(0, 1, 101), np.linspace(0, 1, 101))
+    assert grid.min() >= 0.05 - 1e-12 and grid.max() == pytest.approx(1.0, abs=0.02)
+    assert not np.allclose(grid, field_of("field.kind=rough", "field.rough.seed=1").on_grid(
+        np.linspace(0, 1, 101), np.linspace(0, 1, 101)))
+    assert field_of("field.kind=rough", "run.seed=7").on_grid(np.linspace(0, 1, 101), np.linspace(0, 1, 101)) \
+        == pytest.approx(grid)  # the run's seed leaves the field alone
+
+
+def test_no_affordable_basis_represents_the_rough_field():
+    """The LP's worst error at 6 and at 12 centres per side stays a large part of phi's range, while the smooth
+    light field is fitted to a few percent."""
+    from world.sim.basis_fit import field_range, fit_size
+
+    worst = {}
+    for kind in ("rough", "lamps"):
+        s = small_scenario(f"field.kind={kind}")
+        phi = build_field(s.field, UNIT)
+        spread = field_range(phi, UNIT)
+        worst[kind] = [fit_size(s, phi, per_side, timed=False).phi_eps_max / spread for per_side in (6, 12)]
+    assert min(worst["rough"]) > 0.15 and worst["lamps"][1] < 0.06, worst
+    assert worst["rough"][1] > 3 * worst["lamps"][1]
