@@ -215,17 +215,20 @@ def safe_threshold(info: Information, params: EstimatorParams) -> float:
 
 
 def l2_threshold(info: Information, params: EstimatorParams) -> float:
-    """r_i, the L2 residual of the robot's own regularised fit along its path:
+    """sqrt(r_i^2 + m lambda0 a_max^2), r_i the L2 residual of the robot's own regularised fit along its path:
     r_i^2 = min_a int (K^T a - phi)^2 ds + a^T Lambda_0 a = int phi^2 ds - lambda^T Lambda^-1 lambda.
 
     A threshold T is safe for a comparison vector a when T^2 >= int phi_eps^2 ds + a^T Lambda_0 a, the
-    regularised path residual of a (docs/dead-zone.md); ``safe`` bounds that by its worst case, this variant
-    puts in its smallest value, which the robot measures. No phi_eps_max is needed. Guarantee: parameters
-    in [a_min, a_max]^m (projection), and the sign argument for the robot's own fit only; adaptation stops
-    once the path's excess residual over that fit is below r_i^2, so the path error settles within about
-    sqrt(2) of the fit's, and the consensus term then has nothing to fight.
+    regularised path residual of a (docs/dead-zone.md, Lemma 2'). ``safe`` bounds its path part by the
+    worst case l_i phi_eps_max^2; this variant puts in the smallest value the path part can take, which
+    the robot measures, and keeps the bound m lambda0 a_max^2 on the prior part (a common a need not be
+    small where the robot's path never went). No phi_eps_max is needed. Guarantee: parameters in
+    [a_min, a_max]^m (projection), and the sign argument for every a whose path residual is at most r_i^2;
+    adaptation stops once the path's excess residual over its own fit is below T^2, so the path error
+    settles within about sqrt(2) of the fit's and the consensus term then has nothing to fight.
     """
-    return math.sqrt(max(0.0, info.energy - info.lam_norm * info.lam_norm))
+    prior = info.lam.size * params.lambda0 * params.a_max * params.a_max
+    return math.sqrt(max(0.0, info.energy - info.lam_norm * info.lam_norm) + prior)
 
 
 THRESHOLDS: dict[str, Callable[[Information, EstimatorParams], float]] = {

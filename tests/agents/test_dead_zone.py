@@ -211,6 +211,10 @@ def test_the_verbatim_prior_term_is_short_by_up_to_sqrt_m():
     need = est.whitened_norm(info.chol, lam_eps)
     assert need > 3 * est.dead_zone_threshold(info, p)
     assert need <= est.safe_threshold(info, p)
+    a_tilde, x = adversarial_state(info, lam_eps, 2 * est.dead_zone_threshold(info, p))
+    b = est.dead_zone(x, info, p)
+    assert np.linalg.norm(b) > 0 and float(a_tilde @ b) < 0  # V would increase, with phi representable
+    assert np.all(est.dead_zone(x, info, replace(p, dead_zone="safe")) == 0.0)
 
 
 def adversarial_state(info: est.Information, lam_eps: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -289,12 +293,17 @@ def test_the_l2_threshold_is_the_residual_of_the_robots_own_regularised_fit():
     fit, *_ = np.linalg.lstsq(design, target, rcond=None)
     residual = float(np.sum((design @ fit - target) ** 2))
     p = params(dead_zone="l2")
-    assert est.l2_threshold(info, p) == pytest.approx(math.sqrt(residual), rel=1e-6)
+    prior = M * 1e-6 * 1.0**2  # m lambda0 a_max^2: what the prior part of a common a's residual can reach
+    assert est.l2_threshold(info, p) == pytest.approx(math.sqrt(residual + prior), rel=1e-6)
     a = rng.uniform(0.1, 0.9, M)
     exact_info = information(pts, K @ a)
-    # a field the basis represents leaves only the regularisation, at most lambda0 |a|^2
-    assert est.l2_threshold(exact_info, p) <= math.sqrt(1e-6) * np.linalg.norm(a) + 1e-6
-    assert est.l2_threshold(exact_info, p) < 0.01 * est.l2_threshold(info, p)
+    # a field the basis represents leaves only the regularisation, at most lambda0 |a|^2, and the prior term
+    assert est.l2_threshold(exact_info, p) <= math.sqrt(1e-6 * float(a @ a) + prior) + 1e-6
+    assert est.l2_threshold(exact_info, p) < 0.1 * est.l2_threshold(info, p)
+    # never wider than sqrt(l phi_eps_max^2 + 2 m lambda0 a_max^2) when |phi_eps| <= phi_eps_max along the path
+    eps = 0.05 * np.sign(rng.normal(size=len(pts)))
+    info_eps, _ = mismatch(pts, a, eps)
+    assert est.l2_threshold(info_eps, p) <= math.sqrt(info_eps.length * 0.05**2 + 2 * prior) * (1 + 1e-9)
 
 
 def test_leakage_converges_to_the_regularised_fit_towards_a_min():

@@ -396,7 +396,7 @@ def _bound_line(m: dict[str, Any]) -> list[str]:
     bound, error, largest = m.get("bound"), m.get("max_param_error"), m.get("largest_param_error")
     if bound is None or error is None or largest is None or not math.isfinite(bound):
         return []
-    return [f"  {describe_bound(bound, error, largest)}"]
+    return [f"  {describe_bound(bound, error, largest, m.get('min_eig_sum'))}"]
 
 
 def _render_checkers(c: dict[str, Any]) -> list[str]:

@@ -207,11 +207,15 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
         if bound >= largest:
             out[-1] += (f" It is not small: above {largest:.3g}, the largest error any a_hat in "
                         f"[a_min, a_max]^m can have, so it certifies nothing.")
-    eig = [o.eigenvalues for o in robust if o.eigenvalues is not None]
+    eig = [o.final_eigenvalues for o in robust if o.final_eigenvalues is not None]
     if eig:
         low, high = _mean([float(v[0]) for v in eig]), _mean([float(v[-1]) for v in eig])
-        out[-1] += (f" Once every robot covers, the eigenvalues of sum_i Lambda_i run from {low:.3g} to {high:.3g}: "
-                    f"the bound divides by the smallest (fig_bound_eigenvalues.png).")
+        numerator = _mean([o.metrics["bound"] * float(o.final_eigenvalues[0]) for o in robust
+                           if o.final_eigenvalues is not None])
+        out[-1] += (f" At the end the eigenvalues of sum_i Lambda_i run from {low:.3g} to {high:.3g} "
+                    f"(fig_bound_eigenvalues.png): the bound divides by the smallest, and its numerator, "
+                    f"sum_j 2 |Lambda_j^1/2| (|Lambda_j^-1/2 beta_j| phi_eps_max + |Lambda_j^-1/2 Lambda_0| a_max) = "
+                    f"{numerator:.3g}, adds up every robot's worst case along its whole path.")
     return out
 
 

@@ -23,7 +23,7 @@ from world.sim.truth import Truth
 
 ROWS = (("cost / k-means", "cost_ratio", 3), ("L2(phi_hat - phi)", "l2", 4), ("L2 / optimal", "l2_over_optimal", 2),
         ("Linf", "linf", 3), ("consensus spread", "consensus", 4), ("max abs(p - C_hat)", "max_centroid_error", 4),
-        ("converged", "converged", 2), ("end (s)", "end_time", 1))
+        ("converged", "converged", 0), ("end (s)", "end_time", 1))
 
 
 def parse_estimators(text: str) -> tuple[str, ...]:
@@ -56,13 +56,16 @@ def estimator_table(truth: Truth, outcomes: list[RunOutcome], estimators: tuple[
         cells = []
         for _, key, digits in ROWS:
             vals = [o.metrics[key] for o in runs if math.isfinite(o.metrics[key])]
+            if key == "converged":
+                cells.append(f"{sum(v > 0 for v in vals)}/{len(runs)}")
+                continue
             cells.append("-" if not vals else f"{_mean(vals):.{digits}f}" +
                          (f" +- {_sd(vals):.{digits}f}" if len(vals) > 1 else ""))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(f"phi_eps_max = {truth.optimal.phi_eps_max:.4f}, optimal reconstruction's L2 = "
-                 f"{truth.optimal.l2:.4f}, k-means H = {truth.kmeans_cost:.6f}; converged: the fraction of runs "
-                 "that met the stopping rule before the time limit.")
+                 f"{truth.optimal.l2:.4f}, k-means H = {truth.kmeans_cost:.6f}; converged: the runs that met the "
+                 "stopping rule (max |p_i - C_hat_i| and spread below 0.005 for 1 s) before the time limit.")
     return "\n".join(lines)
 
 
@@ -79,6 +82,8 @@ def bar_figure(path: Path, outcomes: list[RunOutcome], estimators: tuple[str, ..
                 ax.bar(k, vals.mean(), color="tab:blue" if k < len(estimators) else "0.7", width=0.7)
                 ax.plot(np.full(vals.size, k), vals, "k.", ms=4)
         ax.axhline(line, color="tab:red", ls=":", lw=1)
+        if key == "cost_ratio":
+            ax.set_ylim(bottom=0.9)
         ax.set_xticks(range(len(rows)), [name for name, _ in rows], rotation=30, fontsize=8)
         ax.set_title(label, fontsize=9)
         if key == "l2_over_optimal":

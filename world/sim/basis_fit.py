@@ -143,9 +143,10 @@ def choose_per_side(scenario: Scenario, field: Field) -> tuple[int, list[SizeFit
         previous = size
     within = [f for f in tried if f.step_s <= b.auto_step_budget] or tried[:1]
     best = min(within, key=lambda f: f.phi_eps_max)
-    return best.per_side, tried, (f"no basis from {AUTO_SIZES[0]} to {AUTO_SIZES[1]} per side within the step "
-                                  f"budget fits phi_eps_max under {target:.3g}; {best.per_side} per side comes "
-                                  f"closest ({best.phi_eps_max:.3g}, {best.phi_eps_max / spread:.0%} of the range)")
+    return best.per_side, tried, (f"{best.per_side} per side, the closest within the step budget "
+                                  f"({best.phi_eps_max:.3g}, {best.phi_eps_max / spread:.0%} of phi's range): no "
+                                  f"basis from {AUTO_SIZES[0]} to {AUTO_SIZES[1]} per side within "
+                                  f"{1e3 * b.auto_step_budget:.2f} ms fits phi_eps_max under {target:.3g}")
 
 
 def _why(fit: SizeFit, target: float, spread: float, budget: float) -> str:

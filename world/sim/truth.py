@@ -306,12 +306,15 @@ def largest_param_error(m: int, *, a_min: float, a_max: float) -> float:
     return math.sqrt(m) * (a_max - a_min)
 
 
-def describe_bound(bound: float, error: float, largest: float) -> str:
-    """Bound (17) beside the true error, in words: how many times the error, and whether it says anything."""
+def describe_bound(bound: float, error: float, largest: float, min_eig: float | None = None) -> str:
+    """Bound (17) beside the true error, in words: how many times the error, whether it says anything and,
+    given min eig(sum_j Lambda_j), how much of it is the numerator and how much the division."""
     if not (math.isfinite(bound) and math.isfinite(error)):
         return f"bound (17) {bound:.4g}, true max |a_hat - a| {error:.4g}"
     ratio = f"{bound / error:.0f}x the true error" if error > 0 else "the true error is 0"
     text = f"bound (17) {bound:.4g} against the true max |a_hat - a| {error:.4g} ({ratio})"
+    if min_eig is not None and math.isfinite(min_eig) and min_eig > 0:
+        text += f"; = numerator {bound * min_eig:.4g} / min eig(sum_j Lambda_j) {min_eig:.4g}"
     if bound >= largest:
         return text + (f"; not small: above {largest:.4g}, the largest error possible in [a_min, a_max]^m, "
                        "so it certifies nothing here")
