@@ -216,8 +216,8 @@ def _metrics_section(run: RunLog) -> dict[str, Any]:
                    phi_eps_max=None if basis is None else basis.phi_eps_max, converged=last.converged,
                    missed_ticks=last.missed_ticks, alive=int(last.alive.sum()))
         s = run.scenario
-        if s is not None and isinstance(s.basis.per_side, int):
-            out["largest_param_error"] = largest_param_error(s.basis.per_side ** 2, a_min=s.estimator.a_min,
+        if s is not None and basis is not None:
+            out["largest_param_error"] = largest_param_error(basis.a_optimal, a_min=s.estimator.a_min,
                                                              a_max=s.estimator.a_max)
     if final is not None and final.summary is not None:
         w = final.summary

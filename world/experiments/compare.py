@@ -23,7 +23,7 @@ from protocol.wire import dumps
 from world.analysis import figures
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.topology import voronoi_graph
-from world.sim.truth import Truth, compute_truth
+from world.sim.truth import Truth, bound_verdict, compute_truth, largest_param_error
 
 log = logging.getLogger(__name__)
 
@@ -203,10 +203,8 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
                f"({bound / error:.0f}x the true error)."]
     if scenario is not None:
         e = scenario.estimator
-        largest = math.sqrt(truth.geometry.basis.m) * (e.a_max - e.a_min)
-        if bound >= largest:
-            out[-1] += (f" It is not small: above {largest:.3g}, the largest error any a_hat in "
-                        f"[a_min, a_max]^m can have, so it certifies nothing.")
+        verdict = bound_verdict(bound, largest_param_error(truth.optimal.a, a_min=e.a_min, a_max=e.a_max))
+        out[-1] += f" It is {verdict}."
     eig = [o.final_eigenvalues for o in robust if o.final_eigenvalues is not None]
     if eig:
         low, high = _mean([float(v[0]) for v in eig]), _mean([float(v[-1]) for v in eig])

@@ -300,25 +300,34 @@ def theorem_bound(lam_max: np.ndarray, lam_min: np.ndarray, beta_norm: np.ndarra
     return float(numer / min_eig_sum) if min_eig_sum > 0 else math.inf
 
 
-def largest_param_error(m: int, *, a_min: float, a_max: float) -> float:
-    """sqrt(m) (a_max - a_min): the largest |a_hat - a| two vectors of [a_min, a_max]^m can have. A bound (17)
-    at or above it says nothing."""
-    return math.sqrt(m) * (a_max - a_min)
+def largest_param_error(a: np.ndarray, *, a_min: float, a_max: float) -> float:
+    """max |a_hat - a| over a_hat in [a_min, a_max]^m: |max(a - a_min, a_max - a)|, each coordinate as far
+    as the box lets it go from a (m,). A bound (17) near it says little; at or above it, nothing."""
+    a = np.asarray(a, dtype=float)
+    return float(np.linalg.norm(np.maximum(a - a_min, a_max - a)))
 
 
 def describe_bound(bound: float, error: float, largest: float, min_eig: float | None = None) -> str:
-    """Bound (17) beside the true error, in words: how many times the error, whether it says anything and,
-    given min eig(sum_j Lambda_j), how much of it is the numerator and how much the division."""
+    """Bound (17) beside the true error, in words: how many times the error, how it compares with the largest
+    error the box allows and, given min eig(sum_j Lambda_j), its numerator."""
     if not (math.isfinite(bound) and math.isfinite(error)):
         return f"bound (17) {bound:.4g}, true max |a_hat - a| {error:.4g}"
     ratio = f"{bound / error:.0f}x the true error" if error > 0 else "the true error is 0"
     text = f"bound (17) {bound:.4g} against the true max |a_hat - a| {error:.4g} ({ratio})"
     if min_eig is not None and math.isfinite(min_eig) and min_eig > 0:
         text += f"; = numerator {bound * min_eig:.4g} / min eig(sum_j Lambda_j) {min_eig:.4g}"
+    return text + "; " + bound_verdict(bound, largest)
+
+
+def bound_verdict(bound: float, largest: float) -> str:
+    """Whether bound (17) is small, said plainly against ``largest_param_error``."""
     if bound >= largest:
-        return text + (f"; not small: above {largest:.4g}, the largest error possible in [a_min, a_max]^m, "
-                       "so it certifies nothing here")
-    return text + f"; informative: below {largest:.4g}, the largest error possible in [a_min, a_max]^m"
+        return (f"not small: above {largest:.4g}, the largest error any a_hat in [a_min, a_max]^m can have, "
+                "so it certifies nothing")
+    if bound >= 0.1 * largest:
+        return (f"not small: {bound / largest:.0%} of {largest:.4g}, the largest error any a_hat in "
+                "[a_min, a_max]^m can have, so it says little")
+    return f"informative: {bound / largest:.1%} of {largest:.4g}, the largest error the box allows"
 
 
 def run_context(truth: Truth) -> RunContext:

@@ -159,7 +159,9 @@ def test_convergence_checkers_fail_on_planted_final_values(clean):
     vacuous = verdict(_last_truth_changed(clean, lambda t: replace(t, bound=100.0)), "bound-17")
     assert informative.status == vacuous.status == TRUE
     assert not informative.stats["vacuous"] and "vacuous" not in informative.detail
-    assert vacuous.stats["vacuous"] and "vacuous: the bound is above 5.994" in vacuous.detail
+    largest = vacuous.stats["largest_possible"]  # max |a_hat - a| over the box, given the log's optimal a
+    assert 1.0 < largest < 6 * (1.0 - 1e-3)  # below sqrt(m) (a_max - a_min): a sits inside the box
+    assert vacuous.stats["vacuous"] and f"vacuous: the bound is above {largest:.3f}" in vacuous.detail
 
 
 def test_cost_and_lyapunov_checkers_fail_on_a_rise(clean):

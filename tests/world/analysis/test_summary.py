@@ -111,7 +111,8 @@ def test_final_metrics_are_the_last_truth_sample(clean):
 def test_bound_17_is_shown_beside_the_true_error_and_called_vacuous_when_it_is(clean):
     run = read_run(clean)
     m = summarize(run).metrics
-    assert m["largest_param_error"] == pytest.approx(6 * (1.0 - 1e-3))  # sqrt(m) (a_max - a_min), 6 x 6 basis
+    a = run.basis.a_optimal  # the largest |a_hat - a| over the box: each coordinate to its farther end
+    assert m["largest_param_error"] == pytest.approx(float(np.linalg.norm(np.maximum(a - 1e-3, 1.0 - a))))
     text = render(summarize(run))
     ratio = m["bound"] / m["max_param_error"]
     assert f"bound (17) {m['bound']:.4g} against the true max |a_hat - a| {m['max_param_error']:.4g}" in text
@@ -120,6 +121,7 @@ def test_bound_17_is_shown_beside_the_true_error_and_called_vacuous_when_it_is(c
     from world.sim.truth import describe_bound
 
     assert "informative" in describe_bound(0.1, 0.01, 6.0) and "certifies nothing" in describe_bound(7, 0.1, 6.0)
+    assert "says little" in describe_bound(3.0, 0.1, 6.0)
 
 
 # ----------------------------------------------------------------------------- damaged logs
