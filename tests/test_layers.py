@@ -69,7 +69,7 @@ def violations(module: str, imported: set[str]) -> list[str]:
     for name in sorted(imported):
         if within(name, forbidden):
             out.append(f"{module} imports {name} (forbidden in {room})")
-        elif name.startswith("world.cli") and module != "world.cli":
+        elif within(name, ("world.cli",)) and not within(module, ("world.cli",)):
             out.append(f"{module} imports the CLI")
         elif not within(name, allowed):
             out.append(f"{module} imports {name} (outside {room}'s layers: {', '.join(allowed)})")

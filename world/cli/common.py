@@ -1,0 +1,81 @@
+"""What the CLI's subcommands share: scenario arguments, seed lists, printing."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the built-in defaults)")
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. -s robots.count=25 (repeatable)")
+
+
+def scheduler(text: str) -> str:
+    from protocol.errors import ConfigError
+    from world.experiments.distributed import check_scheduler
+
+    try:
+        return check_scheduler(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--scheduler: ")) from None
+
+
+def scheduler_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", type=scheduler, metavar="tcp://HOST:PORT",
+                   help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
+                        "cluster of N worker processes on this machine, made for the sweep)")
+
+
+def load(args: argparse.Namespace):
+    from protocol.config import load_scenario
+
+    return load_scenario(args.scenario, args.overrides)
+
+
+def base_dir(args: argparse.Namespace) -> Path | None:
+    return Path(args.scenario).resolve().parent if args.scenario else None
+
+
+def parse_seeds(text: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = part.split("-", 1)
+                out.extend(range(int(lo), int(hi) + 1))
+            elif part:
+                out.append(int(part))
+    except ValueError:
+        out = []
+    if not out or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"expected numbers like 0-4 or 0,2,5, got {text!r}")
+    return out
+
+
+def write_out(text: str) -> None:
+    """Print, quietly accepting a reader that has gone (``rac inspect LOG | head``)."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def print_figures(title: str, figures: dict) -> None:
+    width = max(len(k) for k in figures)
+    print(title)
+    for k, v in figures.items():
+        print(f"  {k:<{width}}  {v:.4g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+
+
+def warn_at_start(scenario, truth) -> None:
+    """The one-line warning of a poorly fitting basis (world.sim.resolve.start_warning), on stderr."""
+    from world.sim.resolve import start_warning
+
+    warning = start_warning(scenario, truth)
+    if warning:
+        print(f"rac: {warning}", file=sys.stderr, flush=True)

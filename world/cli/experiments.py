@@ -1,0 +1,275 @@
+"""``rac compare``, ``basis``, ``sweep``, ``study`` and ``bench``: the experiments' commands and their arguments."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from protocol.lifecycle import ExitStatus
+from world.cli.common import (
+    base_dir,
+    load,
+    parse_seeds,
+    print_figures,
+    scenario_args,
+    scheduler_arg,
+    warn_at_start,
+    write_out,
+)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from world.experiments.compare import claims, metrics_table, run_comparison, write_outputs
+    from world.experiments.estimators import estimator_table, parse_estimators, write_estimators
+    from world.sim.truth import compute_truth
+
+    scenario = load(args)
+    estimators = parse_estimators(args.estimators) if args.estimators else ()
+    out = Path(args.out or f"logs/compare-{time.strftime('%Y%m%d-%H%M%S')}")
+    started = time.perf_counter()
+    truth = compute_truth(scenario)
+    warn_at_start(scenario, truth)
+    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers, estimators=estimators, truth=truth)
+    paths = write_outputs(out, scenario, truth, outcomes)
+    print(metrics_table(truth, outcomes, scenario))
+    print()
+    found = claims(truth, outcomes)
+    for c in found:
+        print(f"[{'ok' if c.holds else 'NO'}] {c.text}: {c.value}")
+    if estimators:
+        paths.update(write_estimators(out, scenario, truth, outcomes, estimators))
+        print()
+        print(estimator_table(truth, outcomes, estimators))
+    print(f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote " +
+          ", ".join(str(p) for p in paths.values()))
+    return ExitStatus.OK if all(c.holds for c in found) else ExitStatus.FAILED
+
+
+def cmd_basis(args: argparse.Namespace) -> int:
+    from world.experiments.basis import run_basis
+
+    scenario = load(args)
+    out = Path(args.out or f"logs/basis-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = run_basis(scenario, args.sizes, out, base_dir=base_dir(args))
+    print(result["table"])
+    print(f"\nbasis.per_side = auto picks {result['why']}")
+    print(f"wrote {result['markdown']}, {result['figure']}")
+    return ExitStatus.OK
+
+
+def _parse_sizes(text: str) -> list[int]:
+    try:
+        sizes = parse_seeds(text)
+    except argparse.ArgumentTypeError:
+        sizes = []
+    if not sizes or min(sizes) < 1 or max(sizes) > 60:
+        raise argparse.ArgumentTypeError(f"expected basis sizes from 1 to 60 like 5-40 or 5,10,20, got {text!r}")
+    return sorted(set(sizes))
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from world.experiments.sweeps import parse_axis, run_sweep, write_sweep
+
+    scenario = load(args)
+    axes = [parse_axis(text) for text in args.param]
+    out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
+    stats: dict[str, int] = {}
+    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs",
+                     scheduler=args.scheduler, stats=stats)
+    result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
+    print(result["table"])
+    if args.scheduler:
+        print(f"{stats['runs']} runs on {args.scheduler}; {stats['retried']} run again after a worker died")
+    print("wrote " + ", ".join(str(p) for p in result["paths"].values()))
+    return ExitStatus.OK
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    if args.form == "scale":
+        return cmd_study_scale(args)
+    from world.experiments.study import run_study
+
+    out = Path(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = run_study(out, seeds=args.seeds or list(range(12)), workers=args.workers, scheduler=args.scheduler)
+    retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
+    print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures")
+    return ExitStatus.OK
+
+
+def cmd_study_scale(args: argparse.Namespace) -> int:
+    from protocol.config import load_scenario
+    from world.experiments.scale import SCALE_SCENARIO, run_scale, write_scale
+
+    try:
+        robots = [int(c) for c in args.robots.split(",")]
+    except ValueError:
+        robots = []
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not robots or min(robots) < 1:
+        print(f"rac: error: --robots: expected counts like 10,25,50,100, got {args.robots!r}", file=sys.stderr)
+        return ExitStatus.USAGE
+    out = Path(args.out or f"logs/scale-{time.strftime('%Y%m%d-%H%M%S')}")
+    scenario = load_scenario(None, [*SCALE_SCENARIO, *args.overrides])
+    started = time.perf_counter()
+    try:
+        rows = run_scale(scenario, robots=robots, seeds=args.seeds or [0, 1], variants=variants, workers=args.workers,
+                         cap_base=args.cap_base, cap_per_robot=args.cap_per_robot)
+    except ValueError as exc:
+        print(f"rac: error: --{exc}", file=sys.stderr)
+        return ExitStatus.USAGE
+    minutes = (time.perf_counter() - started) / 60
+    result = write_scale(out, rows, minutes=minutes)
+    print(result["table"])
+    print(f"\n{len(rows)} runs in {minutes:.1f} min; wrote " + ", ".join(str(p) for p in result["paths"].values()))
+    return ExitStatus.OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from protocol.wire import dumps
+    from world.experiments.bench import bench_core, bench_inspect, bench_processes
+
+    if args.suite == "links":
+        from world.experiments.link_study import LOSSES, run_link_study
+
+        losses = tuple(float(x) for x in args.loss.split(",")) if args.loss else LOSSES
+        out = Path(args.logs) / f"links-{time.strftime('%Y%m%d-%H%M%S')}"
+        try:
+            result = run_link_study(out, losses=losses, link=args.link)
+        except RuntimeError as exc:
+            print(f"rac: error: {exc}", file=sys.stderr)
+            return ExitStatus.USAGE
+        print(f"\n{result['table']}\nwrote {out}/links.md and {result['figure']}")
+        return ExitStatus.OK
+    if args.suite == "large-log":
+        return _bench_large_log(args)
+    if args.suite == "inspect":
+        if not args.scenario:
+            print("rac: error: rac bench inspect LOG: expected a log file", file=sys.stderr)
+            return ExitStatus.USAGE
+        print_figures(f"inspect: rac inspect on {args.scenario}", bench_inspect(args.scenario))
+        return ExitStatus.OK
+    scenario = load(args)
+    if args.suite in ("core", "all"):
+        figures = bench_core(scenario)
+        if args.json:
+            print(dumps(figures))
+        else:
+            print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
+                           "adaptation)", figures)
+    if args.suite in ("processes", "all"):
+        try:
+            counts = tuple(int(c) for c in args.robots.split(","))
+            speedup = args.speedup if args.speedup == "auto" else float(args.speedup)
+        except ValueError:
+            print(f"rac: error: --robots {args.robots!r} / --speedup {args.speedup!r}: expected counts like "
+                  "10,25 and a number or auto", file=sys.stderr)
+            return ExitStatus.USAGE
+        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs), speedup=speedup,
+                                   duration=args.duration):
+            if args.json:
+                print(dumps(row))
+            else:
+                print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
+            sys.stdout.flush()
+    return ExitStatus.OK
+
+
+def _bench_large_log(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from protocol.wire import dumps
+    from world.experiments.bench import bench_large_log
+
+    if args.gb <= 0:
+        print(f"rac: error: --gb: expected a positive size, got {args.gb:g}", file=sys.stderr)
+        return ExitStatus.USAGE
+    log = Path(args.log) if args.log else Path(tempfile.gettempdir()) / f"rac-large-log-{args.gb:g}gb.mcap"
+    tools = tuple(args.tools.split(","))
+    unknown = sorted(set(tools) - {"inspect", "check", "plot"})
+    if unknown:
+        print(f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}",
+              file=sys.stderr)
+        return ExitStatus.USAGE
+    figures = bench_large_log(load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s,
+                              window_s=args.window_s, tools=tools,
+                              progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True))
+    write_out(dumps(figures, indent=1) + "\n")
+    return ExitStatus.OK
+
+
+def add_bench_parser(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "large-log", "all"),
+                   help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
+                        "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
+                        "check and plot on it)")
+    scenario_args(p)
+    p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
+    p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
+    p.add_argument("--duration", type=float, help="simulated seconds per processes run (default: the scenario's)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
+    p.add_argument("--loss", help="links: kernel loss rates, e.g. 0,0.05,0.1,0.2 (root, network namespaces)")
+    p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
+    p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
+    p.add_argument("--gb", type=float, default=1.0, help="large-log: the log's size in GB (default 1)")
+    p.add_argument("--log", metavar="MCAP", help="large-log: the log to measure, generated there if it does not exist "
+                                               "(default: rac-large-log-<gb>gb.mcap in the temporary folder)")
+    p.add_argument("--keep", action="store_true", help="large-log: keep a log it generated (default: deleted)")
+    p.add_argument("--real-s", type=float, help="large-log: simulated seconds of the real lockstep run before the "
+                                                "steady state is continued (default: the scenario's run.duration)")
+    p.add_argument("--window-s", type=float, default=10.0, help="large-log: seconds of the real run's end repeated "
+                                                                "to continue it (default 10)")
+    p.add_argument("--tools", default="inspect,check,plot", help="large-log: which tools to measure")
+    p.set_defaults(func=cmd_bench)
+
+
+def add_experiment_parsers(sub) -> None:
+    p = sub.add_parser("compare", help="the paper's comparison: robust, standard, clairvoyant over seeds")
+    scenario_args(p)
+    p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
+    p.add_argument("--estimators", metavar="LIST",
+                   help="also run the robust algorithm with these estimator.dead_zone variants, e.g. "
+                        "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("basis", help="how well each basis size fits the field, and what per_side = auto picks")
+    scenario_args(p)
+    p.add_argument("--sizes", type=_parse_sizes, default=list(range(5, 41, 5)),
+                   help="centres per side to fit (default 5,10,...,40; e.g. 5-40 for every one)")
+    p.add_argument("--out", help="output folder for basis.md and basis.png (default: logs/basis-<time>)")
+    p.set_defaults(func=cmd_basis)
+
+    p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
+    scenario_args(p)
+    p.add_argument("--param", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)")
+    p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4])
+    p.add_argument("--backend", choices=("lockstep", "processes"), default="lockstep")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="parallel lockstep runs; at most this many process runs at once, as the cores allow")
+    scheduler_arg(p)
+    p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("study", help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
+                                     "or scale (how the algorithm's times grow with n)")
+    p.add_argument("form", nargs="?", choices=("faults", "scale"), default="faults",
+                   help="which study (default faults)")
+    p.add_argument("--seeds", type=parse_seeds, default=None, help="default 0-11 (faults), 0,1 (scale)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    scheduler_arg(p)
+    p.add_argument("--out", help="output folder (default logs/study-<time> or logs/scale-<time>)")
+    p.add_argument("--robots", default="10,25,50,100", help="scale: team sizes n")
+    p.add_argument("--variants", default="default,perimeter,zeta",
+                   help="scale: default (the paper), perimeter (the remedy: consensus weights l_ij / sum_k l_ik), "
+                        "zeta (the paper's gain zeta sqrt(n / 10))")
+    p.add_argument("--cap-base", type=float, default=60.0, help="scale: each run's time limit is this ...")
+    p.add_argument("--cap-per-robot", type=float, default=6.0, help="scale: ... plus this times n (simulated s)")
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="scale: override a key of the study's scenario (repeatable)")
+    p.set_defaults(func=cmd_study)
