@@ -66,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             reply = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
             if reply is None:
-                print(f"{name}: error: no scenario on {keys.scenario} within {args.scenario_timeout} s",
-                      file=sys.stderr)
+                print(
+                    f"{name}: error: no scenario on {keys.scenario} within {args.scenario_timeout} s", file=sys.stderr
+                )
                 return ExitStatus.FAILED
             scenario = decode_scenario(reply)
         if not 0 <= args.robot < scenario.robots.count:
@@ -76,12 +77,20 @@ def main(argv: list[str] | None = None) -> int:
         if not isinstance(eps, float):
             raise ConfigError("estimator.phi_eps_max", "a number (the world resolves 'auto')", eps)
         if scenario.run.algorithm == "clairvoyant":
-            raise ConfigError("run.algorithm", "robust or standard (a clairvoyant robot would need the truth)",
-                              scenario.run.algorithm)
+            raise ConfigError(
+                "run.algorithm", "robust or standard (a clairvoyant robot would need the truth)", scenario.run.algorithm
+            )
         params = make_params(scenario, args.robot, eps)
         clock = clock_models(scenario.clocks, scenario.robots.count, scenario.run.seed)[args.robot]
-        agent = RobotAgent(params, transport, keys, limits=Limits.of(scenario), clock_model=clock,
-                           parent_pid=args.parent_pid, faults=FaultModel(scenario.faults, scenario.run.seed))
+        agent = RobotAgent(
+            params,
+            transport,
+            keys,
+            limits=Limits.of(scenario),
+            clock_model=clock,
+            parent_pid=args.parent_pid,
+            faults=FaultModel(scenario.faults, scenario.run.seed),
+        )
         asyncio.run(agent.run())
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)

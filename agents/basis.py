@@ -67,7 +67,7 @@ class GaussianBasis:
         points = np.atleast_2d(points)
         out = np.empty(len(points))
         for start in range(0, len(points), chunk):
-            out[start:start + chunk] = self.evaluate(points[start:start + chunk]) @ a
+            out[start : start + chunk] = self.evaluate(points[start : start + chunk]) @ a
         return out
 
     def on_grid(self, a: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:

@@ -60,8 +60,13 @@ from protocol.scenario import Scenario
 Algorithm = Literal["robust", "standard", "clairvoyant"]
 Outgoing = RobotStateMsg | FloodMsg | CommandMsg | EventMsg
 
-PHASE_MODE = {"partition": Mode.PARTITION, "stopped": Mode.EXPLORE, "wait": Mode.EXPLORE,
-              "tour": Mode.EXPLORE, "cover": Mode.COVER}
+PHASE_MODE = {
+    "partition": Mode.PARTITION,
+    "stopped": Mode.EXPLORE,
+    "wait": Mode.EXPLORE,
+    "tour": Mode.EXPLORE,
+    "cover": Mode.COVER,
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,8 +101,14 @@ class RobotParams:
     known_field: np.ndarray | None = None  # clairvoyant only: true phi on the integration grid
 
 
-def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry: Geometry | None = None,
-                known_field: np.ndarray | None = None) -> RobotParams:
+def make_params(
+    scenario: Scenario,
+    robot: int,
+    phi_eps_max: float,
+    *,
+    geometry: Geometry | None = None,
+    known_field: np.ndarray | None = None,
+) -> RobotParams:
     geometry = geometry or make_geometry(scenario)
     e = scenario.estimator
     algorithm = scenario.run.algorithm
@@ -106,17 +117,34 @@ def make_params(scenario: Scenario, robot: int, phi_eps_max: float, *, geometry:
     centres = geometry.basis.centres
     centres = centres[geometry.region.contains(centres, tol=1e-9)]
     return RobotParams(
-        robot=robot, n=scenario.robots.count, algorithm=algorithm, geometry=geometry,
+        robot=robot,
+        n=scenario.robots.count,
+        algorithm=algorithm,
+        geometry=geometry,
         estimator=est.EstimatorParams(
-            a_min=e.a_min, a_max=e.a_max, lambda0=e.lambda0, gamma=e.gamma, zeta=e.zeta,
-            gain=scenario.control.gain, adaptation_gain=e.adaptation_gain,
-            dead_zone=e.dead_zone if algorithm == "robust" else "off", phi_eps_max=phi_eps_max,
-            courant=e.substep_courant, max_substeps=e.max_substeps, leakage=e.leakage,
-            consensus_weights=e.consensus_weights),
-        gain=scenario.control.gain, v_max=scenario.control.v_max, eps_partition=scenario.control.eps_partition,
-        tdma_period=scenario.control.tdma_period, tdma_offset=scenario.control.tdma_offset, dt=scenario.run.dt,
+            a_min=e.a_min,
+            a_max=e.a_max,
+            lambda0=e.lambda0,
+            gamma=e.gamma,
+            zeta=e.zeta,
+            gain=scenario.control.gain,
+            adaptation_gain=e.adaptation_gain,
+            dead_zone=e.dead_zone if algorithm == "robust" else "off",
+            phi_eps_max=phi_eps_max,
+            courant=e.substep_courant,
+            max_substeps=e.max_substeps,
+            leakage=e.leakage,
+            consensus_weights=e.consensus_weights,
+        ),
+        gain=scenario.control.gain,
+        v_max=scenario.control.v_max,
+        eps_partition=scenario.control.eps_partition,
+        tdma_period=scenario.control.tdma_period,
+        tdma_offset=scenario.control.tdma_offset,
+        dt=scenario.run.dt,
         tour_centres=centres,
-        known_field=known_field)
+        known_field=known_field,
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,11 +174,14 @@ class RobotState:
 def initial_state(params: RobotParams) -> RobotState:
     m = params.geometry.basis.m
     start_phase = "partition" if params.algorithm == "robust" else "cover"
-    return RobotState(a_hat=np.full(m, params.estimator.a_min),
-                      info=est.initial_information(m, params.estimator.lambda0),
-                      flood=initial_flood(params.robot, params.n, params.tdma_period, PHASE_MODE[start_phase],
-                                          offset=params.tdma_offset),
-                      phase=start_phase)
+    return RobotState(
+        a_hat=np.full(m, params.estimator.a_min),
+        info=est.initial_information(m, params.estimator.lambda0),
+        flood=initial_flood(
+            params.robot, params.n, params.tdma_period, PHASE_MODE[start_phase], offset=params.tdma_offset
+        ),
+        phase=start_phase,
+    )
 
 
 def _next_seq(state: RobotState, kind: str) -> tuple[int, dict[str, int]]:
@@ -176,8 +207,9 @@ def _saturate(u: np.ndarray, v_max: float) -> np.ndarray:
     return u * (v_max / speed) if speed > v_max else u
 
 
-def on_observation(params: RobotParams, state: RobotState, obs: Observation,
-                   now: float) -> tuple[RobotState, list[Outgoing]]:
+def on_observation(
+    params: RobotParams, state: RobotState, obs: Observation, now: float
+) -> tuple[RobotState, list[Outgoing]]:
     """Algorithm 1's control step, with the adaptation law integrated since the last observation."""
     position = obs.position
     samples = obs.samples
@@ -198,10 +230,17 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
         lengths = cell.edge_lengths()
         pairs = [(lengths[j], known[j].a_hat) for j in used if lengths.get(j, 0.0) > 0.0]
         neighbours_eq9 = est.consensus_neighbours(pairs, a_hat.size, params.estimator.consensus_weights)
-        a_hat, _ = est.adapt(state.a_hat, info, moments, neighbours_eq9, params.estimator,
-                             obs.stamp - state.last_time)
-    state = replace(state, info=info, position=position, last_sample=samples[-1].copy(), neighbours=neighbours,
-                    known=known, a_hat=a_hat, last_time=obs.stamp)
+        a_hat, _ = est.adapt(state.a_hat, info, moments, neighbours_eq9, params.estimator, obs.stamp - state.last_time)
+    state = replace(
+        state,
+        info=info,
+        position=position,
+        last_sample=samples[-1].copy(),
+        neighbours=neighbours,
+        known=known,
+        a_hat=a_hat,
+        last_time=obs.stamp,
+    )
 
     state, velocity, events = _control(params, state, cell, moments, now)
     seqs = dict(state.seq)
@@ -213,10 +252,24 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
 
     for cls, data in events:
         out.append(cls(robot=params.robot, seq=seq("event"), stamp=now, tick=obs.tick, **data))
-    out.append(RobotStateMsg(robot=params.robot, seq=seq("state"), stamp=now, tick=obs.tick,
-                             position=position, a_hat=a_hat, mode=int(state.flood.own), phase=state.phase,
-                             used=used, centroid=moments.centroid, lam_max=info.lam_max, lam_min=info.lam_min,
-                             beta_norm=info.beta_norm, mass=moments.mass))
+    out.append(
+        RobotStateMsg(
+            robot=params.robot,
+            seq=seq("state"),
+            stamp=now,
+            tick=obs.tick,
+            position=position,
+            a_hat=a_hat,
+            mode=int(state.flood.own),
+            phase=state.phase,
+            used=used,
+            centroid=moments.centroid,
+            lam_max=info.lam_max,
+            lam_min=info.lam_min,
+            beta_norm=info.beta_norm,
+            mass=moments.mass,
+        )
+    )
     out.append(CommandMsg(robot=params.robot, seq=seq("command"), stamp=now, tick=obs.tick, velocity=velocity))
     return replace(state, seq=seqs), out
 
@@ -224,8 +277,9 @@ def on_observation(params: RobotParams, state: RobotState, obs: Observation,
 Happening = tuple[type[EventMsg], dict]  # an event's record type and its own fields
 
 
-def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMoments,
-             now: float) -> tuple[RobotState, np.ndarray, list[Happening]]:
+def _control(
+    params: RobotParams, state: RobotState, cell: Cell, moments: CellMoments, now: float
+) -> tuple[RobotState, np.ndarray, list[Happening]]:
     """Algorithm 1: the phase machine and the velocity for this step."""
     p = state.position
     assert p is not None  # the caller has just set it
@@ -253,8 +307,18 @@ def _control(params: RobotParams, state: RobotState, cell: Cell, moments: CellMo
         wait_until = now + params.n * params.tdma_period
         state = replace(state, phase="wait", tour=tour, tour_index=0, wait_until=wait_until)
         centre_ids = _centre_ids(params, tour)
-        events.append((TourEvent, {"waypoints": tour, "centres": tuple(centre_ids), "start": p,
-                                   "wait_until": wait_until, "modes": state.flood.modes}))
+        events.append(
+            (
+                TourEvent,
+                {
+                    "waypoints": tour,
+                    "centres": tuple(centre_ids),
+                    "start": p,
+                    "wait_until": wait_until,
+                    "modes": state.flood.modes,
+                },
+            )
+        )
 
     if state.phase == "wait":
         if now < state.wait_until:
@@ -318,12 +382,14 @@ def on_timer(params: RobotParams, state: RobotState, now: float) -> tuple[RobotS
     return replace(state, flood=mark_broadcast(state.flood, now), seq=seqs), [msg]
 
 
-def rejected(params: RobotParams, state: RobotState, *, key: str, reason: str, count: int,
-             now: float) -> tuple[RobotState, RejectedEvent]:
+def rejected(
+    params: RobotParams, state: RobotState, *, key: str, reason: str, count: int, now: float
+) -> tuple[RobotState, RejectedEvent]:
     """The log's note of a rejected message, numbered in the robot's event sequence."""
     seq, seqs = _next_seq(state, "event")
-    return replace(state, seq=seqs), RejectedEvent(robot=params.robot, seq=seq, stamp=now, key=key[:400],
-                                                   reason=reason[:400], count=count)
+    return replace(state, seq=seqs), RejectedEvent(
+        robot=params.robot, seq=seq, stamp=now, key=key[:400], reason=reason[:400], count=count
+    )
 
 
 def take_event_seq(state: RobotState) -> tuple[RobotState, int]:

@@ -78,9 +78,18 @@ class Information:
 def initial_information(m: int, lambda0: float) -> Information:
     ones = np.full(m, 1.0 / math.sqrt(m))
     Lambda = lambda0 * np.eye(m)
-    return Information(Lambda=Lambda, lam=np.zeros(m), beta=np.zeros(m),
-                       chol=cholesky(Lambda), lam_max=lambda0, lam_min=lambda0,
-                       v_max=ones, v_min=ones.copy(), beta_norm=0.0, trace_at_exact=lambda0 * m)
+    return Information(
+        Lambda=Lambda,
+        lam=np.zeros(m),
+        beta=np.zeros(m),
+        chol=cholesky(Lambda),
+        lam_max=lambda0,
+        lam_min=lambda0,
+        v_max=ones,
+        v_min=ones.copy(),
+        beta_norm=0.0,
+        trace_at_exact=lambda0 * m,
+    )
 
 
 def trapezoid_weights(points: np.ndarray) -> np.ndarray:
@@ -92,8 +101,7 @@ def trapezoid_weights(points: np.ndarray) -> np.ndarray:
     return w
 
 
-def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray,
-                    values: np.ndarray) -> Information:
+def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray, values: np.ndarray) -> Information:
     """Integrate eq 7 along the polyline ``points`` (k, 2) with sensor readings ``values`` (k,).
 
     The differential form |p_dot| ds: a path travelled twice counts twice, standing still adds nothing.
@@ -106,8 +114,9 @@ def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray,
     Lambda = info.Lambda + K.T @ Kw
     lam = info.lam + Kw.T @ values
     beta = info.beta + Kw.sum(axis=0)
-    return _refresh(info, Lambda, lam, beta, length=info.length + float(w.sum()),
-                    energy=info.energy + float(w @ (values * values)))
+    return _refresh(
+        info, Lambda, lam, beta, length=info.length + float(w.sum()), energy=info.energy + float(w @ (values * values))
+    )
 
 
 def cholesky(Lambda: np.ndarray) -> np.ndarray:
@@ -127,8 +136,15 @@ def whitened_norm(chol: np.ndarray, x: np.ndarray) -> float:
     return math.sqrt(float(z @ z))
 
 
-def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.ndarray, *,
-             length: float | None = None, energy: float | None = None) -> Information:
+def _refresh(
+    info: Information,
+    Lambda: np.ndarray,
+    lam: np.ndarray,
+    beta: np.ndarray,
+    *,
+    length: float | None = None,
+    energy: float | None = None,
+) -> Information:
     chol = cholesky(Lambda)
     since, trace_at = info.since_exact + 1, info.trace_at_exact
     trace = float(np.trace(Lambda))
@@ -139,10 +155,22 @@ def _refresh(info: Information, Lambda: np.ndarray, lam: np.ndarray, beta: np.nd
         lam_max, v_max = _power_max(Lambda, info.v_max)
         lam_min, v_min = _inverse_min(chol, info.v_min)
     beta_norm = whitened_norm(chol, beta)
-    return Information(Lambda=Lambda, lam=lam, beta=beta, chol=chol, lam_max=lam_max, lam_min=lam_min,
-                       v_max=v_max, v_min=v_min, beta_norm=beta_norm, since_exact=since, trace_at_exact=trace_at,
-                       length=info.length if length is None else length,
-                       energy=info.energy if energy is None else energy, lam_norm=whitened_norm(chol, lam))
+    return Information(
+        Lambda=Lambda,
+        lam=lam,
+        beta=beta,
+        chol=chol,
+        lam_max=lam_max,
+        lam_min=lam_min,
+        v_max=v_max,
+        v_min=v_min,
+        beta_norm=beta_norm,
+        since_exact=since,
+        trace_at_exact=trace_at,
+        length=info.length if length is None else length,
+        energy=info.energy if energy is None else energy,
+        lam_norm=whitened_norm(chol, lam),
+    )
 
 
 def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
@@ -234,7 +262,10 @@ def l2_threshold(info: Information, params: EstimatorParams) -> float:
 
 
 THRESHOLDS: dict[str, Callable[[Information, EstimatorParams], float]] = {
-    "verbatim": dead_zone_threshold, "safe": safe_threshold, "l2": l2_threshold}
+    "verbatim": dead_zone_threshold,
+    "safe": safe_threshold,
+    "l2": l2_threshold,
+}
 DEAD_ZONES = (*THRESHOLDS, "leakage", "off")
 
 
@@ -320,8 +351,9 @@ def projection_mask(a_hat: np.ndarray, pre: np.ndarray, params: EstimatorParams)
     return ((a_hat <= params.a_min) & (pre < 0.0)) | ((a_hat >= params.a_max) & (pre > 0.0))
 
 
-def pre_law(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours,
-            params: EstimatorParams) -> tuple[np.ndarray, float]:
+def pre_law(
+    a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours, params: EstimatorParams
+) -> tuple[np.ndarray, float]:
     """a_hat_pre_dot of eq 9, and the dead zone's gain C(x)/|x| (1 when the dead zone is off)."""
     x = info.Lambda @ a_hat - info.lam
     gain = dead_zone_gain(x, info, params) if params.dead_zone in THRESHOLDS else 1.0
@@ -337,8 +369,9 @@ def projected_rate(a_hat: np.ndarray, pre: np.ndarray, params: EstimatorParams) 
     return params.adaptation_gain * np.where(projection_mask(a_hat, pre, params), 0.0, pre)
 
 
-def stiffness(info: Information, moments: CellMoments, neighbours: Neighbours, params: EstimatorParams,
-              dead_zone_gain_now: float) -> float:
+def stiffness(
+    info: Information, moments: CellMoments, neighbours: Neighbours, params: EstimatorParams, dead_zone_gain_now: float
+) -> float:
     """A bound on the adaptation law's rate (1/s), used to choose the sub-step.
 
     The dead-zone term's Jacobian is at most lambda_max(Lambda) along x and C(x)/|x| lambda_max across it.
@@ -354,8 +387,14 @@ def stiffness(info: Information, moments: CellMoments, neighbours: Neighbours, p
     return params.adaptation_gain * rate
 
 
-def adapt(a_hat: np.ndarray, info: Information, moments: CellMoments, neighbours: Neighbours,
-          params: EstimatorParams, duration: float) -> tuple[np.ndarray, int]:
+def adapt(
+    a_hat: np.ndarray,
+    info: Information,
+    moments: CellMoments,
+    neighbours: Neighbours,
+    params: EstimatorParams,
+    duration: float,
+) -> tuple[np.ndarray, int]:
     """Integrate eqs 9-11 over ``duration`` with explicit sub-steps; returns (a_hat, sub-steps used).
 
     Lambda, lambda, the cell moments and the neighbours' parameters are held for the tick; each

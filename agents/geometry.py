@@ -118,8 +118,9 @@ class Cell:
         return np.all(points @ normals.T - offsets <= tol * scale, axis=1)
 
 
-def _clip(vertices: list[tuple[float, float]], labels: list[int], nx: float, ny: float, b: float,
-          label: int) -> tuple[list[tuple[float, float]], list[int]]:
+def _clip(
+    vertices: list[tuple[float, float]], labels: list[int], nx: float, ny: float, b: float, label: int
+) -> tuple[list[tuple[float, float]], list[int]]:
     """Keep the part of a convex polygon with nx*x + ny*y <= b; the new edge gets ``label``."""
     out_v: list[tuple[float, float]] = []
     out_l: list[int] = []
@@ -251,9 +252,17 @@ def make_grid(region: Region, basis: GaussianBasis, resolution: int) -> Integrat
     ys = ymin + dy * (np.arange(resolution) + 0.5)
     gxx, gyy = np.meshgrid(xs, ys)
     inside = region.contains(np.column_stack([gxx.ravel(), gyy.ravel()]), tol=1e-12).reshape(gxx.shape)
-    return IntegrationGrid(xs=xs, ys=ys, dx=dx, dy=dy, inside=inside, fills_box=bool(inside.all()),
-                           gx=basis.factor_x(xs),
-                           gy=basis.factor_y(ys), basis=basis)
+    return IntegrationGrid(
+        xs=xs,
+        ys=ys,
+        dx=dx,
+        dy=dy,
+        inside=inside,
+        fills_box=bool(inside.all()),
+        gx=basis.factor_x(xs),
+        gy=basis.factor_y(ys),
+        basis=basis,
+    )
 
 
 @dataclass(frozen=True)
@@ -266,8 +275,9 @@ class CellMoments:
     wy: np.ndarray  # (m,) integral of K(q) (q_y - p_y)
 
 
-def estimated_moments(grid: IntegrationGrid, window: CellWindow, a_hat: np.ndarray,
-                      position: np.ndarray) -> CellMoments:
+def estimated_moments(
+    grid: IntegrationGrid, window: CellWindow, a_hat: np.ndarray, position: np.ndarray
+) -> CellMoments:
     """M_hat, C_hat under phi_hat = K^T a_hat, and the factors of F (eq 8), over the window."""
     gx, gy = grid.gx[window.ix], grid.gy[window.iy]
     phi = grid.basis.on_grid(a_hat, gx, gy)

@@ -57,9 +57,18 @@ def _key_kind(msg: core.Outgoing) -> str:
 
 
 class RobotAgent:
-    def __init__(self, params: core.RobotParams, transport: Transport, keys: Keys, *, limits: Limits,
-                 clock_model: ClockModel | None = None, wall: Callable[[], int] = wall_ns,
-                 parent_pid: int | None = None, faults: FaultModel | None = None) -> None:
+    def __init__(
+        self,
+        params: core.RobotParams,
+        transport: Transport,
+        keys: Keys,
+        *,
+        limits: Limits,
+        clock_model: ClockModel | None = None,
+        wall: Callable[[], int] = wall_ns,
+        parent_pid: int | None = None,
+        faults: FaultModel | None = None,
+    ) -> None:
         self.params = params
         self.transport = transport
         self.keys = keys
@@ -99,8 +108,10 @@ class RobotAgent:
         inbox = AsyncInbox()
         self._inbox = inbox
         i = self.params.robot
-        handles = [self.transport.subscribe(self.keys.observation(i), inbox.deliver),
-                   self.transport.subscribe(self.keys.control("*"), inbox.deliver)]
+        handles = [
+            self.transport.subscribe(self.keys.observation(i), inbox.deliver),
+            self.transport.subscribe(self.keys.control("*"), inbox.deliver),
+        ]
         on_stop_signals(lambda: inbox.deliver(_STOP))
         self.transport.fetch(self.keys.control("start"), inbox.deliver)  # if the run has begun (a restart)
         for kind in ("state", "flood", "cmd", "event"):
@@ -247,8 +258,12 @@ class RobotAgent:
         if not batch:
             return
         record = FaultBatch(receiver=self.params.robot, decisions=tuple(batch))
-        self.transport.publish(self.keys.faults(self.params.robot), encode(record), seq=self._fault_seq,
-                               stamp_ns=self.stamp_ns(self.local_now()))
+        self.transport.publish(
+            self.keys.faults(self.params.robot),
+            encode(record),
+            seq=self._fault_seq,
+            stamp_ns=self.stamp_ns(self.local_now()),
+        )
         self._fault_seq += 1
 
     def _report_cost(self) -> None:
@@ -259,15 +274,29 @@ class RobotAgent:
         steps = np.asarray(self._step_cpu) * 1e3
         self.state, seq = core.take_event_seq(self.state)
         peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        report = RuntimeEvent(robot=self.params.robot, seq=seq, stamp=self.local_now(),
-                              startup_cpu_s=self._cpu_at_start, run_cpu_s=cpu - self._cpu_at_start,
-                              steps=len(steps), step_cpu_s=float(steps.sum()) / 1e3,
-                              step_median_ms=float(np.median(steps)) if len(steps) else 0.0,
-                              step_p90_ms=float(np.percentile(steps, 90)) if len(steps) else 0.0,
-                              received=self._received, sent=self._sent, peak_rss_mb=peak_kb / 1024)
+        report = RuntimeEvent(
+            robot=self.params.robot,
+            seq=seq,
+            stamp=self.local_now(),
+            startup_cpu_s=self._cpu_at_start,
+            run_cpu_s=cpu - self._cpu_at_start,
+            steps=len(steps),
+            step_cpu_s=float(steps.sum()) / 1e3,
+            step_median_ms=float(np.median(steps)) if len(steps) else 0.0,
+            step_p90_ms=float(np.percentile(steps, 90)) if len(steps) else 0.0,
+            received=self._received,
+            sent=self._sent,
+            peak_rss_mb=peak_kb / 1024,
+        )
         self._publish([report])
-        log.info("robot %d: %.2f CPU s in the run (%.2f before it), %d steps of median %.3f ms CPU", self.params.robot,
-                 report.run_cpu_s, report.startup_cpu_s, report.steps, report.step_median_ms)
+        log.info(
+            "robot %d: %.2f CPU s in the run (%.2f before it), %d steps of median %.3f ms CPU",
+            self.params.robot,
+            report.run_cpu_s,
+            report.startup_cpu_s,
+            report.steps,
+            report.step_median_ms,
+        )
 
     def _on_start(self, env: Envelope) -> None:
         try:
@@ -293,8 +322,10 @@ class RobotAgent:
                     h.close()
         assert self._inbox is not None
         for j in sorted(want - set(self.subscriptions)):
-            self.subscriptions[j] = [self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024)
-                                     for kind in ("state", "flood")]
+            self.subscriptions[j] = [
+                self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024)
+                for kind in ("state", "flood")
+            ]
             self.transport.fetch(self.keys.robot(j, "state"), self._inbox.deliver)
 
     def _publish(self, out: list[core.Outgoing]) -> None:
@@ -314,11 +345,13 @@ class RobotAgent:
         self._reported[short] += 1
         n = self._reported[short]
         if n == 1 or n % 100 == 0:
-            log.warning("robot %d rejected a message on %s: %s (%d so far)", self.params.robot, key[:200],
-                        reason[:300], n)
+            log.warning(
+                "robot %d rejected a message on %s: %s (%d so far)", self.params.robot, key[:200], reason[:300], n
+            )
             if self.clock is not None:
-                self.state, ev = core.rejected(self.params, self.state, key=key, reason=reason, count=n,
-                                               now=self.local_now())
+                self.state, ev = core.rejected(
+                    self.params, self.state, key=key, reason=reason, count=n, now=self.local_now()
+                )
                 self._publish([ev])
 
 

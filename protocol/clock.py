@@ -65,16 +65,22 @@ def clock_models(clocks: ClocksConfig, n: int, seed: int) -> list[ClockModel]:
     out = []
     for i in range(n):
         steps = tuple(sorted((st.at, st.jump) for st in clocks.steps if st.robot == i))
-        out.append(ClockModel(offset=float(offsets[i]), drift_ppm=float(drifts[i]), steps=steps,
-                              jitter=clocks.jitter, seed=seed * 1000 + i))
+        out.append(
+            ClockModel(
+                offset=float(offsets[i]),
+                drift_ppm=float(drifts[i]),
+                steps=steps,
+                jitter=clocks.jitter,
+                seed=seed * 1000 + i,
+            )
+        )
     return out
 
 
 class RunClock:
     """True time of a run in processes: wall seconds since the run's start, times the speed-up."""
 
-    def __init__(self, start_unix_ns: int, speedup: float, *,
-                 wall_ns: Callable[[], int] = time.time_ns) -> None:
+    def __init__(self, start_unix_ns: int, speedup: float, *, wall_ns: Callable[[], int] = time.time_ns) -> None:
         self.start_unix_ns = start_unix_ns
         self.speedup = speedup
         self._wall_ns = wall_ns

@@ -85,8 +85,11 @@ def _explain(tp: Any, value: Any) -> str:
     if typing.get_origin(bare) in (typing.Union, types.UnionType) and isinstance(value, (int, float)):
         for member in typing.get_args(bare):  # a number refused by the numeric member's bounds
             if _bounds(member)[0] is float and _bounds(member)[1]:
-                return _explain(member, value) + " or " + " or ".join(
-                    _type_name(m) for m in typing.get_args(bare) if m is not member)
+                return (
+                    _explain(member, value)
+                    + " or "
+                    + " or ".join(_type_name(m) for m in typing.get_args(bare) if m is not member)
+                )
     return _type_name(tp)
 
 
@@ -128,14 +131,15 @@ def _config_error(exc: msgspec.ValidationError, table: dict[str, Any]) -> Config
     if m:
         for part in re.findall(r"\.([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]", m.group(1)):
             path.append(part[0] if part[0] else int(part[1]))
-        message = message[:m.start()]
+        message = message[: m.start()]
     unknown = _UNKNOWN.match(message)
     tp, value, _ = _leaf(path, table)
     if unknown:
         bare, _, _ = _bounds(tp)
         keys = sorted(bare.__struct_fields__) if isinstance(bare, type) and issubclass(bare, Section) else []
-        return ConfigError(_key([*path, unknown.group(1)]), "one of the keys " + ", ".join(keys),
-                           Described("an unknown key"))
+        return ConfigError(
+            _key([*path, unknown.group(1)]), "one of the keys " + ", ".join(keys), Described("an unknown key")
+        )
     if m is None:  # not about one key: say what msgspec said
         return ConfigError("scenario", "a valid scenario", Described(message))
     return ConfigError(_key(path), _explain(tp, value), value)
@@ -168,11 +172,13 @@ def _polygon_is_convex_ccw(vertices: tuple[Vec2, ...]) -> bool:
 def validate_relations(s: Scenario) -> None:
     """Checks that involve more than one key."""
     if len(s.region.vertices) < 3 or not _polygon_is_convex_ccw(s.region.vertices):
-        raise ConfigError("region.vertices", "a convex polygon of 3 or more vertices, counter-clockwise",
-                          [list(v) for v in s.region.vertices])
+        raise ConfigError(
+            "region.vertices",
+            "a convex polygon of 3 or more vertices, counter-clockwise",
+            [list(v) for v in s.region.vertices],
+        )
     if s.estimator.a_min >= s.estimator.a_max:
-        raise ConfigError("estimator.a_max", f"a value above estimator.a_min = {s.estimator.a_min}",
-                          s.estimator.a_max)
+        raise ConfigError("estimator.a_max", f"a value above estimator.a_min = {s.estimator.a_min}", s.estimator.a_max)
     if isinstance(s.basis.per_side, int) and not 1 <= s.basis.per_side <= 60:
         raise ConfigError("basis.per_side", "'auto' or an integer from 1 to 60", s.basis.per_side)
     if isinstance(s.basis.sigma, float) and s.basis.sigma <= 0:
@@ -180,16 +186,16 @@ def validate_relations(s: Scenario) -> None:
     if isinstance(s.estimator.phi_eps_max, float) and s.estimator.phi_eps_max < 0:
         raise ConfigError("estimator.phi_eps_max", "'auto' or a number at least 0", s.estimator.phi_eps_max)
     if s.robots.initial == "positions" and len(s.robots.positions) != s.robots.count:
-        raise ConfigError("robots.positions", f"{s.robots.count} positions (robots.count)",
-                          len(s.robots.positions))
+        raise ConfigError("robots.positions", f"{s.robots.count} positions (robots.count)", len(s.robots.positions))
     if s.field.kind in ("raster", "samples") and not s.field.path:
         raise ConfigError("field.path", f"a file path when field.kind = {s.field.kind!r}", s.field.path)
     if s.field.kind == "lamps" and not s.field.lamps:
         raise ConfigError("field.lamps", "at least one lamp", [])
     if s.field.kind == "mixture" and not s.field.components:
         raise ConfigError("field.components", "at least one component", [])
-    if s.field.extent and (len(s.field.extent) != 4 or s.field.extent[0] >= s.field.extent[1]
-                           or s.field.extent[2] >= s.field.extent[3]):
+    if s.field.extent and (
+        len(s.field.extent) != 4 or s.field.extent[0] >= s.field.extent[1] or s.field.extent[2] >= s.field.extent[3]
+    ):
         raise ConfigError("field.extent", "empty or (xmin, xmax, ymin, ymax) with min < max", s.field.extent)
     for i, item in enumerate(s.field.select):
         if "=" not in item or not item.split("=", 1)[0]:
@@ -198,8 +204,11 @@ def validate_relations(s: Scenario) -> None:
     for name, values in (("clocks.offsets", s.clocks.offsets), ("clocks.drifts_ppm", s.clocks.drifts_ppm)):
         if values and len(values) != n:
             raise ConfigError(name, f"empty or {n} values (robots.count)", len(values))
-    for key, items in (("clocks.steps", s.clocks.steps), ("faults.partitions", s.faults.partitions),
-                       ("faults.processes", s.faults.processes)):
+    for key, items in (
+        ("clocks.steps", s.clocks.steps),
+        ("faults.partitions", s.faults.partitions),
+        ("faults.processes", s.faults.processes),
+    ):
         for i, item in enumerate(items):
             if getattr(item, "robot", 0) >= n:
                 raise ConfigError(f"{key}[{i}].robot", f"a robot id below robots.count = {n}", item.robot)

@@ -82,8 +82,13 @@ class FaultModel:
     @property
     def active(self) -> bool:
         f = self.faults
-        return (f.loss != "none" and f.loss_rate > 0) or f.delay != "none" or f.duplicate_rate > 0 or \
-            bool(f.partitions) or f.airtime > 0
+        return (
+            (f.loss != "none" and f.loss_rate > 0)
+            or f.delay != "none"
+            or f.duplicate_rate > 0
+            or bool(f.partitions)
+            or f.airtime > 0
+        )
 
     def applies_to(self, kind: str) -> bool:
         return kind == "flood" or self.faults.scope == "robots"
@@ -141,8 +146,12 @@ class _Held:
 
 def network_fault_end(faults: FaultsConfig) -> float:
     """True time from which no network fault acts any more (the start of the fault-free tail)."""
-    continuous = (faults.loss != "none" and faults.loss_rate > 0) or faults.delay != "none" or \
-        faults.duplicate_rate > 0 or faults.airtime > 0
+    continuous = (
+        (faults.loss != "none" and faults.loss_rate > 0)
+        or faults.delay != "none"
+        or faults.duplicate_rate > 0
+        or faults.airtime > 0
+    )
     end = faults.active_until if continuous else 0.0
     for part in faults.partitions:
         end = max(end, min(part.end, faults.active_until))
@@ -194,8 +203,17 @@ class ReceiverFaults:
 
     def receive(self, kind: str, msg: Any, t: float) -> list[Any]:
         decision = self.model.decide(kind, msg.robot, self.receiver, msg.seq, t)
-        self._decisions.append(FaultDecision(t=t, kind=kind, sender=msg.robot, receiver=self.receiver, seq=msg.seq,
-                                             reason=decision.reason, delays=decision.delays))
+        self._decisions.append(
+            FaultDecision(
+                t=t,
+                kind=kind,
+                sender=msg.robot,
+                receiver=self.receiver,
+                seq=msg.seq,
+                reason=decision.reason,
+                delays=decision.delays,
+            )
+        )
         now = []
         for delay in decision.delays:
             if self.radio is not None and kind == "flood" and t < self.model.faults.active_until:
@@ -228,9 +246,17 @@ class ReceiverFaults:
                 assert self.radio is not None
                 for sender, seq, held, lost in self.radio.release(due + 1e-12):
                     if lost:
-                        self._decisions.append(FaultDecision(t=due, kind="flood", sender=sender,
-                                                             receiver=self.receiver, seq=seq, reason="collision",
-                                                             delays=()))
+                        self._decisions.append(
+                            FaultDecision(
+                                t=due,
+                                kind="flood",
+                                sender=sender,
+                                receiver=self.receiver,
+                                seq=seq,
+                                reason="collision",
+                                delays=(),
+                            )
+                        )
                     else:
                         out.append(held)
         return out

@@ -40,8 +40,7 @@ class FloodState:
         return min(self.modes) >= mode
 
 
-def initial_flood(robot: int, n: int, period: float, mode: Mode = Mode.PARTITION, *,
-                  offset: float = 0.5) -> FloodState:
+def initial_flood(robot: int, n: int, period: float, mode: Mode = Mode.PARTITION, *, offset: float = 0.5) -> FloodState:
     return FloodState(robot=robot, n=n, period=period, modes=(int(mode),) * n, offset=offset)
 
 

@@ -155,7 +155,7 @@ class Grid(Record):
     def values(self) -> np.ndarray:
         """The first field as float32 (rows, columns), when it is packed as we pack it."""
         rows = len(self.data) // self.row_stride if self.row_stride else 0
-        return np.frombuffer(self.data[:rows * self.row_stride], dtype="<f4").reshape(rows, self.column_count)
+        return np.frombuffer(self.data[: rows * self.row_stride], dtype="<f4").reshape(rows, self.column_count)
 
 
 class LogLine(Record):
@@ -184,54 +184,122 @@ def _colour(rgb: tuple[float, float, float], a: float = 1.0) -> Color:
     return Color(rgb[0], rgb[1], rgb[2], a)
 
 
-def _entity(stamp: Timestamp, entity_id: str, *, cubes: Sequence[CubePrimitive] = (),
-            spheres: Sequence[SpherePrimitive] = (), lines: Sequence[LinePrimitive] = (),
-            texts: Sequence[TextPrimitive] = ()) -> SceneEntity:
-    return SceneEntity(timestamp=stamp, frame_id=FRAME, id=entity_id, lifetime=Duration(0, 0), frame_locked=False,
-                       metadata=(), arrows=(), cubes=tuple(cubes), spheres=tuple(spheres), cylinders=(),
-                       lines=tuple(lines), triangles=(), texts=tuple(texts), models=())
+def _entity(
+    stamp: Timestamp,
+    entity_id: str,
+    *,
+    cubes: Sequence[CubePrimitive] = (),
+    spheres: Sequence[SpherePrimitive] = (),
+    lines: Sequence[LinePrimitive] = (),
+    texts: Sequence[TextPrimitive] = (),
+) -> SceneEntity:
+    return SceneEntity(
+        timestamp=stamp,
+        frame_id=FRAME,
+        id=entity_id,
+        lifetime=Duration(0, 0),
+        frame_locked=False,
+        metadata=(),
+        arrows=(),
+        cubes=tuple(cubes),
+        spheres=tuple(spheres),
+        cylinders=(),
+        lines=tuple(lines),
+        triangles=(),
+        texts=tuple(texts),
+        models=(),
+    )
 
 
 def _line(points: np.ndarray, rgb: tuple[float, float, float], *, loop: bool, thickness: float) -> LinePrimitive:
-    return LinePrimitive(type=1 if loop else 0, pose=_pose(), thickness=thickness, scale_invariant=False,
-                         points=tuple(Vector3(float(x), float(y), 0.0) for x, y in points), color=_colour(rgb),
-                         colors=(), indices=())
+    return LinePrimitive(
+        type=1 if loop else 0,
+        pose=_pose(),
+        thickness=thickness,
+        scale_invariant=False,
+        points=tuple(Vector3(float(x), float(y), 0.0) for x, y in points),
+        color=_colour(rgb),
+        colors=(),
+        indices=(),
+    )
 
 
-def scene_update(unix_ns: int, positions: np.ndarray, modes: Sequence[int], cells: Sequence[np.ndarray],
-                 trails: Sequence[np.ndarray], alive: Sequence[bool], region: np.ndarray) -> SceneUpdate:
+def scene_update(
+    unix_ns: int,
+    positions: np.ndarray,
+    modes: Sequence[int],
+    cells: Sequence[np.ndarray],
+    trails: Sequence[np.ndarray],
+    alive: Sequence[bool],
+    region: np.ndarray,
+) -> SceneUpdate:
     """Robots (spheres coloured by mode, with labels), their Voronoi cells, trails and the outline of Q."""
     stamp = timestamp(unix_ns)
     size = Vector3(0.03, 0.03, 0.03)
     entities = [_entity(stamp, "region", lines=[_line(region, (0.1, 0.1, 0.1), loop=True, thickness=0.006)])]
     for i, p in enumerate(positions):
         if not alive[i]:
-            entities.append(_entity(stamp, f"robot/{i}", cubes=[CubePrimitive(
-                pose=_pose(p[0], p[1]), size=size, color=_colour((0.8, 0.1, 0.1)))]))
+            entities.append(
+                _entity(
+                    stamp,
+                    f"robot/{i}",
+                    cubes=[CubePrimitive(pose=_pose(p[0], p[1]), size=size, color=_colour((0.8, 0.1, 0.1)))],
+                )
+            )
             continue
         rgb = MODE_COLOURS.get(int(modes[i]), MODE_COLOURS[-1])
-        entities.append(_entity(
-            stamp, f"robot/{i}",
-            spheres=[SpherePrimitive(pose=_pose(p[0], p[1]), size=size, color=_colour(rgb))],
-            texts=[TextPrimitive(pose=_pose(p[0], p[1], 0.03), billboard=True, font_size=12.0, scale_invariant=True,
-                                 color=_colour((0.0, 0.0, 0.0)), text=str(i))]))
-    entities.append(_entity(stamp, "cells", lines=[_line(c, (0.4, 0.4, 0.45), loop=True, thickness=0.003)
-                                                  for c in cells if len(c) >= 3]))
-    entities.append(_entity(stamp, "trails", lines=[
-        _line(t, MODE_COLOURS[-1], loop=False, thickness=0.002) for t in trails if len(t) >= 2]))
+        entities.append(
+            _entity(
+                stamp,
+                f"robot/{i}",
+                spheres=[SpherePrimitive(pose=_pose(p[0], p[1]), size=size, color=_colour(rgb))],
+                texts=[
+                    TextPrimitive(
+                        pose=_pose(p[0], p[1], 0.03),
+                        billboard=True,
+                        font_size=12.0,
+                        scale_invariant=True,
+                        color=_colour((0.0, 0.0, 0.0)),
+                        text=str(i),
+                    )
+                ],
+            )
+        )
+    entities.append(
+        _entity(
+            stamp, "cells", lines=[_line(c, (0.4, 0.4, 0.45), loop=True, thickness=0.003) for c in cells if len(c) >= 3]
+        )
+    )
+    entities.append(
+        _entity(
+            stamp,
+            "trails",
+            lines=[_line(t, MODE_COLOURS[-1], loop=False, thickness=0.002) for t in trails if len(t) >= 2],
+        )
+    )
     return SceneUpdate(deletions=(), entities=tuple(entities))
 
 
-def grid(unix_ns: int, values: np.ndarray, *, origin: tuple[float, float], cell_size: tuple[float, float],
-         name: str = "phi") -> Grid:
+def grid(
+    unix_ns: int, values: np.ndarray, *, origin: tuple[float, float], cell_size: tuple[float, float], name: str = "phi"
+) -> Grid:
     """A float32 heat map (rows = y) as foxglove.Grid."""
     data = np.ascontiguousarray(values, dtype="<f4")
     rows, cols = data.shape
-    return Grid(timestamp=timestamp(unix_ns), frame_id=FRAME, pose=_pose(origin[0], origin[1]), column_count=cols,
-                cell_size=Vector2(float(cell_size[0]), float(cell_size[1])), row_stride=4 * cols, cell_stride=4,
-                fields=(PackedElementField(name=name, offset=0, type=7),), data=data.tobytes())
+    return Grid(
+        timestamp=timestamp(unix_ns),
+        frame_id=FRAME,
+        pose=_pose(origin[0], origin[1]),
+        column_count=cols,
+        cell_size=Vector2(float(cell_size[0]), float(cell_size[1])),
+        row_stride=4 * cols,
+        cell_stride=4,
+        fields=(PackedElementField(name=name, offset=0, type=7),),
+        data=data.tobytes(),
+    )
 
 
 def log_line(unix_ns: int, level: str, message: str, *, name: str) -> LogLine:
-    return LogLine(timestamp=timestamp(unix_ns), level=LOG_LEVELS[level], message=message[:4000], name=name,
-                   file="", line=0)
+    return LogLine(
+        timestamp=timestamp(unix_ns), level=LOG_LEVELS[level], message=message[:4000], name=name, file="", line=0
+    )

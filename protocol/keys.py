@@ -122,7 +122,7 @@ class Keys:
     def topic(self, key: str) -> str | None:
         """The log topic of a key of this run (``/robot/3/state``), else None."""
         prefix = self.prefix + "/"
-        return "/" + key[len(prefix):] if key.startswith(prefix) else None
+        return "/" + key[len(prefix) :] if key.startswith(prefix) else None
 
     def parse_robot(self, key: str) -> tuple[int, str] | None:
         """(robot id, kind) of a robot key of this run, or None."""

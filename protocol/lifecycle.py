@@ -59,8 +59,10 @@ def child_env() -> dict[str, str]:
 
 
 def configure_logging(role: str, *, verbose: bool = False) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
-                        format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s",
+    )
 
 
 def on_stop_signals(callback: Callable[[], None]) -> None:

@@ -29,8 +29,10 @@ def diagnose_link(endpoint: str, *, tls: dict[str, Any] | None = None) -> str:
         return f"cannot reach {endpoint} ({exc.strerror or exc}): is a router listening there (--link-listen)?"
     with sock:
         if proto == "tcp":
-            return (f"{endpoint} accepts connections but refused the Zenoh session: wrong user or password "
-                    f"(transport.auth.usrpwd), or it expects TLS")
+            return (
+                f"{endpoint} accepts connections but refused the Zenoh session: wrong user or password "
+                f"(transport.auth.usrpwd), or it expects TLS"
+            )
         return _probe_tls(sock, endpoint, host, tls or {})
 
 
@@ -57,12 +59,18 @@ def _probe_tls(sock: socket.socket, endpoint: str, host: str, tls: dict[str, Any
             except TimeoutError:
                 pass  # no alert: the peer took our certificate and waits for Zenoh's handshake
     except ssl.SSLCertVerificationError as exc:
-        return (f"the certificate of {endpoint} is not trusted ({exc.verify_message}): "
-                f"transport.link.tls.root_ca_certificate must be the CA that signed it")
+        return (
+            f"the certificate of {endpoint} is not trusted ({exc.verify_message}): "
+            f"transport.link.tls.root_ca_certificate must be the CA that signed it"
+        )
     except ssl.SSLError as exc:
-        return (f"{endpoint} refused this router's certificate ({exc.reason or exc}): "
-                f"transport.link.tls.connect_certificate must be signed by a CA that router trusts")
+        return (
+            f"{endpoint} refused this router's certificate ({exc.reason or exc}): "
+            f"transport.link.tls.connect_certificate must be signed by a CA that router trusts"
+        )
     except OSError as exc:
         return f"the TLS handshake with {endpoint} failed ({exc.strerror or exc})"
-    return (f"{endpoint} accepted the TLS handshake and this router's certificate but refused the Zenoh "
-            f"session: wrong user or password (transport.auth.usrpwd)")
+    return (
+        f"{endpoint} accepted the TLS handshake and this router's certificate but refused the Zenoh "
+        f"session: wrong user or password (transport.auth.usrpwd)"
+    )

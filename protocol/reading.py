@@ -29,10 +29,23 @@ PROFILE = "rac"
 
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _ATTACHMENT, _METADATA, _DATA_END = 0x09, 0x0C, 0x0F
-_RECORD_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message",
-                 0x06: "chunk", 0x07: "message index", 0x08: "chunk index", 0x09: "attachment",
-                 0x0A: "attachment index", 0x0B: "statistics", 0x0C: "metadata", 0x0D: "metadata index",
-                 0x0E: "summary offset", 0x0F: "data end"}
+_RECORD_NAMES = {
+    0x01: "header",
+    0x02: "footer",
+    0x03: "schema",
+    0x04: "channel",
+    0x05: "message",
+    0x06: "chunk",
+    0x07: "message index",
+    0x08: "chunk index",
+    0x09: "attachment",
+    0x0A: "attachment index",
+    0x0B: "statistics",
+    0x0C: "metadata",
+    0x0D: "metadata index",
+    0x0E: "summary offset",
+    0x0F: "data end",
+}
 _OP_LEN = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # message start and end time, uncompressed size and CRC
@@ -70,8 +83,15 @@ class Damage:
 
     @property
     def ok(self) -> bool:
-        return not (self.truncated or self.corrupt_chunks or self.error or self.corrupt_attachments
-                    or self.unknown_channel_messages or self.section_crcs or self.undecodable)
+        return not (
+            self.truncated
+            or self.corrupt_chunks
+            or self.error
+            or self.corrupt_attachments
+            or self.unknown_channel_messages
+            or self.section_crcs
+            or self.undecodable
+        )
 
     def note_undecodable(self, topic: str, reason: str) -> None:
         self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
@@ -83,8 +103,10 @@ class Damage:
             return f"intact ({self.chunks_read} chunks, CRCs checked)"
         parts = []
         if self.truncated:
-            parts.append(f"truncated: no footer, {self.chunks_read} complete chunks read"
-                         + (f" ({self.error})" if self.error else ""))
+            parts.append(
+                f"truncated: no footer, {self.chunks_read} complete chunks read"
+                + (f" ({self.error})" if self.error else "")
+            )
         elif self.error:
             parts.append(f"unreadable after byte {self.bytes_read}, {self.chunks_read} chunks read ({self.error})")
         parts += [f"corrupt chunk skipped: {c}" for c in self.corrupt_chunks]
@@ -125,7 +147,7 @@ def _string(buf: memoryview | bytes, pos: int) -> tuple[str, int]:
     end = pos + 4 + length
     if end > len(buf):
         raise _Malformed("a string runs past its record")
-    return bytes(buf[pos + 4:end]).decode("utf-8", errors="replace"), end
+    return bytes(buf[pos + 4 : end]).decode("utf-8", errors="replace"), end
 
 
 def _string_map(buf: memoryview | bytes, pos: int) -> tuple[dict[str, str], int]:
@@ -192,8 +214,9 @@ class _Pass:
                 self.log.damage.unknown_channel_messages += 1
             return
         self.log.messages += 1
-        self.emit(RawMessage(known[0], self.schemas.get(known[1], ""), log_time, publish_time, sequence, data),
-                  self.log)
+        self.emit(
+            RawMessage(known[0], self.schemas.get(known[1], ""), log_time, publish_time, sequence, data), self.log
+        )
 
     def release_held(self) -> None:
         """Messages whose channel only the summary section declared; the rest are lost."""
@@ -213,7 +236,7 @@ class _Pass:
             (length,) = _U64.unpack_from(content, p)
             if p + 8 + length > len(content):
                 raise _Malformed("its records run past the chunk")
-            data = _decompress(compression, content[p + 8:p + 8 + length], size)
+            data = _decompress(compression, content[p + 8 : p + 8 + length], size)
             if len(data) != size:
                 raise _Malformed(f"decompressed to {len(data)} bytes, expected {size}")
             if self.check_crcs and crc != 0 and zlib.crc32(data) != crc:
@@ -221,7 +244,8 @@ class _Pass:
             found = self._chunk_records(data)
         except (_Malformed, struct.error, zlib.error, RuntimeError, ValueError, MemoryError) as exc:
             self.log.damage.corrupt_chunks.append(
-                f"chunk {index} with messages from {start_ns} to {end_ns} (ns): {exc}")
+                f"chunk {index} with messages from {start_ns} to {end_ns} (ns): {exc}"
+            )
             return
         self.log.damage.chunks_read += 1
         for record in found:
@@ -243,7 +267,7 @@ class _Pass:
                 if length < _MESSAGE_HEAD.size:
                     raise _Malformed("a message record is shorter than its header")
                 channel, sequence, log_time, publish_time = unpack_head(data, start)
-                found.append((channel, sequence, log_time, publish_time, data[start + _MESSAGE_HEAD.size:stop]))
+                found.append((channel, sequence, log_time, publish_time, data[start + _MESSAGE_HEAD.size : stop]))
             elif op == _SCHEMA:
                 self.schema(data[start:stop])
             elif op == _CHANNEL:
@@ -257,9 +281,9 @@ class _Pass:
         (length,) = _U64.unpack_from(content, p)
         if p + 8 + length + 4 > len(content):
             raise _Malformed("its data runs past the record")
-        data = bytes(content[p + 8:p + 8 + length])
+        data = bytes(content[p + 8 : p + 8 + length])
         (crc,) = _U32.unpack_from(content, p + 8 + length)
-        if self.check_crcs and crc != 0 and zlib.crc32(content[:p + 8 + length]) != crc:
+        if self.check_crcs and crc != 0 and zlib.crc32(content[: p + 8 + length]) != crc:
             self.log.damage.corrupt_attachments.append(f"{name}: CRC mismatch")
             return
         self.log.attachments[name] = data
@@ -313,8 +337,10 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
         name = _RECORD_NAMES.get(op, f"unknown (opcode {op:#x})")
         stop = pos + 9 + length
         if stop > size or length > MAX_RECORD:
-            damage.error = (f"the file ends inside a {name} record at byte {pos}: "
-                            f"{max(0, size - pos - 9)} of its {length} bytes present")
+            damage.error = (
+                f"the file ends inside a {name} record at byte {pos}: "
+                f"{max(0, size - pos - 9)} of its {length} bytes present"
+            )
             return
         content = memoryview(handle.read(length))
         if len(content) < length:
@@ -333,7 +359,7 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
                 chunks += 1
             elif op == _MESSAGE:
                 channel, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(content, 0)
-                state.message(channel, sequence, log_time, publish_time, bytes(content[_MESSAGE_HEAD.size:]))
+                state.message(channel, sequence, log_time, publish_time, bytes(content[_MESSAGE_HEAD.size :]))
             elif op == _SCHEMA:
                 state.schema(content)
             elif op == _CHANNEL:
@@ -347,8 +373,9 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
             elif op == _DATA_END:
                 (crc,) = _U32.unpack_from(content, 0)
                 if state.check_crcs and crc != 0 and crc != data_crc.value:
-                    damage.section_crcs.append(f"data section CRC mismatch: expected {crc:#010x}, got "
-                                               f"{data_crc.value:#010x}")
+                    damage.section_crcs.append(
+                        f"data section CRC mismatch: expected {crc:#010x}, got {data_crc.value:#010x}"
+                    )
                 summary_crc = _Crc()
                 state.in_summary = True
         except (_Malformed, struct.error) as exc:
@@ -373,12 +400,15 @@ def _footer(content: memoryview, head: bytes, summary_crc: _Crc | None, state: _
     summary_crc.update(head)
     summary_crc.update(content[:16])
     if summary_crc.value != crc:
-        damage.section_crcs.append(f"summary section CRC mismatch: expected {crc:#010x}, got {summary_crc.value:#010x}"
-                                   " (the index or footer is damaged)")
+        damage.section_crcs.append(
+            f"summary section CRC mismatch: expected {crc:#010x}, got {summary_crc.value:#010x}"
+            " (the index or footer is damaged)"
+        )
 
 
-def scan_log(path: str | Path, on_message: Callable[[RawMessage, LogFile], None], *,
-             check_crcs: bool = True) -> LogFile:
+def scan_log(
+    path: str | Path, on_message: Callable[[RawMessage, LogFile], None], *, check_crcs: bool = True
+) -> LogFile:
     """One pass over a log, handing every readable message to ``on_message`` in file order, with what the
     pass has found so far (metadata and attachments come before a run's first message).
 
@@ -400,8 +430,10 @@ def scan_log(path: str | Path, on_message: Callable[[RawMessage, LogFile], None]
         if magic != MAGIC:
             if MAGIC.startswith(magic):
                 raise LogReadError(f"{path}: expected an MCAP log of a run, got only {len(magic)} bytes of its magic")
-            raise LogReadError(f"{path}: expected an MCAP log of a run, got a file that does not start with MCAP's "
-                               f"magic bytes (it starts with {magic!r})")
+            raise LogReadError(
+                f"{path}: expected an MCAP log of a run, got a file that does not start with MCAP's "
+                f"magic bytes (it starts with {magic!r})"
+            )
         log = LogFile(path=path, file_bytes=size)
         state = _Pass(log, on_message, check_crcs)
         try:
@@ -422,78 +454,16 @@ def scan_log(path: str | Path, on_message: Callable[[RawMessage, LogFile], None]
         if log.footer:
             log.damage.error = ""
     if not log.profile and not log.messages and not log.metadata:
-        raise LogReadError(f"{path}: expected an MCAP log of a run, got {size} bytes with no complete record: "
-                           f"{log.damage.error or 'no records'}")
+        raise LogReadError(
+            f"{path}: expected an MCAP log of a run, got {size} bytes with no complete record: "
+            f"{log.damage.error or 'no records'}"
+        )
     if log.profile and log.profile != PROFILE:
-        raise LogReadError(f"{path}: expected a rac run log, got an MCAP file of profile {log.profile!r} "
-                           f"(written by {log.library or 'an unknown library'})")
+        raise LogReadError(
+            f"{path}: expected a rac run log, got an MCAP file of profile {log.profile!r} "
+            f"(written by {log.library or 'an unknown library'})"
+        )
     if log.profile == "" and "scenario" not in log.metadata:
         raise LogReadError(f"{path}: expected a rac run log, got an MCAP file without a rac header or scenario")
     log.topics = {topic: state.schemas.get(sid, "") for topic, sid in state.channels.values()}
     return log
-
-
-_METADATA_INDEX = 0x0D
-_FOOTER_BYTES = 9 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
-
-
-def finished_summary(path: str | Path) -> tuple[dict[str, str] | None, str | None]:
-    """The ``recorder`` metadata of a finished log, read through its index, and what is wrong if it
-    cannot be: no footer (never finished), a summary section whose CRC fails, no recorder metadata.
-    Reads the footer and the summary section only, whatever the log's size."""
-    path = Path(path)
-    try:
-        with path.open("rb") as handle:
-            size = path.stat().st_size
-            if size < len(MAGIC) * 2 + _FOOTER_BYTES:
-                return None, f"{path} is too short to be a finished log ({size} bytes)"
-            handle.seek(size - len(MAGIC) - _FOOTER_BYTES)
-            tail = handle.read(_FOOTER_BYTES + len(MAGIC))
-            op, length = _OP_LEN.unpack_from(tail, 0)
-            if tail[-len(MAGIC):] != MAGIC or op != _FOOTER or length != 20:
-                return None, f"{path} has no footer: the recorder never finished it"
-            summary_start, _offsets, crc = struct.unpack_from("<QQI", tail, 9)
-            footer_at = size - len(MAGIC) - _FOOTER_BYTES
-            if not 0 < summary_start <= footer_at:
-                return None, f"{path} has no summary section"
-            handle.seek(summary_start)
-            section = handle.read(footer_at - summary_start)
-            if crc != 0 and zlib.crc32(tail[:9 + 16], zlib.crc32(section)) != crc:
-                return None, f"{path}: the summary section's CRC does not match (the index or footer is damaged)"
-            pos = 0
-            while pos + 9 <= len(section):
-                op, length = _OP_LEN.unpack_from(section, pos)
-                content = section[pos + 9:pos + 9 + length]
-                pos += 9 + length
-                if op != _METADATA_INDEX:
-                    continue
-                offset, record_length = struct.unpack_from("<QQ", content, 0)
-                name, _ = _string(content, 16)
-                if name != "recorder":
-                    continue
-                handle.seek(offset)
-                record = handle.read(record_length)
-                r_op, r_len = _OP_LEN.unpack_from(record, 0)
-                if r_op != _METADATA or r_len + 9 != len(record):
-                    return None, f"{path}: the recorder's metadata is not where the index says"
-                meta_name, p = _string(record, 9)
-                values, _ = _string_map(record, p)
-                return values, None
-    except (OSError, struct.error, _Malformed) as exc:
-        return None, f"{path}: {exc}"
-    return None, f"{path} holds no recorder summary"
-
-
-def last_log_time(path: str | Path) -> int | None:
-    """The log_time of the last message still readable in a (possibly cut) log, by a full pass."""
-    last: list[int] = []
-
-    def see(message: RawMessage, _log: LogFile) -> None:
-        if not last or message.log_time > last[0]:
-            last[:] = [message.log_time]
-
-    try:
-        scan_log(path, see)
-    except LogReadError:
-        return None
-    return last[0] if last else None

@@ -75,12 +75,15 @@ class SequenceTracker:
             self.gaps[topic] = max(0, self.gaps[topic] - 1)  # it was counted missing; it came late
 
     def counts(self) -> SequenceCounts:
-        return SequenceCounts(last=dict(self.last), gaps={k: v for k, v in self.gaps.items() if v},
-                              total_gaps=sum(self.gaps.values()),
-                              before_join=dict(self.before_join),
-                              duplicates={k: v for k, v in self.duplicates.items() if v},
-                              reordered={k: v for k, v in self.reordered.items() if v},
-                              restarts={k: v for k, v in self.restarts.items() if v})
+        return SequenceCounts(
+            last=dict(self.last),
+            gaps={k: v for k, v in self.gaps.items() if v},
+            total_gaps=sum(self.gaps.values()),
+            before_join=dict(self.before_join),
+            duplicates={k: v for k, v in self.duplicates.items() if v},
+            reordered={k: v for k, v in self.reordered.items() if v},
+            restarts={k: v for k, v in self.restarts.items() if v},
+        )
 
 
 def topic_schema(kind: Any) -> tuple[str, bytes]:
@@ -103,11 +106,18 @@ class RunLogWriter:
     written is on disk (as far as the OS is concerned) after the last successful ``flush``.
     """
 
-    def __init__(self, stream: IO[bytes], *, limits: Limits | None = None, chunk_size: int = 512 * 1024,
-                 compression: CompressionType = CompressionType.ZSTD) -> None:
+    def __init__(
+        self,
+        stream: IO[bytes],
+        *,
+        limits: Limits | None = None,
+        chunk_size: int = 512 * 1024,
+        compression: CompressionType = CompressionType.ZSTD,
+    ) -> None:
         self.limits = limits
-        self.writer = Writer(stream, chunk_size=chunk_size, compression=compression, enable_crcs=True,
-                             enable_data_crcs=True)
+        self.writer = Writer(
+            stream, chunk_size=chunk_size, compression=compression, enable_crcs=True, enable_data_crcs=True
+        )
         self.writer.start(profile=PROFILE, library="rac")
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
@@ -152,20 +162,25 @@ class RunLogWriter:
         assert topic is not None and env.seq is not None and env.stamp_ns is not None
         found = topic_of(topic)
         assert found is not None
-        self._add(topic, found[0].kind, env.payload, log_time=env.received_ns, publish_time=env.stamp_ns,
-                  sequence=env.seq)
+        self._add(
+            topic, found[0].kind, env.payload, log_time=env.received_ns, publish_time=env.stamp_ns, sequence=env.seq
+        )
 
     def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
         """A record of our own making (a lockstep run's, for one): encoded and written."""
         found = topic_of(topic)
         if found is None:
             raise ValueError(f"{topic} is not a topic of a run")
-        self._add(topic, found[0].kind, encode(record), log_time=log_time, publish_time=publish_time,
-                  sequence=sequence)
+        self._add(topic, found[0].kind, encode(record), log_time=log_time, publish_time=publish_time, sequence=sequence)
 
     def _add(self, topic: str, kind: Any, payload: bytes, *, log_time: int, publish_time: int, sequence: int) -> None:
-        self.writer.add_message(channel_id=self._channel(topic, kind), log_time=log_time, data=payload,
-                                publish_time=publish_time, sequence=sequence & 0xFFFFFFFF)
+        self.writer.add_message(
+            channel_id=self._channel(topic, kind),
+            log_time=log_time,
+            data=payload,
+            publish_time=publish_time,
+            sequence=sequence & 0xFFFFFFFF,
+        )
         self.sequences.see(topic, sequence)
         self.counts[topic] += 1
         self.bytes += len(payload)
@@ -173,17 +188,22 @@ class RunLogWriter:
 
     def reject(self, env: Envelope, reason: str) -> None:
         self.rejected += 1
-        record = RejectedPayload(key=env.key[:4096], reason=reason[:1000], payload=env.payload, seq=env.seq,
-                                 stamp_ns=env.stamp_ns)
-        self.writer.add_message(channel_id=self._channel(REJECTED_TOPIC, RejectedPayload), log_time=env.received_ns,
-                                publish_time=env.received_ns, sequence=self.rejected, data=encode(record))
+        record = RejectedPayload(
+            key=env.key[:4096], reason=reason[:1000], payload=env.payload, seq=env.seq, stamp_ns=env.stamp_ns
+        )
+        self.writer.add_message(
+            channel_id=self._channel(REJECTED_TOPIC, RejectedPayload),
+            log_time=env.received_ns,
+            publish_time=env.received_ns,
+            sequence=self.rejected,
+            data=encode(record),
+        )
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.writer.add_metadata(name, data)
 
     def attachment(self, name: str, media_type: str, data: bytes, *, unix_ns: int) -> None:
-        self.writer.add_attachment(create_time=unix_ns, log_time=unix_ns, name=name, media_type=media_type,
-                                   data=data)
+        self.writer.add_attachment(create_time=unix_ns, log_time=unix_ns, name=name, media_type=media_type, data=data)
 
     def context(self, scenario_toml: str, scenario_json: str, context: RunContext, *, unix_ns: int) -> None:
         """The resolved scenario as metadata; the true field, the optimal reconstruction and the basis as
@@ -198,11 +218,20 @@ class RunLogWriter:
         self.writer.flush()
         self.flushed_until_ns = self.last_log_time
 
-    def summary(self, status: str = "recording", *, error: str | None = None, path: str | None = None
-                ) -> RecorderSummary:
-        return RecorderSummary(status=status, messages=sum(self.counts.values()), bytes=self.bytes,
-                               rejected=self.rejected, per_topic=dict(self.counts), sequences=self.sequences.counts(),
-                               error=error, flushed_until_ns=self.flushed_until_ns, path=path)
+    def summary(
+        self, status: str = "recording", *, error: str | None = None, path: str | None = None
+    ) -> RecorderSummary:
+        return RecorderSummary(
+            status=status,
+            messages=sum(self.counts.values()),
+            bytes=self.bytes,
+            rejected=self.rejected,
+            per_topic=dict(self.counts),
+            sequences=self.sequences.counts(),
+            error=error,
+            flushed_until_ns=self.flushed_until_ns,
+            path=path,
+        )
 
     def finish(self, *, path: str | None = None) -> RecorderSummary:
         """The summary metadata, the index and the footer. Raises OSError if the disk refuses them."""
@@ -223,4 +252,3 @@ class Tee:
     def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
         for sink in self.sinks:
             sink.add(topic, record, log_time=log_time, publish_time=publish_time, sequence=sequence)
-

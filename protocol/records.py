@@ -94,8 +94,9 @@ class RobotStateMsg(Record):
         limits.parameters(self.a_hat, "state.a_hat")
         limits.robots(self.used, "state.used")
         if self.lam_min <= 0 or self.lam_max < self.lam_min:
-            raise WireError(f"state.lam_min: expected 0 < lam_min <= lam_max, got {self.lam_min:g} and "
-                            f"{self.lam_max:g}")
+            raise WireError(
+                f"state.lam_min: expected 0 < lam_min <= lam_max, got {self.lam_min:g} and {self.lam_max:g}"
+            )
 
 
 class FloodMsg(Record):
@@ -475,5 +476,3 @@ class RecorderSummary(Record):
     error: ShortText | None = None  # why it failed (a write error: ENOSPC, EIO, ...)
     flushed_until_ns: int | None = None  # log_time of the last message safely on disk
     path: Annotated[str, msgspec.Meta(max_length=4096)] | None = None
-
-

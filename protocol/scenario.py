@@ -44,8 +44,10 @@ class ConvergenceConfig(Section):
 class RunConfig(Section):
     name: doc(str, "a label for the scenario") = "default"
     seed: doc(int, "seed of every random choice (start positions, noise, faults)", ge=0) = 0
-    algorithm: doc(Literal["robust", "standard", "clairvoyant"],
-                   "robust (this paper), standard (Schwager et al. 2009) or clairvoyant (true phi)") = "robust"
+    algorithm: doc(
+        Literal["robust", "standard", "clairvoyant"],
+        "robust (this paper), standard (Schwager et al. 2009) or clairvoyant (true phi)",
+    ) = "robust"
     duration: doc(float, "time limit in simulated seconds", gt=0) = 60.0
     dt: doc(float, "control and world tick in simulated seconds", gt=0, le=1) = 0.05
     stop_on_convergence: doc(bool, "end the run early once it has converged") = True
@@ -54,7 +56,11 @@ class RunConfig(Section):
 
 class RegionConfig(Section):
     vertices: doc(tuple[Vec2, ...], "the environment Q: a convex polygon, vertices counter-clockwise") = (
-        (0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+        (0.0, 0.0),
+        (1.0, 0.0),
+        (1.0, 1.0),
+        (0.0, 1.0),
+    )
 
 
 class LampConfig(Section):
@@ -69,25 +75,32 @@ class GaussianComponentConfig(Section):
 
 
 class RoughFieldConfig(Section):
-    seed: doc(int, "seed of the rough field's random phases (the field, not the run: run.seed leaves it alone)",
-              ge=0) = 0
-    hurst: doc(float, "Hurst exponent of the fractal surface: amplitude ~ |k|^-(hurst + 1); lower is rougher",
-               gt=0, lt=1) = 0.3
-    resolution: doc(int, "grid per side on which the surface is synthesised, then interpolated linearly",
-                    ge=8, le=2048) = 256
+    seed: doc(
+        int, "seed of the rough field's random phases (the field, not the run: run.seed leaves it alone)", ge=0
+    ) = 0
+    hurst: doc(
+        float, "Hurst exponent of the fractal surface: amplitude ~ |k|^-(hurst + 1); lower is rougher", gt=0, lt=1
+    ) = 0.3
+    resolution: doc(
+        int, "grid per side on which the surface is synthesised, then interpolated linearly", ge=8, le=2048
+    ) = 256
 
 
 class FieldConfig(Section):
-    kind: doc(Literal["lamps", "mixture", "raster", "samples", "rough"],
-              "lamps (modelled light), mixture (Gaussian bumps), raster or samples (measured file), rough "
-              "(a seeded fractal surface, finer than any basis)") = "lamps"
+    kind: doc(
+        Literal["lamps", "mixture", "raster", "samples", "rough"],
+        "lamps (modelled light), mixture (Gaussian bumps), raster or samples (measured file), rough "
+        "(a seeded fractal surface, finer than any basis)",
+    ) = "lamps"
     floor: doc(float, "phi = floor + (1 - floor) * v / max v, so phi > 0 and its peak is 1", gt=0, lt=1) = 0.05
-    lamps: doc(tuple[LampConfig, ...],
-               "point lamps; irradiance P h / (d^2 + h^2)^1.5 (inverse square with incidence cosine)") = (
-        LampConfig((0.10, 0.20), 1.0), LampConfig((0.20, 0.10), 0.8))
+    lamps: doc(
+        tuple[LampConfig, ...], "point lamps; irradiance P h / (d^2 + h^2)^1.5 (inverse square with incidence cosine)"
+    ) = (LampConfig((0.10, 0.20), 1.0), LampConfig((0.20, 0.10), 0.8))
     lamp_height: doc(float, "height of the lamps above Q", gt=0) = 0.25
     components: doc(tuple[GaussianComponentConfig, ...], "bumps of the mixture field") = (
-        GaussianComponentConfig((0.25, 0.25), 0.1, 1.0), GaussianComponentConfig((0.7, 0.6), 0.15, 0.6))
+        GaussianComponentConfig((0.25, 0.25), 0.1, 1.0),
+        GaussianComponentConfig((0.7, 0.6), 0.15, 0.6),
+    )
     path: doc(str, "measured field file: .csv grid, .npy grid, .npz, or .csv of samples") = ""
     npz_key: doc(str, "array in the .npz holding the grid (rows = y, columns = x)") = ""
     npz_x_key: doc(str, "optional array in the .npz with the x coordinate of each column") = ""
@@ -99,20 +112,26 @@ class FieldConfig(Section):
 
 
 class BasisConfig(Section):
-    per_side: doc(int | Literal["auto"], "basis centres per side (1 to 60), on a regular grid over Q's bounding "
-                  "box; auto = the smallest from 5 to 40 that fits phi within auto_target and auto_step_budget "
-                  "(rac basis shows the choice)") = 15
+    per_side: doc(
+        int | Literal["auto"],
+        "basis centres per side (1 to 60), on a regular grid over Q's bounding "
+        "box; auto = the smallest from 5 to 40 that fits phi within auto_target and auto_step_budget "
+        "(rac basis shows the choice)",
+    ) = 15
     sigma: doc(float | Literal["auto"], "Gaussian width; auto = half the centre spacing") = "auto"
-    auto_target: doc(float, "per_side = auto: phi_eps_max at most this fraction of phi's range over Q", gt=0,
-                     lt=1) = 0.1
-    auto_step_budget: doc(float, "per_side = auto: a robot's control step (median, measured here) at most this "
-                                 "many seconds", gt=0) = 0.01
+    auto_target: doc(float, "per_side = auto: phi_eps_max at most this fraction of phi's range over Q", gt=0, lt=1) = (
+        0.1
+    )
+    auto_step_budget: doc(
+        float, "per_side = auto: a robot's control step (median, measured here) at most this many seconds", gt=0
+    ) = 0.01
 
 
 class RobotsConfig(Section):
     count: doc(int, "number of robots n", ge=1, le=200) = 10
-    initial: doc(Literal["uniform", "positions"],
-                 "uniform: random in Q from the seed; positions: the list below") = "uniform"
+    initial: doc(Literal["uniform", "positions"], "uniform: random in Q from the seed; positions: the list below") = (
+        "uniform"
+    )
     positions: doc(tuple[Vec2, ...], "start positions when initial = positions") = ()
 
 
@@ -123,21 +142,30 @@ class EstimatorConfig(Section):
     gamma: doc(float, "dead-zone (learning) gain", ge=0) = 5.0
     zeta: doc(float, "consensus gain", ge=0) = 5.0
     adaptation_gain: doc(float, "Gamma = adaptation_gain * I", gt=0) = 1.0
-    dead_zone: doc(Literal["verbatim", "safe", "l2", "leakage", "off"],
-                   "verbatim (eq 12 as printed); safe (a provable threshold, sqrt(path length) phi_eps_max + "
-                   "sqrt(m) a_max |Lambda^-1/2 Lambda_0|); l2 (sized from the L2 residual of the robot's own fit); "
-                   "leakage (no dead zone, sigma-modification towards a_min); off (B(x) = x, projection alone). "
-                   "docs/dead-zone.md") = "verbatim"
+    dead_zone: doc(
+        Literal["verbatim", "safe", "l2", "leakage", "off"],
+        "verbatim (eq 12 as printed); safe (a provable threshold, sqrt(path length) phi_eps_max + "
+        "sqrt(m) a_max |Lambda^-1/2 Lambda_0|); l2 (sized from the L2 residual of the robot's own fit); "
+        "leakage (no dead zone, sigma-modification towards a_min); off (B(x) = x, projection alone). "
+        "docs/dead-zone.md",
+    ) = "verbatim"
     leakage: doc(float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", ge=0) = 0.005
-    phi_eps_max: doc(float | Literal["auto"],
-                     "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid") = "auto"
+    phi_eps_max: doc(
+        float | Literal["auto"], "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid"
+    ) = "auto"
     substep_courant: doc(float, "adaptation sub-step: rate * h stays below this", gt=0, le=1.5) = 0.5
-    max_substeps: doc(int, "cap on adaptation sub-steps per tick (a long gap between observations, e.g. after a "
-                           "pause, needs many)", ge=1) = 1000
-    consensus_weights: doc(Literal["edge", "perimeter"],
-                           "l_ij of eq 9: edge = the shared edge length (the paper); perimeter = l_ij / sum_k l_ik, "
-                           "weights that sum to 1 however small the cells (an optional remedy for large n, not the "
-                           "paper's: asymmetric, outside Theorem 1's proof)", opt_in=True) = "edge"
+    max_substeps: doc(
+        int,
+        "cap on adaptation sub-steps per tick (a long gap between observations, e.g. after a pause, needs many)",
+        ge=1,
+    ) = 1000
+    consensus_weights: doc(
+        Literal["edge", "perimeter"],
+        "l_ij of eq 9: edge = the shared edge length (the paper); perimeter = l_ij / sum_k l_ik, "
+        "weights that sum to 1 however small the cells (an optional remedy for large n, not the "
+        "paper's: asymmetric, outside Theorem 1's proof)",
+        opt_in=True,
+    ) = "edge"
 
 
 class ControlConfig(Section):
@@ -145,8 +173,12 @@ class ControlConfig(Section):
     v_max: doc(float, "speed limit in partition and tour driving (cover is unsaturated)", gt=0) = 0.2
     eps_partition: doc(float, "partition ends within this distance of the centres' mean", gt=0) = 0.01
     tdma_period: doc(float, "Algorithm 2 period T, split into n slots", gt=0) = 0.5
-    tdma_offset: doc(float, "where in its slot a robot broadcasts (fraction of the slot); the rest is guard time "
-                            "against clock skew", ge=0, lt=1) = 0.5
+    tdma_offset: doc(
+        float,
+        "where in its slot a robot broadcasts (fraction of the slot); the rest is guard time against clock skew",
+        ge=0,
+        lt=1,
+    ) = 0.5
 
 
 class SensorConfig(Section):
@@ -167,11 +199,16 @@ class TruthConfig(Section):
 
 
 class NetworkConfig(Section):
-    connect: doc(str, "router endpoint to join (tcp/127.0.0.1:PORT or unixsock-stream/PATH); empty = the "
-                      "launcher starts a router on a free loopback port") = ""
-    speedup: doc(Annotated[float, msgspec.Meta(gt=0, le=20)] | Literal["auto"],
-                 "simulated seconds per wall second in multi-process runs; auto = what this machine's cores "
-                 "sustain for this team, from a measured step and the runtime's costs (at most 1)") = 1.0
+    connect: doc(
+        str,
+        "router endpoint to join (tcp/127.0.0.1:PORT or unixsock-stream/PATH); empty = the "
+        "launcher starts a router on a free loopback port",
+    ) = ""
+    speedup: doc(
+        Annotated[float, msgspec.Meta(gt=0, le=20)] | Literal["auto"],
+        "simulated seconds per wall second in multi-process runs; auto = what this machine's cores "
+        "sustain for this team, from a measured step and the runtime's costs (at most 1)",
+    ) = 1.0
     command_timeout: doc(float, "the world zeroes a robot's command this long after it", gt=0) = 0.25
     startup_timeout: doc(float, "wall seconds to wait for every process to connect", gt=0) = 60.0
     viz_interval: doc(float, "simulated seconds between Foxglove scene and grid messages", gt=0) = 0.5
@@ -193,14 +230,16 @@ class ClocksConfig(Section):
 
 
 class PartitionConfig(Section):
-    kind: doc(Literal["isolate", "cut-vertex", "bisection"],
-              "isolate one robot; isolate a cut vertex of the start graph; or cut the team in two halves by x"
-              ) = "isolate"
+    kind: doc(
+        Literal["isolate", "cut-vertex", "bisection"],
+        "isolate one robot; isolate a cut vertex of the start graph; or cut the team in two halves by x",
+    ) = "isolate"
     robot: doc(int, "the robot isolated (kind = isolate)", ge=0) = 0
     start: doc(float, "true time the partition begins (s)", ge=0) = 0.0
     end: doc(float, "true time it heals (s)", ge=0) = 0.0
-    members: doc(tuple[int, ...], "the robots cut off from the others; filled in by the world from the start "
-                                  "graph when empty") = ()
+    members: doc(
+        tuple[int, ...], "the robots cut off from the others; filled in by the world from the start graph when empty"
+    ) = ()
 
 
 class ProcessFaultConfig(Section):
@@ -211,8 +250,10 @@ class ProcessFaultConfig(Section):
 
 
 class FaultsConfig(Section):
-    scope: doc(Literal["flood", "robots"],
-               "which traffic the network faults hit: flood (Algorithm 2 only) or robots (states too)") = "flood"
+    scope: doc(
+        Literal["flood", "robots"],
+        "which traffic the network faults hit: flood (Algorithm 2 only) or robots (states too)",
+    ) = "flood"
     loss: doc(Literal["none", "bernoulli", "gilbert"], "packet loss model at the receiver") = "none"
     loss_rate: doc(float, "mean loss probability", ge=0, le=1) = 0.0
     burst_length: doc(float, "gilbert: mean length of a loss burst, in messages", ge=1) = 1.0
@@ -220,10 +261,17 @@ class FaultsConfig(Section):
     delay_mean: doc(float, "mean delay (s)", ge=0) = 0.0
     delay_jitter: doc(float, "uniform: half-width of the delay's spread (s)", ge=0) = 0.0
     duplicate_rate: doc(float, "probability a message is delivered twice", ge=0, le=1) = 0.0
-    airtime: doc(float, "TDMA collisions: two neighbours' broadcasts reaching a robot within this many seconds of "
-                        "each other are both lost (0 = off)", ge=0) = 0.0
-    active_until: doc(float, "true time after which the network faults stop: the fault-free tail in which the "
-                             "checkers judge liveness", ge=0) = 1e9
+    airtime: doc(
+        float,
+        "TDMA collisions: two neighbours' broadcasts reaching a robot within this many seconds of "
+        "each other are both lost (0 = off)",
+        ge=0,
+    ) = 0.0
+    active_until: doc(
+        float,
+        "true time after which the network faults stop: the fault-free tail in which the checkers judge liveness",
+        ge=0,
+    ) = 1e9
     partitions: doc(tuple[PartitionConfig, ...], "network partitions on a schedule") = ()
     processes: doc(tuple[ProcessFaultConfig, ...], "robot process pauses and crashes") = ()
 

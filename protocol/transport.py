@@ -276,6 +276,7 @@ class MemoryTransport(Transport):
             with self.hub.lock:
                 if entry in self.hub.subscriptions:
                     self.hub.subscriptions.remove(entry)
+
         return self._track(_MemoryHandle(remove))
 
     def subscribe_buffered(self, key_expr: str, *, capacity: int = BUFFER_CAPACITY) -> Buffer:
@@ -299,6 +300,7 @@ class MemoryTransport(Transport):
                 targets = [w for expr, w in self.hub.watchers if key_matches(expr, key)] if gone else []
             for w in targets:
                 w(key, False)
+
         return self._track(_MemoryHandle(remove))
 
     def watch_tokens(self, key_expr: str, on_change: TokenChange) -> Handle:
@@ -313,6 +315,7 @@ class MemoryTransport(Transport):
             with self.hub.lock:
                 if entry in self.hub.watchers:
                     self.hub.watchers.remove(entry)
+
         return self._track(_MemoryHandle(remove))
 
     def serve(self, key: str, answer: Answer) -> Handle:
@@ -323,6 +326,7 @@ class MemoryTransport(Transport):
             with self.hub.lock:
                 if self.hub.queryables.get(key) is answer:
                     del self.hub.queryables[key]
+
         return self._track(_MemoryHandle(remove))
 
     def _ask(self, key: str) -> Reply | None:

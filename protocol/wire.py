@@ -84,8 +84,9 @@ def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
         want = " x ".join("k" if s == -1 else str(s) for s in spec.shape)
         raise WireError(f"{where}: expected an array of shape {want}, got shape {a.shape}")
     if spec.finite and a.size and not np.isfinite(a).all():
-        raise WireError(f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} "
-                        "NaN or infinite")
+        raise WireError(
+            f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} NaN or infinite"
+        )
     return a.view(F64) if spec is FLOAT64 else a
 
 
@@ -168,8 +169,13 @@ class Limits:
         """The limits of a run (a ``protocol.config.Scenario``)."""
         xs = [v[0] for v in scenario.region.vertices]
         ys = [v[1] for v in scenario.region.vertices]
-        return cls(n=scenario.robots.count, m=scenario.basis.per_side ** 2, a_min=scenario.estimator.a_min,
-                   a_max=scenario.estimator.a_max, bounds=(min(xs), max(xs), min(ys), max(ys)))
+        return cls(
+            n=scenario.robots.count,
+            m=scenario.basis.per_side**2,
+            a_min=scenario.estimator.a_min,
+            a_max=scenario.estimator.a_max,
+            bounds=(min(xs), max(xs), min(ys), max(ys)),
+        )
 
     def max_bytes(self, kind: Any) -> int:
         """Payloads of ``kind`` larger than this are refused before parsing: a robot's messages scale with
@@ -199,8 +205,9 @@ class Limits:
         if math.isnan(x) or math.isnan(y):
             return  # an unknown point (Maybe types); the finite types refused NaN already
         if not (xmin - slack <= x <= xmax + slack and ymin - slack <= y <= ymax + slack):
-            raise WireError(f"{where}: expected a point in Q's box [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}], "
-                            f"got ({x:g}, {y:g})")
+            raise WireError(
+                f"{where}: expected a point in Q's box [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}], got ({x:g}, {y:g})"
+            )
 
     def points(self, ps: np.ndarray, where: str) -> None:
         """Every row of (k, 2) in Q's box (rows with NaN are unknown points)."""
@@ -220,8 +227,10 @@ class Limits:
             raise WireError(f"{where}: expected {self.m} float64 ({8 * self.m} bytes), got {a.size}")
         slack = 1e-9 * max(1.0, abs(self.a_max) if math.isfinite(self.a_max) else 1.0)
         if a.size and (a.min() < self.a_min - slack or a.max() > self.a_max + slack):
-            raise WireError(f"{where}: expected parameters in [{self.a_min:g}, {self.a_max:g}], got values in "
-                            f"[{a.min():g}, {a.max():g}]")
+            raise WireError(
+                f"{where}: expected parameters in [{self.a_min:g}, {self.a_max:g}], got values in "
+                f"[{a.min():g}, {a.max():g}]"
+            )
 
     def count(self, values: np.ndarray | tuple, where: str) -> None:
         if len(values) != self.n:
@@ -246,8 +255,11 @@ class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, 
             value = getattr(self, name)
             if value is None and optional:
                 continue
-            force_setattr(self, name, _from_wire(spec, value) if decoded else
-                          as_array(spec, value, f"{type(self).__name__}.{name}"))
+            force_setattr(
+                self,
+                name,
+                _from_wire(spec, value) if decoded else as_array(spec, value, f"{type(self).__name__}.{name}"),
+            )
         for name, optional in floats:
             value = getattr(self, name)
             if value is None or math.isfinite(value):
@@ -352,8 +364,9 @@ def _lower(text: str) -> str:
 
 def json_schema(kind: Any) -> dict[str, Any]:
     """The JSON Schema of a record kind, with every reference inlined (Foxglove reads inline schemas)."""
-    (root,), components = msgspec.json.schema_components([kind], schema_hook=_schema_hook,
-                                                          ref_template="#/$defs/{name}")
+    (root,), components = msgspec.json.schema_components(
+        [kind], schema_hook=_schema_hook, ref_template="#/$defs/{name}"
+    )
     return _inline(root, components)
 
 

@@ -92,8 +92,14 @@ def _base(mode: str) -> dict[str, Any]:
     }
 
 
-def router_config_dict(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
-                       link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def router_config_dict(
+    listen: str,
+    *,
+    link_listen: tuple[str, ...] = (),
+    link_connect: tuple[str, ...] = (),
+    link_timeout_s: float = 30.0,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """A router's configuration as a dict: it listens on one loopback endpoint for its clients and, only
     when asked, on ``link_listen`` for other hosts' routers and connects to ``link_connect`` (opening the
     session then fails unless those links come up within ``link_timeout_s``). ``extra`` adds sections
@@ -105,17 +111,29 @@ def router_config_dict(listen: str, *, link_listen: tuple[str, ...] = (), link_c
     if link_connect:
         if not link_timeout_s > 0:
             raise ConfigError("router --link-timeout", "a positive number of seconds", link_timeout_s)
-        conf["connect"].update({"exit_on_failure": True, "timeout_ms": round(link_timeout_s * 1000),
-                                "retry": {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}})
+        conf["connect"].update(
+            {
+                "exit_on_failure": True,
+                "timeout_ms": round(link_timeout_s * 1000),
+                "retry": {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2},
+            }
+        )
     _merge_extra(conf, extra, "router config")
     return conf
 
 
-def router_config(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
-                  link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> zenoh.Config:
+def router_config(
+    listen: str,
+    *,
+    link_listen: tuple[str, ...] = (),
+    link_connect: tuple[str, ...] = (),
+    link_timeout_s: float = 30.0,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
     """``router_config_dict`` as a Zenoh configuration."""
-    conf = router_config_dict(listen, link_listen=link_listen, link_connect=link_connect,
-                              link_timeout_s=link_timeout_s, extra=extra)
+    conf = router_config_dict(
+        listen, link_listen=link_listen, link_connect=link_connect, link_timeout_s=link_timeout_s, extra=extra
+    )
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
@@ -202,8 +220,9 @@ drain] (a forged or foreign-clock timestamp) is clamped into it."""
 def _envelope(sample: zenoh.Sample, received_ns: int) -> Envelope:
     attachment = sample.attachment
     seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
-    return Envelope(key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp,
-                    received_ns=received_ns)
+    return Envelope(
+        key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp, received_ns=received_ns
+    )
 
 
 def arrival_ns(sample: zenoh.Sample, drained_ns: int) -> int:
@@ -289,7 +308,8 @@ class ZenohTransport(Transport):
             on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
         sub = self.session.liveliness().declare_subscriber(
-            key_expr, zenoh.handlers.Callback(on_sample, indirect=False), history=True)
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=False), history=True
+        )
         return _ZenohHandle(sub)
 
     def serve(self, key: str, answer: Answer) -> Handle:
@@ -332,15 +352,22 @@ class ZenohTransport(Transport):
         self.session.close()
 
 
-def open_router(listen: str, *, link_listen: tuple[str, ...] = (), link_connect: tuple[str, ...] = (),
-                link_timeout_s: float = 30.0, extra: dict[str, Any] | None = None) -> zenoh.Session:
+def open_router(
+    listen: str,
+    *,
+    link_listen: tuple[str, ...] = (),
+    link_connect: tuple[str, ...] = (),
+    link_timeout_s: float = 30.0,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Session:
     """A router session. When a link to another router does not come up, the error says why, as far as
     a probe of that endpoint can tell (nothing listening, a certificate refused either way, or the
     session refused after the handshake: the user or password)."""
 
     init_logging()
-    conf = router_config_dict(listen, link_listen=link_listen, link_connect=link_connect,
-                              link_timeout_s=link_timeout_s, extra=extra)
+    conf = router_config_dict(
+        listen, link_listen=link_listen, link_connect=link_connect, link_timeout_s=link_timeout_s, extra=extra
+    )
     try:
         return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     except zenoh.ZError as exc:
@@ -348,5 +375,6 @@ def open_router(listen: str, *, link_listen: tuple[str, ...] = (), link_connect:
             raise RuntimeFailure(f"cannot listen on {', '.join(conf['listen']['endpoints'])} ({exc})") from None
         tls = conf.get("transport", {}).get("link", {}).get("tls", {})
         why = "; ".join(diagnose_link(e, tls=tls) for e in link_connect)
-        raise RuntimeFailure(f"no link to the router at {', '.join(link_connect)} within {link_timeout_s:g} s: "
-                             f"{why}") from None
+        raise RuntimeFailure(
+            f"no link to the router at {', '.join(link_connect)} within {link_timeout_s:g} s: {why}"
+        ) from None

@@ -31,16 +31,29 @@ class Spawned:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args: list[str], *, log: Path, env: dict[str, str] | None = None,
-              cwd: Path | None = None, netns: str | None = None) -> subprocess.Popen:
+    def start(
+        self,
+        args: list[str],
+        *,
+        log: Path,
+        env: dict[str, str] | None = None,
+        cwd: Path | None = None,
+        netns: str | None = None,
+    ) -> subprocess.Popen:
         """``python args...``; inside network namespace ``netns`` when given (``ip netns exec`` execs the
         command, so the pid is the Python process's own)."""
         handle = log.open("wb")
         prefix = ["ip", "netns", "exec", netns] if netns else []
         try:
-            proc = subprocess.Popen([*prefix, sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env={**child_env(), **(env or {})},
-                                    start_new_session=True, cwd=cwd)
+            proc = subprocess.Popen(
+                [*prefix, sys.executable, *args],
+                stdout=handle,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env={**child_env(), **(env or {})},
+                start_new_session=True,
+                cwd=cwd,
+            )
         finally:
             handle.close()
         self.procs.append(proc)
@@ -98,8 +111,10 @@ class Watcher:
                     skipped.append(str(record)[:120])
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise TimeoutError(f"no message on {key} satisfied the condition within {timeout} s "
-                                       f"(passed over {len(skipped)}: {skipped[-3:]})")
+                    raise TimeoutError(
+                        f"no message on {key} satisfied the condition within {timeout} s "
+                        f"(passed over {len(skipped)}: {skipped[-3:]})"
+                    )
                 self.changed.wait(remaining)
 
     def close(self) -> None:

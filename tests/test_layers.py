@@ -30,8 +30,10 @@ RULES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "world.sim": (("protocol", "agents", "world.sim"), RUNTIME),
     "world.analysis": (("protocol", "agents", "world.sim", "world.analysis"), RUNTIME + RUNNER),
     "world.nodes": (("protocol", "agents", "world.sim", "world.nodes"), RUNTIME + RUNNER),
-    "world.experiments": (("protocol", "agents", "world.sim", "world.analysis", "world.nodes", "world.experiments"),
-                          RUNTIME),
+    "world.experiments": (
+        ("protocol", "agents", "world.sim", "world.analysis", "world.nodes", "world.experiments"),
+        RUNTIME,
+    ),
     "world.cli": (OURS, RUNTIME),
     "world": (("world",), RUNTIME),  # the package's face names its rooms and imports none of them
 }
@@ -92,12 +94,15 @@ def test_every_module_imports_only_what_its_layer_may(module, path):
 
 def test_the_checker_fails_on_planted_wrong_way_imports(tmp_path):
     planted = tmp_path / "bad.py"
-    planted.write_text("import world.sim.truth\nfrom agents.runtime import RobotAgent\nfrom world import cli\n"
-                       "def f():\n    from world.nodes.launcher import Launcher\n")
+    planted.write_text(
+        "import world.sim.truth\nfrom agents.runtime import RobotAgent\nfrom world import cli\n"
+        "def f():\n    from world.nodes.launcher import Launcher\n"
+    )
     found = imports(planted)
     assert {"world.sim.truth", "agents.runtime", "world.cli", "world.nodes.launcher"} <= found
     assert violations("protocol.x", {"world.sim.truth"}) == [
-        "protocol.x imports world.sim.truth (outside protocol's layers: protocol)"]
+        "protocol.x imports world.sim.truth (outside protocol's layers: protocol)"
+    ]
     assert violations("agents.core", {"world.sim.truth"})  # a robot may not see the world
     assert violations("world.sim.model", {"world.nodes.launcher"})  # sim never imports nodes
     assert violations("world.analysis.plots", {"world.sim.lockstep"})  # analysis never runs the simulation

@@ -71,8 +71,20 @@ def test_every_readme_command_is_run_here():
 def workspace(tmp_path_factory, lockstep_log):
     """A folder with a scenario file (my.toml), and a run's log at logs/<run-id>.mcap."""
     root = tmp_path_factory.mktemp("readme")
-    scenario = ["[robots]", "count = 4", "[basis]", "per_side = 6", "[integration]", "resolution = 60", "[truth]",
-                "lp_resolution = 30", "verify_resolution = 90", "kmeans_restarts = 5", "[control]", "tdma_period = 0.4"]
+    scenario = [
+        "[robots]",
+        "count = 4",
+        "[basis]",
+        "per_side = 6",
+        "[integration]",
+        "resolution = 60",
+        "[truth]",
+        "lp_resolution = 30",
+        "verify_resolution = 90",
+        "kmeans_restarts = 5",
+        "[control]",
+        "tdma_period = 0.4",
+    ]
     (root / "my.toml").write_text("\n".join([*(f"# {o}" for o in SMALL), *scenario]) + "\n")
     (root / "logs").mkdir()
     for name in ("example", "lockstep"):  # logs/<run-id>.mcap, and the one `rac lockstep --log` writes
@@ -83,8 +95,13 @@ def workspace(tmp_path_factory, lockstep_log):
 def run(command: str, cwd: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
     words = shlex.split(command.replace("<run-id>", "example"))
     assert words[0] == "rac"
-    return subprocess.run([sys.executable, "-m", "world.cli", *words[1:], *extra], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "world.cli", *words[1:], *extra],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def small() -> list[str]:
@@ -130,18 +147,46 @@ def test_the_compare_commands(workspace):
         if "field.path=" in command:
             if not SHARED_DATA.is_dir():
                 continue  # the chamber light map is in ../shared/data, which this machine lacks
-            command = command.replace("'par_empty_chamber_long.csv'",
-                                      f"'{SHARED_DATA / 'chamber_par_palmstudio' / 'par_empty_chamber_long.csv'}'")
-        assert_clean(run(command, workspace, *small(), "-s", "run.duration=15", "--seeds", "0", "--workers", "1",
-                         "--out", str(workspace / "compare")), (0, 1))
+            command = command.replace(
+                "'par_empty_chamber_long.csv'",
+                f"'{SHARED_DATA / 'chamber_par_palmstudio' / 'par_empty_chamber_long.csv'}'",
+            )
+        assert_clean(
+            run(
+                command,
+                workspace,
+                *small(),
+                "-s",
+                "run.duration=15",
+                "--seeds",
+                "0",
+                "--workers",
+                "1",
+                "--out",
+                str(workspace / "compare"),
+            ),
+            (0, 1),
+        )
 
 
 def test_the_sweep_commands(workspace):
     for command in by("sweep"):
         command = command.replace("--seeds 0-9", "--seeds 0").replace("--seeds 0-5", "--seeds 0")
         command = re.sub(r"--scheduler tcp://\S+", "--scheduler local:1", command)  # a cluster of this machine
-        assert_clean(run(command, workspace, *small(), "-s", "run.duration=8", "--workers", "1",
-                         "--out", str(workspace / "sweep")), (0,))
+        assert_clean(
+            run(
+                command,
+                workspace,
+                *small(),
+                "-s",
+                "run.duration=8",
+                "--workers",
+                "1",
+                "--out",
+                str(workspace / "sweep"),
+            ),
+            (0,),
+        )
 
 
 def test_the_lockstep_commands(workspace):
@@ -189,8 +234,9 @@ def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
                 words = [*words, *small(), *QUICK, "-s", "robots.count=6", "--logs", str(workspace / "logs")]
             procs[name] = spawned.start(["-m", "world.cli", *words], log=tmp_path / f"{name}.log", cwd=workspace)
             if words[0] == "router":
-                assert wait_for_port(f"tcp/127.0.0.1:{ports['a' if k == 0 else 'b']}", 20), \
-                    (tmp_path / f"{name}.log").read_text()
+                assert wait_for_port(f"tcp/127.0.0.1:{ports['a' if k == 0 else 'b']}", 20), (
+                    tmp_path / f"{name}.log"
+                ).read_text()
         run_code = procs["run2"].wait(timeout=180)
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name.startswith("robot")}
     finally:
@@ -201,6 +247,13 @@ def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
     assert (workspace / "logs" / "lab1.mcap").stat().st_size > 10_000
 
 
-RUNNERS = {"inspect": test_the_log_commands, "check": test_the_log_commands, "plot": test_the_log_commands,
-           "config": test_the_config_commands, "run": test_the_run_commands, "compare": test_the_compare_commands,
-           "sweep": test_the_sweep_commands, "lockstep": test_the_lockstep_commands}
+RUNNERS = {
+    "inspect": test_the_log_commands,
+    "check": test_the_log_commands,
+    "plot": test_the_log_commands,
+    "config": test_the_config_commands,
+    "run": test_the_run_commands,
+    "compare": test_the_compare_commands,
+    "sweep": test_the_sweep_commands,
+    "lockstep": test_the_lockstep_commands,
+}

@@ -20,8 +20,20 @@ SQUARE = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 
 def law(weights: str, **changes) -> est.EstimatorParams:
     """Consensus alone: no dead-zone term (gamma = 0) and no F term (no cell moments)."""
-    base = dict(a_min=1e-3, a_max=1.0, lambda0=1e-6, gamma=0.0, zeta=5.0, gain=3.0, adaptation_gain=1.0,
-                dead_zone=True, phi_eps_max=0.05, courant=0.5, max_substeps=64, consensus_weights=weights)
+    base = dict(
+        a_min=1e-3,
+        a_max=1.0,
+        lambda0=1e-6,
+        gamma=0.0,
+        zeta=5.0,
+        gain=3.0,
+        adaptation_gain=1.0,
+        dead_zone=True,
+        phi_eps_max=0.05,
+        courant=0.5,
+        max_substeps=64,
+        consensus_weights=weights,
+    )
     base.update(changes)
     return est.EstimatorParams(**base)
 
@@ -32,20 +44,29 @@ NO_MOMENTS = CellMoments(mass=0.0, centroid=np.zeros(2), wx=np.zeros(M), wy=np.z
 def network(n: int, seed: int) -> tuple[np.ndarray, list[dict[int, float]]]:
     """Random positions in the unit square and each robot's shared edge lengths {j: l_ij}."""
     pts = np.random.default_rng(seed).uniform(0, 1, (n, 2))
-    lengths = [voronoi_cell(SQUARE, pts[i], {j: pts[j] for j in range(n) if j != i}).edge_lengths()
-               for i in range(n)]
+    lengths = [voronoi_cell(SQUARE, pts[i], {j: pts[j] for j in range(n) if j != i}).edge_lengths() for i in range(n)]
     return pts, [{j: v for j, v in d.items() if v > 0} for d in lengths]
 
 
-def consensus_run(a: np.ndarray, lengths: list[dict[int, float]], p: est.EstimatorParams, *, ticks: int,
-                  dt: float = 0.05) -> np.ndarray:
+def consensus_run(
+    a: np.ndarray, lengths: list[dict[int, float]], p: est.EstimatorParams, *, ticks: int, dt: float = 0.05
+) -> np.ndarray:
     """Every robot adapts once per tick on its neighbours' parameters of the previous tick (lockstep)."""
     info = est.initial_information(M, 1e-6)
     for _ in range(ticks):
-        a = np.array([est.adapt(a[i], info, NO_MOMENTS,
-                                est.consensus_neighbours([(w, a[j]) for j, w in lengths[i].items()], M,
-                                                         p.consensus_weights), p, dt)[0]
-                      for i in range(len(a))])
+        a = np.array(
+            [
+                est.adapt(
+                    a[i],
+                    info,
+                    NO_MOMENTS,
+                    est.consensus_neighbours([(w, a[j]) for j, w in lengths[i].items()], M, p.consensus_weights),
+                    p,
+                    dt,
+                )[0]
+                for i in range(len(a))
+            ]
+        )
     return a
 
 
@@ -91,22 +112,55 @@ def test_perimeter_weights_reach_consensus_and_faster_on_small_cells(n):
 
 
 def two_robot_params(weights: str, zeta: float) -> core.RobotParams:
-    scenario = load_scenario(None, ["robots.count=2", "basis.per_side=4", "integration.resolution=20",
-                                    "run.algorithm=standard", f"estimator.zeta={zeta}",
-                                    f"estimator.consensus_weights={weights}"])
+    scenario = load_scenario(
+        None,
+        [
+            "robots.count=2",
+            "basis.per_side=4",
+            "integration.resolution=20",
+            "run.algorithm=standard",
+            f"estimator.zeta={zeta}",
+            f"estimator.consensus_weights={weights}",
+        ],
+    )
     return core.make_params(scenario, 0, 0.05)
 
 
 def step_with_a_neighbour(p: core.RobotParams) -> np.ndarray:
     """Robot 0 at (0.1, 0.1) hears robot 1 at (0.9, 0.9): they share the diagonal, l_01 = sqrt(2)."""
+
     def obs(tick: int) -> Observation:
-        return Observation(robot=0, seq=tick, stamp=tick * 0.05, tick=tick, position=np.array([0.1, 0.1]),
-                           samples=np.array([[0.1, 0.1, 0.5]]), neighbours=(1,))
+        return Observation(
+            robot=0,
+            seq=tick,
+            stamp=tick * 0.05,
+            tick=tick,
+            position=np.array([0.1, 0.1]),
+            samples=np.array([[0.1, 0.1, 0.5]]),
+            neighbours=(1,),
+        )
 
     state, _ = core.on_observation(p, core.initial_state(p), obs(0), now=0.0)
-    state, verdict = core.on_message(p, state, RobotStateMsg(
-        robot=1, seq=0, stamp=0.0, tick=0, position=np.array([0.9, 0.9]), a_hat=np.full(16, 0.6), mode=2,
-        phase="cover", used=(), centroid=np.array([0.9, 0.9]), lam_max=1e-6, lam_min=1e-6, beta_norm=0.0, mass=0.0))
+    state, verdict = core.on_message(
+        p,
+        state,
+        RobotStateMsg(
+            robot=1,
+            seq=0,
+            stamp=0.0,
+            tick=0,
+            position=np.array([0.9, 0.9]),
+            a_hat=np.full(16, 0.6),
+            mode=2,
+            phase="cover",
+            used=(),
+            centroid=np.array([0.9, 0.9]),
+            lam_max=1e-6,
+            lam_min=1e-6,
+            beta_norm=0.0,
+            mass=0.0,
+        ),
+    )
     assert verdict == "used"
     state, _ = core.on_observation(p, state, obs(1), now=0.05)
     return state.a_hat

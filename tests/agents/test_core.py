@@ -15,8 +15,13 @@ from protocol.config import load_scenario
 from protocol.records import CommandMsg, FloodMsg, ModeEvent, Observation, PhaseEvent, RobotStateMsg, TourEvent
 
 # two robots: robot 0 owns the left half of a 4 x 4 basis, robot 1 the right
-OVERRIDES = ["robots.count=2", "basis.per_side=4", "integration.resolution=20", "control.tdma_period=0.5",
-             "estimator.phi_eps_max=0.05"]
+OVERRIDES = [
+    "robots.count=2",
+    "basis.per_side=4",
+    "integration.resolution=20",
+    "control.tdma_period=0.5",
+    "estimator.phi_eps_max=0.05",
+]
 N_T = 2 * 0.5
 
 
@@ -26,14 +31,34 @@ def params(robot: int = 0, algorithm: str = "robust") -> core.RobotParams:
 
 def observation(tick: int, position, *, robot: int = 0, neighbours=(1,), dt: float = 0.05) -> Observation:
     p = np.asarray(position, dtype=float)
-    return Observation(robot=robot, seq=tick, stamp=tick * dt, tick=tick, position=p,
-                       samples=np.array([[p[0], p[1], 0.5]]), neighbours=neighbours)
+    return Observation(
+        robot=robot,
+        seq=tick,
+        stamp=tick * dt,
+        tick=tick,
+        position=p,
+        samples=np.array([[p[0], p[1], 0.5]]),
+        neighbours=neighbours,
+    )
 
 
 def neighbour_state(seq: int, position=(0.9, 0.5), robot: int = 1) -> RobotStateMsg:
-    return RobotStateMsg(robot=robot, seq=seq, stamp=0.0, tick=seq, position=np.asarray(position, float),
-                         a_hat=np.full(16, 1e-3), mode=0, phase="partition", used=(), centroid=np.array([0.9, 0.5]),
-                         lam_max=1e-6, lam_min=1e-6, beta_norm=0.0, mass=0.0)
+    return RobotStateMsg(
+        robot=robot,
+        seq=seq,
+        stamp=0.0,
+        tick=seq,
+        position=np.asarray(position, float),
+        a_hat=np.full(16, 1e-3),
+        mode=0,
+        phase="partition",
+        used=(),
+        centroid=np.array([0.9, 0.5]),
+        lam_max=1e-6,
+        lam_min=1e-6,
+        beta_norm=0.0,
+        mass=0.0,
+    )
 
 
 def kinds(out) -> list[str]:

@@ -29,8 +29,19 @@ NARROW = make_basis((0, 1, 0, 1), 6, 0.03)
 
 
 def params(**changes) -> est.EstimatorParams:
-    base = dict(a_min=1e-3, a_max=1.0, lambda0=1e-6, gamma=5.0, zeta=5.0, gain=3.0, adaptation_gain=1.0,
-                dead_zone="verbatim", phi_eps_max=0.05, courant=0.5, max_substeps=64)
+    base = dict(
+        a_min=1e-3,
+        a_max=1.0,
+        lambda0=1e-6,
+        gamma=5.0,
+        zeta=5.0,
+        gain=3.0,
+        adaptation_gain=1.0,
+        dead_zone="verbatim",
+        phi_eps_max=0.05,
+        courant=0.5,
+        max_substeps=64,
+    )
     base.update(changes)
     return est.EstimatorParams(**base)
 
@@ -99,14 +110,18 @@ def worst_sign_pattern(A: np.ndarray, Lambda: np.ndarray, *, iterations: int = 5
 # ----------------------------------------------------------------------------- eq 12 from the paper
 
 
-def paper_dead_zone(x: np.ndarray, Lambda: np.ndarray, beta: np.ndarray, *, phi_eps_max: float, lambda0: float,
-                    a_max: float) -> np.ndarray:
+def paper_dead_zone(
+    x: np.ndarray, Lambda: np.ndarray, beta: np.ndarray, *, phi_eps_max: float, lambda0: float, a_max: float
+) -> np.ndarray:
     """Eq 12 as printed: B_dz(x) = 0 if C(x) < 0, else x / |x| C(x), with
     C(x) = |Lambda^1/2| (|Lambda^-1/2 x| - |Lambda^-1/2 beta| phi_eps_max - |Lambda^-1/2 Lambda_0| a_max)."""
     root, inv_root = root_and_inverse_root(Lambda)
     Lambda0 = lambda0 * np.eye(len(x))
-    c = np.linalg.norm(root, 2) * (np.linalg.norm(inv_root @ x) - np.linalg.norm(inv_root @ beta) * phi_eps_max
-                                   - np.linalg.norm(inv_root @ Lambda0, 2) * a_max)
+    c = np.linalg.norm(root, 2) * (
+        np.linalg.norm(inv_root @ x)
+        - np.linalg.norm(inv_root @ beta) * phi_eps_max
+        - np.linalg.norm(inv_root @ Lambda0, 2) * a_max
+    )
     return np.zeros_like(x) if c < 0 else x / np.linalg.norm(x) * c
 
 
@@ -116,16 +131,16 @@ def test_eq_12_matches_the_papers_formula_far_from_and_near_its_threshold():
     info = information(pts, rng.uniform(0.05, 1, len(pts)))
     p = params()
     root, inv_root = root_and_inverse_root(info.Lambda)
-    threshold = (np.linalg.norm(inv_root @ info.beta) * p.phi_eps_max
-                 + np.linalg.norm(inv_root * p.lambda0, 2) * p.a_max)
+    threshold = np.linalg.norm(inv_root @ info.beta) * p.phi_eps_max + np.linalg.norm(inv_root * p.lambda0, 2) * p.a_max
     rounding = 1e-9 * np.linalg.norm(root, 2) * threshold  # C is a difference of terms of this size
     for scale in (0.2, 0.9, 1 - 1e-6, 1 + 1e-6, 1.01, 1.5, 30.0):
         for _ in range(10):
             d = rng.normal(size=M)
             x = d / np.linalg.norm(inv_root @ d) * threshold * scale
             ours = est.dead_zone(x, info, p)
-            expected = paper_dead_zone(x, info.Lambda, info.beta, phi_eps_max=p.phi_eps_max, lambda0=p.lambda0,
-                                       a_max=p.a_max)
+            expected = paper_dead_zone(
+                x, info.Lambda, info.beta, phi_eps_max=p.phi_eps_max, lambda0=p.lambda0, a_max=p.a_max
+            )
             if scale < 1:
                 assert np.all(ours == 0.0) and np.all(expected == 0.0)
             else:
@@ -246,8 +261,13 @@ def test_the_verbatim_dead_zone_can_oppose_the_parameter_error_and_the_safe_one_
     assert np.all(est.dead_zone(x, info, safe) == 0.0)
 
 
-@given(seed=st.integers(0, 10_000), eps_max=st.floats(1e-3, 0.5), lambda0=st.sampled_from([1e-12, 1e-6, 1e-3]),
-       stretch=st.floats(1.0, 3.0), pattern=st.sampled_from(["exhaustive", "iterated", "random", "constant", "zero"]))
+@given(
+    seed=st.integers(0, 10_000),
+    eps_max=st.floats(1e-3, 0.5),
+    lambda0=st.sampled_from([1e-12, 1e-6, 1e-3]),
+    stretch=st.floats(1.0, 3.0),
+    pattern=st.sampled_from(["exhaustive", "iterated", "random", "constant", "zero"]),
+)
 def test_the_safe_dead_zone_never_opposes_the_parameter_error(seed, eps_max, lambda0, stretch, pattern):
     """a_tilde^T B_dz >= 0 whenever B_dz != 0, for a in the box, |phi_eps| <= phi_eps_max at the samples and
     a_tilde anywhere: on the worst direction just above the threshold, and at random."""

@@ -18,8 +18,19 @@ M = BASIS.m
 
 
 def params(**changes) -> est.EstimatorParams:
-    base = dict(a_min=1e-3, a_max=1.0, lambda0=1e-6, gamma=5.0, zeta=5.0, gain=3.0, adaptation_gain=1.0,
-                dead_zone="verbatim", phi_eps_max=0.05, courant=0.5, max_substeps=64)
+    base = dict(
+        a_min=1e-3,
+        a_max=1.0,
+        lambda0=1e-6,
+        gamma=5.0,
+        zeta=5.0,
+        gain=3.0,
+        adaptation_gain=1.0,
+        dead_zone="verbatim",
+        phi_eps_max=0.05,
+        courant=0.5,
+        max_substeps=64,
+    )
     base.update(changes)
     return est.EstimatorParams(**base)
 
@@ -29,7 +40,7 @@ def toured_information(seed: int = 0, length: int = 60) -> est.Information:
     pts = np.cumsum(rng.normal(0, 0.03, (length, 2)), axis=0) % 1.0
     info = est.initial_information(M, 1e-6)
     for k in range(1, length):
-        seg = pts[k - 1:k + 1]
+        seg = pts[k - 1 : k + 1]
         info = est.accumulate_path(info, BASIS, seg, np.full(2, 0.5))
     return info
 
@@ -59,7 +70,7 @@ def test_a_representable_field_leaves_only_lambda0_a():
     pts = np.column_stack([np.linspace(0, 1, 50), 0.5 + 0.3 * np.sin(np.linspace(0, 6, 50))])
     info = est.initial_information(M, 1e-6)
     for k in range(1, 50):
-        seg = pts[k - 1:k + 1]
+        seg = pts[k - 1 : k + 1]
         info = est.accumulate_path(info, BASIS, seg, BASIS.evaluate(seg) @ a)
     assert np.allclose(info.Lambda @ a - info.lam, 1e-6 * a, atol=1e-12)
 
@@ -69,7 +80,7 @@ def test_extreme_eigenvalues_are_exact_periodically_and_bracketed_in_between():
     pts = np.cumsum(rng.normal(0, 0.03, (4 * est._EXACT_EVERY + 1, 2)), axis=0) % 1.0
     info = est.initial_information(M, 1e-6)
     for k in range(1, len(pts)):
-        info = est.accumulate_path(info, BASIS, pts[k - 1:k + 1], np.full(2, 0.5))
+        info = est.accumulate_path(info, BASIS, pts[k - 1 : k + 1], np.full(2, 0.5))
         eig = np.linalg.eigvalsh(info.Lambda)
         rounding = 1e-12 * eig[-1]  # eigenvalues are accurate to eps |Lambda|, absolutely
         if info.since_exact == 0:
@@ -126,7 +137,7 @@ def test_dead_zone_term_never_opposes_the_parameter_error():
     pts = np.cumsum(rng.normal(0, 0.04, (80, 2)), axis=0) % 1.0
     info = est.initial_information(M, 1e-6)
     for k in range(1, 80):
-        seg = pts[k - 1:k + 1]
+        seg = pts[k - 1 : k + 1]
         phi = BASIS.evaluate(seg) @ a_true + rng.uniform(-eps_max, eps_max, 2)
         info = est.accumulate_path(info, BASIS, seg, phi)
     p = params(phi_eps_max=eps_max)
@@ -156,8 +167,7 @@ def test_consensus_term_sums_to_zero_over_the_network():
 # ----------------------------------------------------------------------------- eqs 10-11
 
 
-@given(seed=st.integers(0, 10_000), duration=st.floats(1e-3, 2.0), zeta=st.floats(0, 50),
-       gamma=st.floats(0, 50))
+@given(seed=st.integers(0, 10_000), duration=st.floats(1e-3, 2.0), zeta=st.floats(0, 50), gamma=st.floats(0, 50))
 def test_projection_never_leaves_the_bounds(seed, duration, zeta, gamma):
     rng = np.random.default_rng(seed)
     info = toured_information(seed % 5, length=30)
@@ -165,8 +175,9 @@ def test_projection_never_leaves_the_bounds(seed, duration, zeta, gamma):
     p = params(gamma=gamma, zeta=zeta, max_substeps=4)
     a0 = rng.uniform(p.a_min, p.a_max, M)
     nbrs = est.Neighbours.of([(rng.uniform(0, 1), rng.uniform(-5, 5, M)) for _ in range(3)], M)
-    moments = CellMoments(mass=rng.uniform(0.01, 1), centroid=np.zeros(2), wx=rng.normal(0, 1, M),
-                          wy=rng.normal(0, 1, M))
+    moments = CellMoments(
+        mass=rng.uniform(0.01, 1), centroid=np.zeros(2), wx=rng.normal(0, 1, M), wy=rng.normal(0, 1, M)
+    )
     a, steps = est.adapt(a0, info, moments, nbrs, p, duration)
     assert 1 <= steps <= 4
     assert np.all(a >= p.a_min) and np.all(a <= p.a_max)
@@ -204,7 +215,7 @@ def test_standard_law_descends_to_the_least_squares_fit():
             xs = np.linspace(0, 1, 30)
             pts = np.column_stack([xs, np.full(30, y)])
             for k in range(1, 30):
-                seg = pts[k - 1:k + 1]
+                seg = pts[k - 1 : k + 1]
                 info = est.accumulate_path(info, BASIS, seg, BASIS.evaluate(seg) @ a_true)
     a = np.full(M, 0.5)
     p = params(dead_zone="off", zeta=0.0, gain=0.0, gamma=1.0)
@@ -249,8 +260,9 @@ def test_centroid_term_is_F_a_of_eq_8_by_brute_force_integrals(seed):
     q, w = triangle_rule(cell.vertices)
     assert w.sum() == pytest.approx(cell.area, rel=1e-12)
     coarse_q, coarse_w = triangle_rule(cell.vertices, order=16)  # the rule has converged: a finer one agrees
-    assert float(coarse_w @ BASIS.evaluate(coarse_q)[:, 7]) == pytest.approx(float(w @ BASIS.evaluate(q)[:, 7]),
-                                                                              rel=1e-9, abs=1e-12)
+    assert float(coarse_w @ BASIS.evaluate(coarse_q)[:, 7]) == pytest.approx(
+        float(w @ BASIS.evaluate(q)[:, 7]), rel=1e-9, abs=1e-12
+    )
     K = BASIS.evaluate(q)  # (k, m)
     d = q - pts[0]
     W = K.T @ (d * w[:, None])  # (m, 2): int K (q - p)^T

@@ -47,7 +47,7 @@ def test_each_cell_holds_its_robot_and_the_points_nearest_it(pts):
     probes = rng.uniform(0, 1, (200, 2))
     nearest = np.argmin(np.linalg.norm(probes[:, None, :] - pts[None, :, :], axis=2), axis=1)
     for i, cell in enumerate(all_cells(UNIT, pts)):
-        assert cell.contains(pts[i:i + 1], tol=1e-9)[0]
+        assert cell.contains(pts[i : i + 1], tol=1e-9)[0]
         inside = cell.contains(probes, tol=-1e-9)  # strictly inside: unambiguous
         assert np.all(nearest[inside] == i)
 
@@ -69,13 +69,17 @@ def test_shared_edges_are_symmetric_and_match_shapely(pts):
     lengths = [c.edge_lengths() for c in cells]
     for i in range(len(pts)):
         mine = Polygon(cells[i].vertices)  # (GEOS's overlay is not robust to 1-ulp differences: compare by distance)
-        assert shapely.hausdorff_distance(mine, oracle[i]) < 1e-9 and mine.area == pytest.approx(oracle[i].area,
-                                                                                                   abs=1e-12)
+        assert shapely.hausdorff_distance(mine, oracle[i]) < 1e-9 and mine.area == pytest.approx(
+            oracle[i].area, abs=1e-12
+        )
         for j, l_ij in lengths[i].items():
             assert lengths[j].get(i, 0.0) == pytest.approx(l_ij, abs=1e-9)
             assert oracle[i].intersection(oracle[j]).length == pytest.approx(l_ij, abs=1e-9)
-        boundary = sum(math.dist(cells[i].vertices[k], cells[i].vertices[(k + 1) % len(cells[i].vertices)])
-                       for k, lab in enumerate(cells[i].labels) if lab == BOUNDARY)
+        boundary = sum(
+            math.dist(cells[i].vertices[k], cells[i].vertices[(k + 1) % len(cells[i].vertices)])
+            for k, lab in enumerate(cells[i].labels)
+            if lab == BOUNDARY
+        )
         assert boundary + sum(lengths[i].values()) == pytest.approx(Polygon(cells[i].vertices).length, abs=1e-9)
 
 

@@ -51,20 +51,45 @@ async def until(condition, timeout: float = 10.0) -> None:
 
 def agent_on(hub: MemoryHub, robot: int = 0, *, faults: list[str] = ()) -> RobotAgent:
     s = load_scenario(None, [*OVERRIDES, *faults])
-    return RobotAgent(core.make_params(s, robot, 0.05), MemoryTransport(hub), KEYS, limits=Limits.of(s),
-                      faults=FaultModel(s.faults, s.run.seed))
+    return RobotAgent(
+        core.make_params(s, robot, 0.05),
+        MemoryTransport(hub),
+        KEYS,
+        limits=Limits.of(s),
+        faults=FaultModel(s.faults, s.run.seed),
+    )
 
 
 def observation(tick: int, neighbours=(1,), robot: int = 0, position=(0.2, 0.2)) -> Observation:
     p = np.asarray(position, float)
-    return Observation(robot=robot, seq=tick, stamp=tick * 0.05, tick=tick, position=p,
-                       samples=np.array([[p[0], p[1], 0.5]]), neighbours=neighbours)
+    return Observation(
+        robot=robot,
+        seq=tick,
+        stamp=tick * 0.05,
+        tick=tick,
+        position=p,
+        samples=np.array([[p[0], p[1], 0.5]]),
+        neighbours=neighbours,
+    )
 
 
 def state_of(robot: int, seq: int) -> RobotStateMsg:
-    return RobotStateMsg(robot=robot, seq=seq, stamp=0.0, tick=seq, position=np.array([0.8, 0.8]),
-                         a_hat=np.full(16, 0.5), mode=0, phase="partition", used=(), centroid=np.array([0.8, 0.8]),
-                         lam_max=1e-6, lam_min=1e-6, beta_norm=0.0, mass=0.0)
+    return RobotStateMsg(
+        robot=robot,
+        seq=seq,
+        stamp=0.0,
+        tick=seq,
+        position=np.array([0.8, 0.8]),
+        a_hat=np.full(16, 0.5),
+        mode=0,
+        phase="partition",
+        used=(),
+        centroid=np.array([0.8, 0.8]),
+        lam_max=1e-6,
+        lam_min=1e-6,
+        beta_norm=0.0,
+        mass=0.0,
+    )
 
 
 async def started(hub: MemoryHub, agent: RobotAgent) -> tuple[World, asyncio.Task]:
@@ -95,14 +120,17 @@ async def test_it_answers_each_observation_with_a_state_and_a_command_and_listen
     await asyncio.wait_for(task, 5)
 
 
-@pytest.mark.parametrize("key, payload, reason", [
-    (KEYS.observation(0), b"[" * 300_000, "observation: message of"),
-    (KEYS.observation(0), b"5", "expected `object`, got `int`"),
-    (KEYS.robot(1, "state"), b'{"robot": NaN}', "JSON is malformed"),
-    (KEYS.robot(1, "state"), encode(state_of(2, 0)), "claims to be robot 2"),
-    (KEYS.robot(1, "flood"), b'{"robot": 1, "seq": 0, "stamp": 0, "modes": [0]}', "flood.modes: expected 3"),
-    (KEYS.control("start"), b"\xff", "start: JSON is malformed"),
-])
+@pytest.mark.parametrize(
+    "key, payload, reason",
+    [
+        (KEYS.observation(0), b"[" * 300_000, "observation: message of"),
+        (KEYS.observation(0), b"5", "expected `object`, got `int`"),
+        (KEYS.robot(1, "state"), b'{"robot": NaN}', "JSON is malformed"),
+        (KEYS.robot(1, "state"), encode(state_of(2, 0)), "claims to be robot 2"),
+        (KEYS.robot(1, "flood"), b'{"robot": 1, "seq": 0, "stamp": 0, "modes": [0]}', "flood.modes: expected 3"),
+        (KEYS.control("start"), b"\xff", "start: JSON is malformed"),
+    ],
+)
 async def test_a_bad_message_is_rejected_counted_and_said_and_changes_nothing(key, payload, reason):
     hub = MemoryHub()
     agent = agent_on(hub)

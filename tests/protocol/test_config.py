@@ -28,54 +28,67 @@ def test_written_toml_reads_back_to_the_same_scenario(tmp_path):
 
 
 def test_overrides_parse_as_toml_or_as_bare_strings():
-    s = load_scenario(None, ["robots.count=3", "run.algorithm=standard", "basis.sigma=0.05",
-                             "region.vertices=[[0,0],[2,0],[2,1],[0,1]]", "run.stop_on_convergence=false"])
+    s = load_scenario(
+        None,
+        [
+            "robots.count=3",
+            "run.algorithm=standard",
+            "basis.sigma=0.05",
+            "region.vertices=[[0,0],[2,0],[2,1],[0,1]]",
+            "run.stop_on_convergence=false",
+        ],
+    )
     assert s.robots.count == 3 and s.run.algorithm == "standard" and s.basis.sigma == 0.05
     assert s.region.vertices[1] == (2.0, 0.0) and s.run.stop_on_convergence is False
     assert replace_in(s, **{"robots.count": 5}).robots.count == 5
 
 
-@pytest.mark.parametrize("override, message", [
-    ("robots.count=0", "robots.count: expected a value at least 1, got 0"),
-    ("robots.count=2.5", "robots.count: expected an integer, got 2.5"),
-    ("robots.count=true", "robots.count: expected an integer, got True"),
-    ("robots.cout=3", "robots.cout: expected one of the keys count, initial, positions, got an unknown key"),
-    ("nothing.here=1", "nothing: expected one of the keys"),
-    ("run.algorithm=greedy", "run.algorithm: expected one of 'robust', 'standard', 'clairvoyant', got 'greedy'"),
-    ("run.dt=0", "run.dt: expected a value above 0, got 0"),
-    ("run.dt=nan", "run.dt: expected a finite number, got nan"),
-    ("run.seed=-1", "run.seed: expected a value at least 0, got -1"),
-    ("run=3", "run: expected a table, got 3"),
-    ("estimator.a_max=0.0001", "estimator.a_max: expected a value above estimator.a_min = 0.001, got 0.0001"),
-    ("estimator.dead_zone=maybe",
-     "estimator.dead_zone: expected one of 'verbatim', 'safe', 'l2', 'leakage', 'off', got 'maybe'"),
-    ("estimator.leakage=-0.1", "estimator.leakage: expected a value at least 0, got -0.1"),
-    ("basis.per_side=0", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 0"),
-    ("basis.per_side=61", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 61"),
-    ("basis.per_side=fine", "basis.per_side: expected an integer or one of 'auto', got 'fine'"),
-    ("basis.auto_target=1.5", "basis.auto_target: expected a value below 1, got 1.5"),
-    ("basis.auto_step_budget=0", "basis.auto_step_budget: expected a value above 0, got 0"),
-    ("field.rough.hurst=1", "field.rough.hurst: expected a value below 1, got 1"),
-    ("field.rough.resolution=4", "field.rough.resolution: expected a value at least 8, got 4"),
-    ("field.rough.seed=-2", "field.rough.seed: expected a value at least 0, got -2"),
-    ("estimator.phi_eps_max=-1", "estimator.phi_eps_max: expected 'auto' or a number at least 0, got -1.0"),
-    ("basis.sigma=-0.1", "basis.sigma: expected 'auto' or a positive number, got -0.1"),
-    ("basis.sigma=wide", "basis.sigma: expected a number or one of 'auto', got 'wide'"),
-    ("region.vertices=[[0,0],[1,1],[1,0]]", "region.vertices: expected a convex polygon"),
-    ("region.vertices=[[0,0],[1,0]]", "region.vertices: expected a convex polygon of 3 or more"),
-    ("region.vertices=[[0,0,0],[1,0],[1,1]]", "region.vertices[0]: expected a list of 2"),
-    ("robots.initial=positions", "robots.positions: expected 10 positions (robots.count), got 0"),
-    ("field.kind=raster", "field.path: expected a file path when field.kind = 'raster', got ''"),
-    ("field.lamps=[]", "field.lamps: expected at least one lamp, got []"),
-    ("field.lamps=[{position=[0.1,0.2],power=-1}]", "field.lamps[0].power: expected a value above 0, got -1"),
-    ("field.lamps=[{position=[0.1,0.2],colour=1}]", "field.lamps[0].colour: expected one of the keys"),
-    ("field.select=['condition']", "field.select[0]: expected 'column=value', got 'condition'"),
-    ("field.extent=[1,0,0,1]", "field.extent: expected empty or (xmin, xmax, ymin, ymax) with min < max"),
-    ("field.floor=1.5", "field.floor: expected a value below 1, got 1.5"),
-    ("run.duration=0.01", "run.dt: expected a tick no longer than run.duration = 0.01, got 0.05"),
-    ("robots.count", "robots.count: expected an override of the form key.sub=value, got 'robots.count'"),
-    ("=3", "=3: expected an override of the form key.sub=value"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("robots.count=0", "robots.count: expected a value at least 1, got 0"),
+        ("robots.count=2.5", "robots.count: expected an integer, got 2.5"),
+        ("robots.count=true", "robots.count: expected an integer, got True"),
+        ("robots.cout=3", "robots.cout: expected one of the keys count, initial, positions, got an unknown key"),
+        ("nothing.here=1", "nothing: expected one of the keys"),
+        ("run.algorithm=greedy", "run.algorithm: expected one of 'robust', 'standard', 'clairvoyant', got 'greedy'"),
+        ("run.dt=0", "run.dt: expected a value above 0, got 0"),
+        ("run.dt=nan", "run.dt: expected a finite number, got nan"),
+        ("run.seed=-1", "run.seed: expected a value at least 0, got -1"),
+        ("run=3", "run: expected a table, got 3"),
+        ("estimator.a_max=0.0001", "estimator.a_max: expected a value above estimator.a_min = 0.001, got 0.0001"),
+        (
+            "estimator.dead_zone=maybe",
+            "estimator.dead_zone: expected one of 'verbatim', 'safe', 'l2', 'leakage', 'off', got 'maybe'",
+        ),
+        ("estimator.leakage=-0.1", "estimator.leakage: expected a value at least 0, got -0.1"),
+        ("basis.per_side=0", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 0"),
+        ("basis.per_side=61", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 61"),
+        ("basis.per_side=fine", "basis.per_side: expected an integer or one of 'auto', got 'fine'"),
+        ("basis.auto_target=1.5", "basis.auto_target: expected a value below 1, got 1.5"),
+        ("basis.auto_step_budget=0", "basis.auto_step_budget: expected a value above 0, got 0"),
+        ("field.rough.hurst=1", "field.rough.hurst: expected a value below 1, got 1"),
+        ("field.rough.resolution=4", "field.rough.resolution: expected a value at least 8, got 4"),
+        ("field.rough.seed=-2", "field.rough.seed: expected a value at least 0, got -2"),
+        ("estimator.phi_eps_max=-1", "estimator.phi_eps_max: expected 'auto' or a number at least 0, got -1.0"),
+        ("basis.sigma=-0.1", "basis.sigma: expected 'auto' or a positive number, got -0.1"),
+        ("basis.sigma=wide", "basis.sigma: expected a number or one of 'auto', got 'wide'"),
+        ("region.vertices=[[0,0],[1,1],[1,0]]", "region.vertices: expected a convex polygon"),
+        ("region.vertices=[[0,0],[1,0]]", "region.vertices: expected a convex polygon of 3 or more"),
+        ("region.vertices=[[0,0,0],[1,0],[1,1]]", "region.vertices[0]: expected a list of 2"),
+        ("robots.initial=positions", "robots.positions: expected 10 positions (robots.count), got 0"),
+        ("field.kind=raster", "field.path: expected a file path when field.kind = 'raster', got ''"),
+        ("field.lamps=[]", "field.lamps: expected at least one lamp, got []"),
+        ("field.lamps=[{position=[0.1,0.2],power=-1}]", "field.lamps[0].power: expected a value above 0, got -1"),
+        ("field.lamps=[{position=[0.1,0.2],colour=1}]", "field.lamps[0].colour: expected one of the keys"),
+        ("field.select=['condition']", "field.select[0]: expected 'column=value', got 'condition'"),
+        ("field.extent=[1,0,0,1]", "field.extent: expected empty or (xmin, xmax, ymin, ymax) with min < max"),
+        ("field.floor=1.5", "field.floor: expected a value below 1, got 1.5"),
+        ("run.duration=0.01", "run.dt: expected a tick no longer than run.duration = 0.01, got 0.05"),
+        ("robots.count", "robots.count: expected an override of the form key.sub=value, got 'robots.count'"),
+        ("=3", "=3: expected an override of the form key.sub=value"),
+    ],
+)
 def test_bad_values_name_the_key_what_was_expected_and_what_was_given(override, message):
     with pytest.raises(ConfigError) as info:
         load_scenario(None, [override])
@@ -97,18 +110,30 @@ def test_bad_files(tmp_path):
 
 
 def test_the_cli_reports_bad_input_with_status_2_and_no_traceback():
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "config", "-s", "robots.count=0"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "config", "-s", "robots.count=0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == "rac: error: robots.count: expected a value at least 1, got 0"
     assert "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "config", "/nonexistent/scenario.toml"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "config", "/nonexistent/scenario.toml"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "expected a readable scenario file" in proc.stderr
 
 
 def test_the_cli_prints_the_resolved_scenario():
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "config", "--bare", "-s", "robots.count=4"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "config", "--bare", "-s", "robots.count=4"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0
     assert "count = 4" in proc.stdout and "#" not in proc.stdout

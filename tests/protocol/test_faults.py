@@ -35,8 +35,9 @@ def test_bernoulli_loss_rate_within_its_confidence_interval(p):
 
 @pytest.mark.parametrize("loss, burst", [(0.1, 2.0), (0.3, 5.0), (0.5, 10.0)])
 def test_gilbert_elliott_mean_loss_and_burst_length(loss, burst):
-    lost = lost_fraction(model("faults.loss=gilbert", f"faults.loss_rate={loss}", f"faults.burst_length={burst}"),
-                         200_000)
+    lost = lost_fraction(
+        model("faults.loss=gilbert", f"faults.loss_rate={loss}", f"faults.burst_length={burst}"), 200_000
+    )
     # bursts: runs of consecutive losses
     edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
     runs = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
@@ -58,8 +59,14 @@ def test_bursty_loss_does_not_depend_on_arrival_order():
 
 
 def test_the_same_seed_gives_the_same_decisions_and_another_seed_others():
-    conf = ("faults.loss=bernoulli", "faults.loss_rate=0.4", "faults.delay=exponential", "faults.delay_mean=0.1",
-            "faults.duplicate_rate=0.2", "faults.scope=robots")
+    conf = (
+        "faults.loss=bernoulli",
+        "faults.loss_rate=0.4",
+        "faults.delay=exponential",
+        "faults.delay_mean=0.1",
+        "faults.duplicate_rate=0.2",
+        "faults.scope=robots",
+    )
     a, b, c = model(*conf, seed=3), model(*conf, seed=3), model(*conf, seed=4)
     ids = [(kind, s, r, q) for kind in ("flood", "state") for s in range(3) for r in range(3) for q in range(50)]
     da = [a.decide(k, s, r, q, 1.0) for k, s, r, q in ids]
@@ -113,8 +120,9 @@ def test_collisions_lose_both_broadcasts_within_the_airtime_only():
 
 
 def test_clock_models_follow_the_configuration():
-    clocks = load_scenario(None, ["clocks.offset_max=0.1", "clocks.drift_ppm_max=200",
-                                  "clocks.steps=[{robot=1,at=5,jump=-0.3}]"]).clocks
+    clocks = load_scenario(
+        None, ["clocks.offset_max=0.1", "clocks.drift_ppm_max=200", "clocks.steps=[{robot=1,at=5,jump=-0.3}]"]
+    ).clocks
     models = clock_models(clocks, 10, 0)
     assert all(0 <= m.offset <= 0.1 and abs(m.drift_ppm) <= 200 for m in models)
     assert len({m.offset for m in models}) == 10
@@ -152,8 +160,9 @@ def test_the_receiver_layer_delivers_now_holds_late_copies_and_logs_every_decisi
 
 
 def test_the_receiver_layer_passes_what_is_out_of_its_scope():
-    layer = ReceiverFaults(FaultModel(load_scenario(None, ["faults.loss=bernoulli", "faults.loss_rate=1"]).faults,
-                                      seed=0), receiver=2)
+    layer = ReceiverFaults(
+        FaultModel(load_scenario(None, ["faults.loss=bernoulli", "faults.loss_rate=1"]).faults, seed=0), receiver=2
+    )
     assert not layer.applies_to("state") and layer.applies_to("flood")
     assert layer.receive("flood", _Msg(1, 0), t=0.0) == []  # lost
     assert layer.drain()[0].lost

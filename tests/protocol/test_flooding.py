@@ -30,9 +30,14 @@ def test_merge_is_elementwise_max_and_modes_only_move_forward():
     assert set_own_mode(s, Mode.COVER).modes == (2, 0, 2)
 
 
-@given(n=st.integers(1, 80), robot_frac=st.floats(0, 0.999), period=st.sampled_from([0.05, 0.3, 0.4, 0.5, 1 / 3, 2.0]),
-       offset=st.sampled_from([0.0, 0.25, 0.5, 0.9]),
-       last=st.integers(-1, 40), now=st.floats(0, 30))
+@given(
+    n=st.integers(1, 80),
+    robot_frac=st.floats(0, 0.999),
+    period=st.sampled_from([0.05, 0.3, 0.4, 0.5, 1 / 3, 2.0]),
+    offset=st.sampled_from([0.0, 0.25, 0.5, 0.9]),
+    last=st.integers(-1, 40),
+    now=st.floats(0, 30),
+)
 def test_next_broadcast_time_is_due_and_never_in_the_past(n, robot_frac, period, offset, last, now):
     s = replace(initial_flood(int(robot_frac * n), n, period, offset=offset), last_period=last)
     t = next_broadcast_time(s, now)

@@ -45,52 +45,131 @@ LIMITS = Limits(n=5, m=4, a_min=1e-3, a_max=1.0, bounds=(0.0, 1.0, 0.0, 1.0))
 
 
 def state(**changes) -> RobotStateMsg:
-    base = dict(robot=2, seq=7, stamp=1.25, tick=25, position=np.array([0.1, 0.2]), a_hat=np.arange(1, 5) / 10,
-                mode=1, phase="tour", used=(1, 3), centroid=np.array([0.3, 0.4]), lam_max=2.0, lam_min=1e-6,
-                beta_norm=0.5, mass=0.1)
+    base = dict(
+        robot=2,
+        seq=7,
+        stamp=1.25,
+        tick=25,
+        position=np.array([0.1, 0.2]),
+        a_hat=np.arange(1, 5) / 10,
+        mode=1,
+        phase="tour",
+        used=(1, 3),
+        centroid=np.array([0.3, 0.4]),
+        lam_max=2.0,
+        lam_min=1e-6,
+        beta_norm=0.5,
+        mass=0.1,
+    )
     base.update(changes)
     return RobotStateMsg(**base)
 
 
 def truth(n: int = 5) -> TruthMsg:
     nan = np.full(n, np.nan)
-    return TruthMsg(t=1.0, tick=20, positions=np.full((n, 2), 0.5), cost=0.01, cost_model=None, lyapunov=np.nan,
-                    centroid_error=nan, consensus=0.1, param_error=np.arange(n) / 10, bound=None, min_eig_sum=1e-6,
-                    errors=ErrorSet(linf=nan, l2=nan, linf_opt=nan, l2_opt=nan), modes=np.array([-1, 0, 1, 2, 2]),
-                    alive=np.ones(n, bool))
+    return TruthMsg(
+        t=1.0,
+        tick=20,
+        positions=np.full((n, 2), 0.5),
+        cost=0.01,
+        cost_model=None,
+        lyapunov=np.nan,
+        centroid_error=nan,
+        consensus=0.1,
+        param_error=np.arange(n) / 10,
+        bound=None,
+        min_eig_sum=1e-6,
+        errors=ErrorSet(linf=nan, l2=nan, linf_opt=nan, l2_opt=nan),
+        modes=np.array([-1, 0, 1, 2, 2]),
+        alive=np.ones(n, bool),
+    )
+
+
+def _basis() -> BasisInfo:
+    return BasisInfo(
+        cx=np.array([0.0, 1.0]),
+        cy=np.array([0.0, 1.0]),
+        sigma=0.25,
+        scale=0.6,
+        grid_x=np.array([0.25, 0.5, 0.75]),
+        grid_y=np.array([0.25, 0.75]),
+        region=np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]),
+        a_optimal=np.full(4, 0.5),
+        phi_eps_max=0.03,
+        optimal_l2=0.02,
+        kmeans_cost=None,
+    )
 
 
 def every_record() -> list:
-    obs = Observation(robot=1, seq=3, stamp=0.15, tick=3, position=np.array([0.5, 0.25]),
-                      samples=np.array([[0.45, 0.2, 0.3], [0.5, 0.25, 0.31]]), neighbours=(0, 2))
+    obs = Observation(
+        robot=1,
+        seq=3,
+        stamp=0.15,
+        tick=3,
+        position=np.array([0.5, 0.25]),
+        samples=np.array([[0.45, 0.2, 0.3], [0.5, 0.25, 0.31]]),
+        neighbours=(0, 2),
+    )
     grid = GridF64.of(np.arange(6.0).reshape(2, 3))
-    basis = BasisInfo(cx=np.array([0.0, 1.0]), cy=np.array([0.0, 1.0]), sigma=0.25, scale=0.6,
-                      grid_x=np.array([0.25, 0.5, 0.75]), grid_y=np.array([0.25, 0.75]),
-                      region=np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]), a_optimal=np.full(4, 0.5),
-                      phi_eps_max=0.03, optimal_l2=0.02, kmeans_cost=None)
+    basis = _basis()
     return [
-        obs, state(a_hat=np.array([0.1, 1 / 3, 2 / 7, 1e-3])),
+        obs,
+        state(a_hat=np.array([0.1, 1 / 3, 2 / 7, 1e-3])),
         FloodMsg(robot=1, seq=0, stamp=0.5, modes=(0, 1, 2, 0, 1)),
         CommandMsg(robot=4, seq=9, stamp=2.0, tick=40, velocity=np.array([0.2, -0.1])),
         ModeEvent(robot=0, seq=0, stamp=1.0, tick=20, mode="explore", phase="stopped"),
         PhaseEvent(robot=0, seq=1, stamp=2.0, tick=40, phase="tour"),
-        TourEvent(robot=0, seq=2, stamp=1.5, tick=30, waypoints=np.array([[0.1, 0.1], [0.2, 0.1]]), centres=(0, 1),
-                  start=np.array([0.0, 0.1]), wait_until=3.5, modes=(1, 1, 1, 1, 1)),
+        TourEvent(
+            robot=0,
+            seq=2,
+            stamp=1.5,
+            tick=30,
+            waypoints=np.array([[0.1, 0.1], [0.2, 0.1]]),
+            centres=(0, 1),
+            start=np.array([0.0, 0.1]),
+            wait_until=3.5,
+            modes=(1, 1, 1, 1, 1),
+        ),
         RejectedEvent(robot=3, seq=4, stamp=2.0, key="rac/x/robot/1/state", reason="bad", count=1),
-        truth(), StatusMsg(status="done", t=3.0, reason="converged", summary=WorldSummary(
-            outcome="converged", t=3.0, ticks=60, missed_ticks=0, worst_lateness_s=0.0, zeroed_commands=0,
-            received={"cmd": 3}, alive=5, cost=0.1)),
-        StartMsg(start_unix_ns=1_700_000_000_000_000_000, speedup=1.0, run_id="r"), StopMsg(reason="done"),
-        FaultBatch(receiver=2, decisions=(FaultDecision(t=1.0, kind="flood", sender=1, receiver=2, seq=3,
-                                                        reason="loss", delays=()),)),
+        truth(),
+        StatusMsg(
+            status="done",
+            t=3.0,
+            reason="converged",
+            summary=WorldSummary(
+                outcome="converged",
+                t=3.0,
+                ticks=60,
+                missed_ticks=0,
+                worst_lateness_s=0.0,
+                zeroed_commands=0,
+                received={"cmd": 3},
+                alive=5,
+                cost=0.1,
+            ),
+        ),
+        StartMsg(start_unix_ns=1_700_000_000_000_000_000, speedup=1.0, run_id="r"),
+        StopMsg(reason="done"),
+        FaultBatch(
+            receiver=2,
+            decisions=(FaultDecision(t=1.0, kind="flood", sender=1, receiver=2, seq=3, reason="loss", delays=()),),
+        ),
         ProcessFaultMsg(kind="crash", robot=3, t=4.0, pid=1234),
         RunContext(basis=basis, phi=grid, phi_optimal=grid),
         RejectedPayload(key="rac/x/y", reason="r", payload=b"\x00\xff", seq=None, stamp_ns=5),
         RecorderSummary(status="finished", messages=3),
         foxglove.log_line(1_700_000_000_000_000_000, "warning", "hello", name="world"),
         foxglove.grid(1, np.ones((2, 3)), origin=(0, 0), cell_size=(0.1, 0.1)),
-        foxglove.scene_update(1, np.array([[0.1, 0.2], [0.3, 0.4]]), [0, 2], [np.array([[0, 0], [1, 0], [1, 1.0]])],
-                              [np.array([[0, 0], [0.1, 0.1]])], [True, False], np.array([[0, 0], [1, 0], [1, 1.0]])),
+        foxglove.scene_update(
+            1,
+            np.array([[0.1, 0.2], [0.3, 0.4]]),
+            [0, 2],
+            [np.array([[0, 0], [1, 0], [1, 1.0]])],
+            [np.array([[0, 0], [0.1, 0.1]])],
+            [True, False],
+            np.array([[0, 0], [1, 0], [1, 1.0]]),
+        ),
     ]
 
 
@@ -122,39 +201,45 @@ def f64(values) -> str:
     return base64.b64encode(np.asarray(values, "<f8").tobytes()).decode()
 
 
-@pytest.mark.parametrize("payload, message", [
-    (b"\x00\xff garbage", "state: JSON is malformed"),
-    (b"5", "expected `object`, got `int`"),
-    (b"null", "expected `object`, got `null`"),
-    (b"[1, 2, 3]", "expected `object`, got `array`"),
-    (b"{}", "object missing required field"),
-    (patched(robot=9), "state.robot: expected a robot id in [0, 5), got 9"),
-    (patched(robot=-1), "expected `int` >= 0 - at `$.robot`"),
-    (patched(robot=True), "expected `int`, got `bool` - at `$.robot`"),
-    (patched(robot="2"), "expected `int`, got `str` - at `$.robot`"),
-    (patched(seq=1.5), "expected `int`, got `float` - at `$.seq`"),
-    (patched(seq=2**60), "expected `int` <= 9007199254740991 - at `$.seq`"),
-    (patched(stamp="now"), "expected `float`, got `str` - at `$.stamp`"),
-    (patched(position=[0.1]), "expected `array` of length 2 - at `$.position`"),
-    (patched(position=[0.1, 7.0]), "state.position: expected a point in Q's box"),
-    (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "expected a base64 string of float64, got `list` - at `$.a_hat`"),
-    (patched(a_hat="not base64!"), "invalid base64 string - at `$.a_hat`"),
-    (patched(a_hat=f64(np.full(5, 0.5))), "state.a_hat: expected 4 float64 (32 bytes), got 5"),
-    (patched(a_hat=f64([0.1, np.nan, 0.2, np.inf])), "expected finite numbers, got 2 NaN or infinite - at `$.a_hat`"),
-    (patched(a_hat=f64([0.1, 1e308, 0.2, 0.3])), "state.a_hat: expected parameters in [0.001, 1]"),
-    (patched(mode=3), "expected `int` <= 2 - at `$.mode`"),
-    (patched(phase="dancing"), "invalid enum value 'dancing' - at `$.phase`"),
-    (patched(used=[1, 7]), "state.used[1]: expected a robot id in [0, 5), got 7"),
-    (patched(used=[1, 1]), "state.used: expected distinct robot ids"),
-    (patched(lam_min=0.0), "expected 0 < lam_min <= lam_max"),
-    (patched(extra=1), "object contains unknown field `extra`"),
-    (patched(stamp=1e300).replace(b"1e+300", b"1e999"), "number out of range - at `$.stamp`"),
-    (patched(mass=1e300), "expected `float` <= 1000000000000000.0 - at `$.mass`"),
-    (b'{"robot": 1, "seq": 0, "stamp": NaN}', "JSON is malformed"),
-    (b"[" * 100_000 + b"]" * 100_000, "exceeds the limit"),
-    (b"[" * 3000 + b"]" * 3000, "expected `object`, got `array`"),
-    ('{"robot": "\u00b2"}'.encode(), "expected `int`, got `str`"),
-])
+@pytest.mark.parametrize(
+    "payload, message",
+    [
+        (b"\x00\xff garbage", "state: JSON is malformed"),
+        (b"5", "expected `object`, got `int`"),
+        (b"null", "expected `object`, got `null`"),
+        (b"[1, 2, 3]", "expected `object`, got `array`"),
+        (b"{}", "object missing required field"),
+        (patched(robot=9), "state.robot: expected a robot id in [0, 5), got 9"),
+        (patched(robot=-1), "expected `int` >= 0 - at `$.robot`"),
+        (patched(robot=True), "expected `int`, got `bool` - at `$.robot`"),
+        (patched(robot="2"), "expected `int`, got `str` - at `$.robot`"),
+        (patched(seq=1.5), "expected `int`, got `float` - at `$.seq`"),
+        (patched(seq=2**60), "expected `int` <= 9007199254740991 - at `$.seq`"),
+        (patched(stamp="now"), "expected `float`, got `str` - at `$.stamp`"),
+        (patched(position=[0.1]), "expected `array` of length 2 - at `$.position`"),
+        (patched(position=[0.1, 7.0]), "state.position: expected a point in Q's box"),
+        (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "expected a base64 string of float64, got `list` - at `$.a_hat`"),
+        (patched(a_hat="not base64!"), "invalid base64 string - at `$.a_hat`"),
+        (patched(a_hat=f64(np.full(5, 0.5))), "state.a_hat: expected 4 float64 (32 bytes), got 5"),
+        (
+            patched(a_hat=f64([0.1, np.nan, 0.2, np.inf])),
+            "expected finite numbers, got 2 NaN or infinite - at `$.a_hat`",
+        ),
+        (patched(a_hat=f64([0.1, 1e308, 0.2, 0.3])), "state.a_hat: expected parameters in [0.001, 1]"),
+        (patched(mode=3), "expected `int` <= 2 - at `$.mode`"),
+        (patched(phase="dancing"), "invalid enum value 'dancing' - at `$.phase`"),
+        (patched(used=[1, 7]), "state.used[1]: expected a robot id in [0, 5), got 7"),
+        (patched(used=[1, 1]), "state.used: expected distinct robot ids"),
+        (patched(lam_min=0.0), "expected 0 < lam_min <= lam_max"),
+        (patched(extra=1), "object contains unknown field `extra`"),
+        (patched(stamp=1e300).replace(b"1e+300", b"1e999"), "number out of range - at `$.stamp`"),
+        (patched(mass=1e300), "expected `float` <= 1000000000000000.0 - at `$.mass`"),
+        (b'{"robot": 1, "seq": 0, "stamp": NaN}', "JSON is malformed"),
+        (b"[" * 100_000 + b"]" * 100_000, "exceeds the limit"),
+        (b"[" * 3000 + b"]" * 3000, "expected `object`, got `array`"),
+        ('{"robot": "\u00b2"}'.encode(), "expected `int`, got `str`"),
+    ],
+)
 def test_bad_state_payloads_are_rejected_with_a_reason(payload, message):
     with pytest.raises(WireError) as info:
         decode(RobotStateMsg, payload, LIMITS)
@@ -175,24 +260,40 @@ def test_a_huge_message_is_rejected_before_parsing():
         decode(FloodMsg, huge, LIMITS)
 
 
-@pytest.mark.parametrize("kind, payload, message", [
-    (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1]}', "flood.modes: expected 5 entries"),
-    (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1, 2, 3, 0]}', "expected `int` <= 2"),
-    (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [], '
-                  b'"neighbours": []}', "1 to 64"),
-    (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0]], '
-                  b'"neighbours": []}', "expected `array` of length 3 - at `$.samples[0]`"),
-    (Observation, b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0, "x"]], '
-                  b'"neighbours": []}', "expected `float`, got `str` - at `$.samples[0][2]`"),
-    (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "event": "dance"}', "invalid value 'dance' - at `$.event`"),
-    (StartMsg, b'{"start_unix_ns": 0, "speedup": 1, "run_id": "x"}', "expected `int` >= 1 - at `$.start_unix_ns`"),
-    (StartMsg, b'{"start_unix_ns": 5, "speedup": 1000, "run_id": "x"}', "expected `float` <= 100"),
-    (StopMsg, b"\x00garbage", "JSON is malformed"),
-    (StopMsg, b'{"reason": 5}', "expected `str`, got `int`"),
-    (TruthMsg, encode(truth(3)), "truth.positions: expected 5 entries (one per robot), got 3"),
-    (FaultBatch, b'{"receiver": 1, "decisions": [[0.0, "flood", 1, 2, 0, "loss", []]]}',
-     "faults.decisions[0].receiver: expected 1, got 2"),
-])
+@pytest.mark.parametrize(
+    "kind, payload, message",
+    [
+        (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1]}', "flood.modes: expected 5 entries"),
+        (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1, 2, 3, 0]}', "expected `int` <= 2"),
+        (
+            Observation,
+            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [], "neighbours": []}',
+            "1 to 64",
+        ),
+        (
+            Observation,
+            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0]], "neighbours": []}',
+            "expected `array` of length 3 - at `$.samples[0]`",
+        ),
+        (
+            Observation,
+            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0, "x"]], '
+            b'"neighbours": []}',
+            "expected `float`, got `str` - at `$.samples[0][2]`",
+        ),
+        (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "event": "dance"}', "invalid value 'dance' - at `$.event`"),
+        (StartMsg, b'{"start_unix_ns": 0, "speedup": 1, "run_id": "x"}', "expected `int` >= 1 - at `$.start_unix_ns`"),
+        (StartMsg, b'{"start_unix_ns": 5, "speedup": 1000, "run_id": "x"}', "expected `float` <= 100"),
+        (StopMsg, b"\x00garbage", "JSON is malformed"),
+        (StopMsg, b'{"reason": 5}', "expected `str`, got `int`"),
+        (TruthMsg, encode(truth(3)), "truth.positions: expected 5 entries (one per robot), got 3"),
+        (
+            FaultBatch,
+            b'{"receiver": 1, "decisions": [[0.0, "flood", 1, 2, 0, "loss", []]]}',
+            "faults.decisions[0].receiver: expected 1, got 2",
+        ),
+    ],
+)
 def test_bad_payloads_of_every_kind(kind, payload, message):
     with pytest.raises(WireError) as info:
         decode(kind, payload, LIMITS)
@@ -225,14 +326,20 @@ def test_every_topic_has_a_schema_that_generates():
 
 def test_the_strict_json_helper_writes_nan_as_null():
     assert json.loads(dumps({"a": float("nan"), "b": np.float64(1.5), "c": np.arange(2), "d": np.int64(3)})) == {
-        "a": None, "b": 1.5, "c": [0, 1], "d": 3}
+        "a": None,
+        "b": 1.5,
+        "c": [0, 1],
+        "d": 3,
+    }
     assert to_builtins(StopMsg(reason="x")) == {"reason": "x"}
 
 
 KINDS = [kind for kind in {t.kind for t in TOPICS}]
-json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
-                           lambda children: st.lists(children, max_size=5)
-                           | st.dictionaries(st.text(max_size=10), children, max_size=5), max_leaves=30)
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=10), children, max_size=5),
+    max_leaves=30,
+)
 
 
 @given(kind=st.sampled_from(KINDS), value=json_values)

@@ -19,15 +19,31 @@ from protocol.errors import ConfigError, RuntimeFailure
 from protocol.zenoh_transport import check_endpoint, check_link_endpoint, open_router, router_config_dict
 
 
-@pytest.mark.parametrize("endpoint", ["tls/10.0.0.1:7448", "tcp/192.168.3.4:1", "udp/10.1.2.3:65535",
-                                      "quic/172.16.0.9:7448", "tls/127.0.0.2:7448"])
+@pytest.mark.parametrize(
+    "endpoint",
+    ["tls/10.0.0.1:7448", "tcp/192.168.3.4:1", "udp/10.1.2.3:65535", "quic/172.16.0.9:7448", "tls/127.0.0.2:7448"],
+)
 def test_named_unicast_addresses_are_accepted_as_router_links(endpoint):
     assert check_link_endpoint(endpoint) == endpoint
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7448", "tls/224.0.0.1:7448", "udp/255.255.255.255:7448",
-                                      "tcp/[::]:7448", "tls/lab-host:7448", "tls/10.0.0.1", "tls/10.0.0.1:0",
-                                      "tls/10.0.0.1:70000", "tls/10.0.0.300:7448", "ws/10.0.0.1:7448", "", 7448])
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "tcp/0.0.0.0:7448",
+        "tls/224.0.0.1:7448",
+        "udp/255.255.255.255:7448",
+        "tcp/[::]:7448",
+        "tls/lab-host:7448",
+        "tls/10.0.0.1",
+        "tls/10.0.0.1:0",
+        "tls/10.0.0.1:70000",
+        "tls/10.0.0.300:7448",
+        "ws/10.0.0.1:7448",
+        "",
+        7448,
+    ],
+)
 def test_unspecified_multicast_broadcast_and_named_hosts_are_refused(endpoint):
     with pytest.raises(ConfigError, match="named IPv4 address"):
         check_link_endpoint(endpoint)
@@ -36,8 +52,9 @@ def test_unspecified_multicast_broadcast_and_named_hosts_are_refused(endpoint):
 def test_links_are_added_only_when_given_and_scouting_stays_off():
     plain = router_config_dict("tcp/127.0.0.1:7447")
     assert plain["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"] and plain["connect"]["endpoints"] == []
-    linked = router_config_dict("tcp/127.0.0.1:7447", link_listen=("tls/10.0.0.1:7448",),
-                                link_connect=("tls/10.0.0.2:7448",), link_timeout_s=5)
+    linked = router_config_dict(
+        "tcp/127.0.0.1:7447", link_listen=("tls/10.0.0.1:7448",), link_connect=("tls/10.0.0.2:7448",), link_timeout_s=5
+    )
     assert linked["listen"]["endpoints"] == ["tcp/127.0.0.1:7447", "tls/10.0.0.1:7448"]
     assert linked["connect"]["endpoints"] == ["tls/10.0.0.2:7448"]
     assert linked["connect"]["exit_on_failure"] is True and linked["connect"]["timeout_ms"] == 5000
@@ -58,8 +75,20 @@ def test_extra_tls_keeps_rac_lease():
 
 
 def test_the_router_command_refuses_a_wildcard_link():
-    proc = subprocess.run([sys.executable, "-m", "world.nodes.router", "--listen", "tcp/127.0.0.1:7447",
-                           "--link-listen", "tls/0.0.0.0:7448"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "world.nodes.router",
+            "--listen",
+            "tcp/127.0.0.1:7447",
+            "--link-listen",
+            "tls/0.0.0.0:7448",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert "rac router: error: router --link-listen: expected tcp|tls|udp|quic/A.B.C.D:PORT" in proc.stderr
 
@@ -88,14 +117,14 @@ def hub(pki):
     cert, key = lab.issue("hub", ["127.0.0.2"])
     link = f"tls/127.0.0.2:{_free('127.0.0.2')}"
     local = f"tcp/127.0.0.1:{_free('127.0.0.1')}"
-    session = open_router(local, link_listen=(link,),
-                          extra=tls_extra(lab.path, cert, key, user="rac", password="s3cret", users=users))
+    session = open_router(
+        local, link_listen=(link,), extra=tls_extra(lab.path, cert, key, user="rac", password="s3cret", users=users)
+    )
     yield local, link
     session.close()
 
 
-def _spoke(pki, link: str, *, ca: Authority | None = None, signer: Authority | None = None,
-           password: str = "s3cret"):
+def _spoke(pki, link: str, *, ca: Authority | None = None, signer: Authority | None = None, password: str = "s3cret"):
     _, lab, _, users = pki
     cert, key = (signer or lab).issue("spoke", ["127.0.0.3"])
     extra = tls_extra((ca or lab).path, cert, key, user="rac", password=password, users=users)

@@ -106,6 +106,7 @@ def test_serve_query_and_fetch(pair):
     handle = a.serve("rac/r1/scenario", lambda: (b"hello", 4, 99))
     token = a.declare_token("rac/r1/alive/world")  # kept: a dropped Zenoh token is undeclared
     from protocol.transport import fetch_when_served
+
     assert fetch_when_served(b, "rac/r1/scenario", "rac/r1/alive/world", 10.0) == b"hello"
     got = Collector()
     b.fetch("rac/r1/scenario", got)
@@ -146,8 +147,10 @@ def test_key_matching_follows_zenoh_wildcards():
         Keys("a/b")
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "tcp/[::]:7447",
-                                      "tcp/localhost:7447", "udp/10.0.0.1:1", ""])
+@pytest.mark.parametrize(
+    "endpoint",
+    ["tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "tcp/[::]:7447", "tcp/localhost:7447", "udp/10.0.0.1:1", ""],
+)
 def test_only_loopback_endpoints_are_accepted(endpoint):
     with pytest.raises(ConfigError, match="loopback only"):
         check_endpoint(endpoint)
@@ -180,8 +183,12 @@ def test_no_router_is_a_clear_error_not_a_traceback():
     nowhere = free_loopback_endpoint()
     with pytest.raises(RuntimeFailure, match=f"cannot reach a Zenoh router at {nowhere}"):
         ZenohTransport(nowhere)
-    proc = subprocess.run([sys.executable, "-m", "agents", "--connect", nowhere, "--run-id", "x", "--robot", "0"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agents", "--connect", nowhere, "--run-id", "x", "--robot", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1 and "cannot reach a Zenoh router" in proc.stderr and "Traceback" not in proc.stderr
 
 

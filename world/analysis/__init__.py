@@ -3,6 +3,7 @@ the figures of ``rac plot``."""
 
 from world.analysis.checkers import CHECKS, Verdict, run_checks
 from world.analysis.runlog import RunLog, RunLogBuilder, read_run
-from world.analysis.summary import render, summarize
+from world.analysis.summary import summarize
+from world.analysis.summary_text import render
 
 __all__ = ["CHECKS", "RunLog", "RunLogBuilder", "Verdict", "read_run", "render", "run_checks", "summarize"]

@@ -42,8 +42,14 @@ class Verdict:
     stats: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "property": self.property, "status": self.status, "detail": self.detail,
-                "counterexamples": self.counterexamples[:MAX_EXAMPLES], "stats": self.stats}
+        return {
+            "name": self.name,
+            "property": self.property,
+            "status": self.status,
+            "detail": self.detail,
+            "counterexamples": self.counterexamples[:MAX_EXAMPLES],
+            "stats": self.stats,
+        }
 
 
 # ----------------------------------------------------------------------------- what the checks share
@@ -104,13 +110,30 @@ def check_reach_cover(run: RunLog) -> Verdict:
     missing = [i for i in robots if i not in last and not (len(modes) and modes[-1][i] == Mode.COVER)]
     stats = {"robots": len(robots), "latest_cover_s": max(last.values(), default=math.nan)}
     if not missing:
-        return Verdict("reach-cover", prop, TRUE, f"all {len(robots)} live robots reached cover by "
-                       f"t = {stats['latest_cover_s']:.2f} s", stats=stats)
+        return Verdict(
+            "reach-cover",
+            prop,
+            TRUE,
+            f"all {len(robots)} live robots reached cover by t = {stats['latest_cover_s']:.2f} s",
+            stats=stats,
+        )
     if _tail(run) < MIN_TAIL_S:
-        return Verdict("reach-cover", prop, UNKNOWN, f"{len(missing)} robots not in cover, but the fault-free "
-                       f"tail is only {max(0.0, _tail(run)):.1f} s", [{"robot": i} for i in missing], stats)
-    return Verdict("reach-cover", prop, FALSE, f"{len(missing)} robots never reached cover in a "
-                   f"{_tail(run):.1f} s fault-free tail", [{"robot": i} for i in missing], stats)
+        return Verdict(
+            "reach-cover",
+            prop,
+            UNKNOWN,
+            f"{len(missing)} robots not in cover, but the fault-free tail is only {max(0.0, _tail(run)):.1f} s",
+            [{"robot": i} for i in missing],
+            stats,
+        )
+    return Verdict(
+        "reach-cover",
+        prop,
+        FALSE,
+        f"{len(missing)} robots never reached cover in a {_tail(run):.1f} s fault-free tail",
+        [{"robot": i} for i in missing],
+        stats,
+    )
 
 
 def check_stopped_at_tour(run: RunLog) -> Verdict:
@@ -132,12 +155,12 @@ def check_stopped_at_tour(run: RunLog) -> Verdict:
                 bad.append({"planner": e.event.robot, "tick": k, "t": e.t, "moving": j, "step": float(moved[j])})
     stats = {"tours": len(tours), "checked": checked}
     if bad:
-        return Verdict("stopped-at-tour", prop, FALSE, f"{len(bad)} robots moved while a tour was planned",
-                       bad, stats)
+        return Verdict("stopped-at-tour", prop, FALSE, f"{len(bad)} robots moved while a tour was planned", bad, stats)
     if not checked:
         return Verdict("stopped-at-tour", prop, UNKNOWN, "no tour plan with positions around it", stats=stats)
-    return Verdict("stopped-at-tour", prop, TRUE, f"all others still during each of {len(tours)} tour plans",
-                   stats=stats)
+    return Verdict(
+        "stopped-at-tour", prop, TRUE, f"all others still during each of {len(tours)} tour plans", stats=stats
+    )
 
 
 def check_tours_cover_centres(run: RunLog) -> Verdict:
@@ -151,13 +174,22 @@ def check_tours_cover_centres(run: RunLog) -> Verdict:
                 toured[int(c)] += 1
     centres = tour_centres(run)
     missing = sorted(centres - set(toured))
-    stats = {"centres": len(centres), "toured": len(set(toured) & centres),
-             "toured_twice_or_more": sum(1 for c in toured.values() if c > 1)}
+    stats = {
+        "centres": len(centres),
+        "toured": len(set(toured) & centres),
+        "toured_twice_or_more": sum(1 for c in toured.values() if c > 1),
+    }
     if not toured:
         return Verdict("tours-cover-centres", prop, UNKNOWN, "no tour was planned", stats=stats)
     if missing:
-        return Verdict("tours-cover-centres", prop, FALSE, f"{len(missing)} of {len(centres)} centres in no tour",
-                       [{"centre": c} for c in missing], stats)
+        return Verdict(
+            "tours-cover-centres",
+            prop,
+            FALSE,
+            f"{len(missing)} of {len(centres)} centres in no tour",
+            [{"centre": c} for c in missing],
+            stats,
+        )
     return Verdict("tours-cover-centres", prop, TRUE, f"all {len(centres)} centres toured", stats=stats)
 
 
@@ -195,8 +227,7 @@ def check_modes_forward(run: RunLog) -> Verdict:
     stats = {"states": int(s.robot.size), "tuples": tuples}
     if bad:
         return Verdict("modes-forward", prop, FALSE, f"{len(bad)} backward steps", bad, stats)
-    return Verdict("modes-forward", prop, TRUE, f"{s.robot.size} modes and {tuples} tuples, none backward",
-                   stats=stats)
+    return Verdict("modes-forward", prop, TRUE, f"{s.robot.size} modes and {tuples} tuples, none backward", stats=stats)
 
 
 def check_own_slot(run: RunLog) -> Verdict:
@@ -218,13 +249,18 @@ def check_own_slot(run: RunLog) -> Verdict:
         if not ok:
             bad.append({"robot": robot, "seq": seq, "t": t, "from_slot_start_s": off})
     count = int(f.robot.size)
-    stats = {"broadcasts": count, "out_of_slot": len(bad), "max_abs_offset_s": float(max(map(abs, dev), default=0.0)),
-             "slot_s": slot}
+    stats = {
+        "broadcasts": count,
+        "out_of_slot": len(bad),
+        "max_abs_offset_s": float(max(map(abs, dev), default=0.0)),
+        "slot_s": slot,
+    }
     if not count:
         return Verdict("own-slot", prop, UNKNOWN, "no broadcasts", stats=stats)
     if bad:
-        return Verdict("own-slot", prop, FALSE, f"{len(bad)} of {count} broadcasts outside their slot ({LATENCY_NOTE})",
-                       bad, stats)
+        return Verdict(
+            "own-slot", prop, FALSE, f"{len(bad)} of {count} broadcasts outside their slot ({LATENCY_NOTE})", bad, stats
+        )
     return Verdict("own-slot", prop, TRUE, f"all {count} broadcasts in their slots ({LATENCY_NOTE})", stats=stats)
 
 
@@ -254,12 +290,23 @@ def check_flood_latency(run: RunLog) -> Verdict:
     if last is None or explored < run.n - len(dead_robots(run)) or not lat:
         return Verdict("flood-latency", prop, UNKNOWN, "not every robot entered explore and planned a tour")
     values = np.array(list(lat.values()))
-    stats = {"n_T_s": n_T, "max_s": float(values.max()), "mean_s": float(values.mean()),
-             "latencies_s": {int(i): float(v) for i, v in lat.items()}, "last_explore_s": last}
+    stats = {
+        "n_T_s": n_T,
+        "max_s": float(values.max()),
+        "mean_s": float(values.mean()),
+        "latencies_s": {int(i): float(v) for i, v in lat.items()},
+        "last_explore_s": last,
+    }
     bad = [{"robot": i, "latency_s": v} for i, v in lat.items() if v > limit + 1e-9]
     if bad:
-        return Verdict("flood-latency", prop, FALSE, f"{len(bad)} robots learnt after n T = {n_T:.2f} s "
-                       f"(max {values.max():.2f} s)", bad, stats)
+        return Verdict(
+            "flood-latency",
+            prop,
+            FALSE,
+            f"{len(bad)} robots learnt after n T = {n_T:.2f} s (max {values.max():.2f} s)",
+            bad,
+            stats,
+        )
     return Verdict("flood-latency", prop, TRUE, f"max {values.max():.2f} s within n T = {n_T:.2f} s", stats=stats)
 
 
@@ -277,14 +324,23 @@ def check_consensus(run: RunLog) -> Verdict:
     spread = float(spreads[-1])
     bias = _final(run, run.truth.param_error)
     finite = bias[np.isfinite(bias)]
-    stats = {"final_spread": spread, "tolerance": tol,
-             "mean_abs_a_minus_a_opt": float(finite.mean()) if finite.size else math.nan}
+    stats = {
+        "final_spread": spread,
+        "tolerance": tol,
+        "mean_abs_a_minus_a_opt": float(finite.mean()) if finite.size else math.nan,
+    }
     if spread <= tol:
-        return Verdict("consensus", prop, TRUE, f"final spread {spread:.4f} <= {tol}; mean |a_i - a| "
-                       f"{stats['mean_abs_a_minus_a_opt']:.3f}", stats=stats)
+        return Verdict(
+            "consensus",
+            prop,
+            TRUE,
+            f"final spread {spread:.4f} <= {tol}; mean |a_i - a| {stats['mean_abs_a_minus_a_opt']:.3f}",
+            stats=stats,
+        )
     if _tail(run) < MIN_TAIL_S:
-        return Verdict("consensus", prop, UNKNOWN, f"spread {spread:.4f} > {tol}, but the fault-free tail is short",
-                       stats=stats)
+        return Verdict(
+            "consensus", prop, UNKNOWN, f"spread {spread:.4f} > {tol}, but the fault-free tail is short", stats=stats
+        )
     return Verdict("consensus", prop, FALSE, f"final spread {spread:.4f} > {tol}", stats=stats)
 
 
@@ -299,8 +355,9 @@ def check_centroids(run: RunLog) -> Verdict:
     if worst <= tol:
         return Verdict("centroids", prop, TRUE, f"max |p_i - C_hat_i| = {worst:.4f} <= {tol}", stats=stats)
     if _tail(run) < MIN_TAIL_S:
-        return Verdict("centroids", prop, UNKNOWN, f"max {worst:.4f} > {tol}, but the fault-free tail is short",
-                       stats=stats)
+        return Verdict(
+            "centroids", prop, UNKNOWN, f"max {worst:.4f} > {tol}, but the fault-free tail is short", stats=stats
+        )
     bad = [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), final) if e > tol]
     return Verdict("centroids", prop, FALSE, f"max |p_i - C_hat_i| = {worst:.4f} > {tol}", bad, stats)
 
@@ -309,8 +366,14 @@ def _rises_while_covering(run: RunLog, values: np.ndarray, rtol: float) -> tuple
     """Relative rises of ``values`` (T,) between consecutive samples in the fault-free tail where every live
     robot covers and no robot came or went: (samples considered, rises above rtol, largest rise)."""
     tr, start = run.truth, fault_free_from(run)
-    rows = [k for k in range(len(tr.t)) if tr.t[k] >= start and tr.alive[k].any()
-            and np.all(tr.modes[k][tr.alive[k]] == Mode.COVER) and math.isfinite(values[k])]
+    rows = [
+        k
+        for k in range(len(tr.t))
+        if tr.t[k] >= start
+        and tr.alive[k].any()
+        and np.all(tr.modes[k][tr.alive[k]] == Mode.COVER)
+        and math.isfinite(values[k])
+    ]
     bad, worst = [], 0.0
     for a, b in zip(rows, rows[1:]):
         if b != a + 1 or not np.array_equal(tr.alive[a], tr.alive[b]):
@@ -335,13 +398,23 @@ def _monotone(name: str, prop: str, run: RunLog, values: np.ndarray, rtol: float
 
 
 def check_cost_monotone(run: RunLog) -> Verdict:
-    return _monotone("cost-monotone", "the true cost does not increase once all robots cover (in the fault-free "
-                     "tail)", run, run.truth.cost, COST_RTOL)
+    return _monotone(
+        "cost-monotone",
+        "the true cost does not increase once all robots cover (in the fault-free tail)",
+        run,
+        run.truth.cost,
+        COST_RTOL,
+    )
 
 
 def check_lyapunov(run: RunLog) -> Verdict:
-    return _monotone("lyapunov", "the Lyapunov function (18), with H under K^T a, does not increase once all "
-                     "robots cover", run, run.truth.lyapunov, LYAPUNOV_RTOL)
+    return _monotone(
+        "lyapunov",
+        "the Lyapunov function (18), with H under K^T a, does not increase once all robots cover",
+        run,
+        run.truth.lyapunov,
+        LYAPUNOV_RTOL,
+    )
 
 
 def check_neighbours_only(run: RunLog) -> Verdict:
@@ -366,25 +439,38 @@ def check_bound(run: RunLog) -> Verdict:
         return Verdict("bound-17", prop, UNKNOWN, "no parameter error for every live robot")
     worst = float(errors.max())
     e = run.scenario.estimator
-    largest = math.inf if run.basis is None else largest_param_error(run.basis.a_optimal, a_min=e.a_min,
-                                                                      a_max=e.a_max)
-    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst, "largest_possible": largest,
-             "vacuous": bound >= largest}
+    largest = math.inf if run.basis is None else largest_param_error(run.basis.a_optimal, a_min=e.a_min, a_max=e.a_max)
+    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst, "largest_possible": largest, "vacuous": bound >= largest}
     if worst <= bound:
-        note = (f" (vacuous: the bound is above {largest:.3f}, the largest error any a_hat in the box can have)"
-                if bound >= largest else "")
+        note = (
+            f" (vacuous: the bound is above {largest:.3f}, the largest error any a_hat in the box can have)"
+            if bound >= largest
+            else ""
+        )
         return Verdict("bound-17", prop, TRUE, f"max |a_i - a| = {worst:.3f} <= {bound:.3f}{note}", stats=stats)
-    return Verdict("bound-17", prop, FALSE, f"max |a_i - a| = {worst:.3f} > {bound:.3f}",
-                   [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), errors)
-                    if e > bound], stats)
+    return Verdict(
+        "bound-17",
+        prop,
+        FALSE,
+        f"max |a_i - a| = {worst:.3f} > {bound:.3f}",
+        [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), errors) if e > bound],
+        stats,
+    )
 
 
 CHECKS: dict[str, Callable[[RunLog], Verdict]] = {
-    "reach-cover": check_reach_cover, "stopped-at-tour": check_stopped_at_tour,
-    "tours-cover-centres": check_tours_cover_centres, "modes-forward": check_modes_forward,
-    "own-slot": check_own_slot, "flood-latency": check_flood_latency, "consensus": check_consensus,
-    "centroids": check_centroids, "cost-monotone": check_cost_monotone, "lyapunov": check_lyapunov,
-    "neighbours-only": check_neighbours_only, "bound-17": check_bound,
+    "reach-cover": check_reach_cover,
+    "stopped-at-tour": check_stopped_at_tour,
+    "tours-cover-centres": check_tours_cover_centres,
+    "modes-forward": check_modes_forward,
+    "own-slot": check_own_slot,
+    "flood-latency": check_flood_latency,
+    "consensus": check_consensus,
+    "centroids": check_centroids,
+    "cost-monotone": check_cost_monotone,
+    "lyapunov": check_lyapunov,
+    "neighbours-only": check_neighbours_only,
+    "bound-17": check_bound,
 }
 
 

@@ -126,14 +126,16 @@ class Collector:
     ``strict``: decode every payload whole; else states, observations and commands are read leanly
     (``world.analysis.lean``: every field the analysis reads, checked as strictly)."""
 
-    def __init__(self, *, scenario: Scenario | None = None, context: RunContext | None = None,
-                 strict: bool = False) -> None:
+    def __init__(
+        self, *, scenario: Scenario | None = None, context: RunContext | None = None, strict: bool = False
+    ) -> None:
         self.file = LogFile(path=Path(""))
         self.scenario = scenario
         self.strict = strict
         self.basis = None if context is None else context.basis
-        self.grids: dict[str, np.ndarray] = {} if context is None else {
-            "phi": context.phi.array, "phi_optimal": context.phi_optimal.array}
+        self.grids: dict[str, np.ndarray] = (
+            {} if context is None else {"phi": context.phi.array, "phi_optimal": context.phi_optimal.array}
+        )
         self.limits = Limits.of(scenario) if scenario is not None else Limits(n=10_000, m=-1)
         self.channels: dict[str, ChannelStats] = {}
         self.routes: dict[str, _Route] = {}
@@ -157,20 +159,24 @@ class Collector:
         self.records = 0
         self.max_robot = -1
         self.takers: dict[Any, Callable[[Any, int, int], None]] = {
-            RobotStateMsg: self._state, Observation: self._observation, TruthMsg: self._truth,
-            RobotEvent: self._event, FloodMsg: lambda r, log_time, _p: self.floods.add(r, log_time),
+            RobotStateMsg: self._state,
+            Observation: self._observation,
+            TruthMsg: self._truth,
+            RobotEvent: self._event,
+            FloodMsg: lambda r, log_time, _p: self.floods.add(r, log_time),
             FaultBatch: lambda r, _l, _p: self.faults.add(r),
             ProcessFaultMsg: lambda r, _l, _p: self.process_faults.append(r),
-            foxglove.LogLine: self._log_line, StatusMsg: lambda r, _l, _p: self.statuses.append(r),
-            StartMsg: self._start}
+            foxglove.LogLine: self._log_line,
+            StatusMsg: lambda r, _l, _p: self.statuses.append(r),
+            StartMsg: self._start,
+        }
 
     # -- in
 
     def _route(self, topic: str, schema: str, log_time: int) -> _Route:
         route = self.routes.get(topic)
         if route is None:
-            stats = self.channels[topic] = ChannelStats(topic=topic, schema=schema, first_ns=log_time,
-                                                        last_ns=log_time)
+            stats = self.channels[topic] = ChannelStats(topic=topic, schema=schema, first_ns=log_time, last_ns=log_time)
             route = self.routes[topic] = _Route(stats)
             found = topic_of(topic)
             if found is not None:
@@ -196,8 +202,7 @@ class Collector:
         try:
             if route.kind is None:
                 raise WireError(f"{topic}: not a topic of a run")
-            record = decode_lean(route.kind, data, self.limits) if route.lean else decode(route.kind, data,
-                                                                                          self.limits)
+            record = decode_lean(route.kind, data, self.limits) if route.lean else decode(route.kind, data, self.limits)
             if route.id_field is not None and getattr(record, route.id_field) != route.ident:
                 raise WireError(f"{topic}: the message claims {route.id_field} {getattr(record, route.id_field)}")
         except WireError as exc:

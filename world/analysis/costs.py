@@ -18,8 +18,12 @@ def runtime_costs(run: RunLog) -> dict[str, Any] | None:
     reports = list(events.values())
     per_tick = statistics.fmean(r.run_cpu_s / r.steps * 1e3 for r in reports)
     step = statistics.median(r.step_median_ms for r in reports)
-    return {"robots_reporting": len(reports), "robot_cpu_per_tick_ms": per_tick, "control_step_ms": step,
-            "ratio": per_tick / step if step > 0 else None,
-            "step_share": sum(r.step_cpu_s for r in reports) / max(1e-12, sum(r.run_cpu_s for r in reports)),
-            "startup_cpu_s": statistics.fmean(r.startup_cpu_s for r in reports),
-            "peak_rss_mb": max(r.peak_rss_mb for r in reports)}
+    return {
+        "robots_reporting": len(reports),
+        "robot_cpu_per_tick_ms": per_tick,
+        "control_step_ms": step,
+        "ratio": per_tick / step if step > 0 else None,
+        "step_share": sum(r.step_cpu_s for r in reports) / max(1e-12, sum(r.run_cpu_s for r in reports)),
+        "startup_cpu_s": statistics.fmean(r.startup_cpu_s for r in reports),
+        "peak_rss_mb": max(r.peak_rss_mb for r in reports),
+    }

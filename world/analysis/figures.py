@@ -24,8 +24,7 @@ def _outline(ax: Axes, region: Region) -> None:
     ax.plot(v[:, 0], v[:, 1], color="black", lw=1)
 
 
-def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: Region, *,
-                 title: str = "") -> Path:
+def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: Region, *, title: str = "") -> Path:
     """Fig. 3: heat maps on a shared colour scale, one per (title, grid (Ny, Nx)) panel."""
     xmin, xmax, ymin, ymax = region.bounds
     vmax = max(float(np.nanmax(g)) for _, g in panels)
@@ -33,8 +32,15 @@ def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: R
     fig, axes = panels_figure(len(panels), 3.6)
     image = None
     for ax, (name, grid) in zip(axes, panels):
-        image = ax.imshow(grid, origin="lower", extent=(xmin, xmax, ymin, ymax), vmin=vmin, vmax=vmax,
-                          cmap="viridis", interpolation="nearest")
+        image = ax.imshow(
+            grid,
+            origin="lower",
+            extent=(xmin, xmax, ymin, ymax),
+            vmin=vmin,
+            vmax=vmax,
+            cmap="viridis",
+            interpolation="nearest",
+        )
         _outline(ax, region)
         ax.set_title(name, fontsize=10)
         ax.set_aspect("equal")
@@ -47,8 +53,14 @@ def field_panels(path: Path, panels: Sequence[tuple[str, np.ndarray]], region: R
     return path
 
 
-def trajectory_panels(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequence[Cell]]], region: Region,
-                      *, centres: np.ndarray | None = None, title: str = "") -> Path:
+def trajectory_panels(
+    path: Path,
+    panels: Sequence[tuple[str, np.ndarray, Sequence[Cell]]],
+    region: Region,
+    *,
+    centres: np.ndarray | None = None,
+    title: str = "",
+) -> Path:
     """Fig. 4: each robot's path (ticks, n, 2), start circles, end crosses, and the final Voronoi cells."""
     fig, axes = panels_figure(len(panels), 4.2)
     colours = matplotlib.colormaps["tab10"]
@@ -84,8 +96,9 @@ def spectrum_plot(path: Path, series: Sequence[tuple[str, np.ndarray]], *, title
     ax = fig.subplots()
     for label, values in series:
         v = np.sort(np.asarray(values, dtype=float))[::-1]
-        line, = ax.semilogy(np.arange(1, len(v) + 1), np.maximum(v, 1e-300), lw=1.4,
-                            label=f"{label}: min {v[-1]:.2g}, max {v[0]:.2g}")
+        (line,) = ax.semilogy(
+            np.arange(1, len(v) + 1), np.maximum(v, 1e-300), lw=1.4, label=f"{label}: min {v[-1]:.2g}, max {v[0]:.2g}"
+        )
         ax.plot([len(v)], [max(v[-1], 1e-300)], "o", color=line.get_color())
     ax.set_xlabel("eigenvalue rank")
     ax.set_ylabel("eigenvalue of sum_i Lambda_i")

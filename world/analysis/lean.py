@@ -34,7 +34,7 @@ def lean_struct(record: type, skipped: tuple[str, ...]) -> type[msgspec.Struct]:
     """A struct with ``record``'s fields, where those in ``skipped`` are only required to be JSON values."""
     hints = typing.get_type_hints(record, include_extras=True)
     names = record.__struct_fields__
-    defaults = dict(zip(names[len(names) - len(record.__struct_defaults__):], record.__struct_defaults__))
+    defaults = dict(zip(names[len(names) - len(record.__struct_defaults__) :], record.__struct_defaults__))
     fields: list[tuple[Any, ...]] = []
     for name in names:
         if name in skipped and name in defaults:

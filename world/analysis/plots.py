@@ -1,9 +1,8 @@
 """``rac plot``: the figures of a recorded run, from its MCAP log alone.
 
 Each figure is drawn from a :class:`world.analysis.runlog.RunLog`; a figure whose data the log lacks is skipped
-with the reason, never guessed. The numbers behind the figures are pure functions of the log
-(``flood_latencies``, ``clock_offsets``, ``link_losses``, ``sender_losses``, ``fault_periods``), so a
-notebook can use them without drawing anything.
+with the reason, never guessed. The numbers behind the figures are pure functions of the log, in
+``world.analysis.series``, so a notebook can use them without drawing anything.
 
 Times: "true time" is the world's simulated time (tick * dt); "run time" of a recorder receive time
 is (log_time - start) * speed-up, which includes the delivery latency of the message.
@@ -12,7 +11,7 @@ is (log_time - start) * speed-up, which includes the delivery latency of the mes
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -22,16 +21,26 @@ from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
 from agents.geometry import make_region
-from protocol.records import LOST_REASONS
-from world.analysis.checkers import flood_latencies as latencies_from_events
 from world.analysis.decimate import by_travel, envelope
 from world.analysis.figures import field_panels, trajectory_panels
-from world.analysis.runlog import RunLog, sender_of
+from world.analysis.runlog import RunLog
+from world.analysis.series import (
+    clock_offsets,
+    fault_periods,
+    finite_max,
+    flood_latency,
+    link_losses,
+    sender_losses,
+)
 from world.sim.topology import voronoi_graph
 
-PHASE_COLOURS = {"partition": (0.55, 0.55, 0.55), "stopped": (0.99, 0.85, 0.55), "wait": (0.97, 0.72, 0.3),
-                 "tour": (0.93, 0.55, 0.1), "cover": (0.15, 0.7, 0.3)}
-RANDOM_LOSS = ("loss", "burst-loss")  # what the configured loss rate predicts; partitions and collisions aside
+PHASE_COLOURS = {
+    "partition": (0.55, 0.55, 0.55),
+    "stopped": (0.99, 0.85, 0.55),
+    "wait": (0.97, 0.72, 0.3),
+    "tour": (0.93, 0.55, 0.1),
+    "cover": (0.15, 0.7, 0.3),
+}
 DPI = 110
 
 
@@ -46,141 +55,6 @@ class Plotted:
     name: str
     path: Path | None
     skipped: str | None = None
-
-
-# ----------------------------------------------------------------------------- numbers behind the figures
-
-
-def _finite_max(a: np.ndarray, axis: int) -> np.ndarray:
-    """nanmax along ``axis`` that gives NaN (not a warning) where a slice has no finite value."""
-    finite = np.isfinite(a)
-    out = np.where(finite, a, -np.inf).max(axis=axis)
-    return np.where(finite.any(axis=axis), out, np.nan)
-
-
-@dataclass(frozen=True)
-class FloodLatency:
-    """Algorithm 2's flood latency: from the last robot entering explore (true time ``last_explore``) to
-    each robot planning its tour, i.e. learning that every entry of its mode tuple is explore."""
-
-    last_explore: float | None  # s, true time
-    latencies: dict[int, float]  # robot -> s
-    n_T: float  # the n T that Algorithm 2 waits (s)
-    source: str  # where the times come from
-
-
-def flood_latency(run: RunLog) -> FloodLatency:
-    """Per robot: true time of its tour event minus the true time the last robot entered explore (the
-    checker's definition, ``world.analysis.checkers.flood_latencies``). Event times are tick * dt of the
-    observation the robot acted on."""
-    s = run.scenario
-    n_T = s.robots.count * s.control.tdma_period if s is not None else float("nan")
-    last, latencies, _ = latencies_from_events(run)
-    return FloodLatency(last, latencies, n_T, "tour events (tick * dt)")
-
-
-def clock_offsets(run: RunLog, robot: int) -> tuple[np.ndarray, np.ndarray]:
-    """(t (S,), offset (S,)) of a robot's state messages: t is the run time of the recorder's receive
-    time, offset = (publish_time - start) / 1e9 - t, the robot's clock reading minus the recorder's, in
-    run seconds. Delivery latency (and the robot's own step time) makes it more negative."""
-    on = run.states.of(robot)
-    start = run.start_unix_ns
-    if not on.any() or start is None:
-        return np.zeros(0), np.zeros(0)
-    log_time, publish = run.states.log_time[on], run.states.publish_time[on]
-    t = run.run_time(log_time)
-    return t, (publish - start) / 1e9 - t
-
-
-@dataclass(frozen=True)
-class LinkLoss:
-    """One link's losses: configured mean loss against measured (from the receiver's fault records)."""
-
-    sender: int
-    receiver: int
-    decisions: int  # messages the receiver's fault layer judged (in scope, before the faults stop)
-    configured: float  # the scenario's mean loss rate for this link
-    measured: float  # fraction lost to the loss model (loss, burst-loss)
-    other_lost: dict[str, int] = field(default_factory=dict)  # partition, collision: counts
-
-
-def link_losses(run: RunLog) -> list[LinkLoss]:
-    """Configured against measured loss per link, from the ``/faults/<receiver>`` records.
-
-    Only decisions the loss model applies to are counted: kinds within ``faults.scope`` and true times
-    before ``faults.active_until``."""
-    table = run.faults
-    s = run.scenario
-    if not len(table):
-        return []
-    f = s.faults if s is not None else None
-    configured = f.loss_rate if f is not None and f.loss != "none" else 0.0
-    kinds = ("flood",) if f is not None and f.scope == "flood" else ("flood", "state")
-    until = f.active_until if f is not None else np.inf
-    judged = np.isin(table.kind, kinds) & (table.t < until)
-    out = []
-    for sender, receiver in sorted({(int(a), int(b)) for a, b in zip(table.sender[judged], table.receiver[judged])}):
-        on = judged & (table.sender == sender) & (table.receiver == receiver)
-        count = int(on.sum())
-        random = int((on & table.lost & np.isin(table.reason, RANDOM_LOSS)).sum())
-        other = {str(r): int((on & table.lost & (table.reason == r)).sum()) for r in LOST_REASONS
-                 if r not in RANDOM_LOSS}
-        out.append(LinkLoss(sender, receiver, count, configured, random / count if count else float("nan"),
-                            {k: v for k, v in other.items() if v}))
-    return out
-
-
-def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
-    """Per sender: (messages missing at the recorder by sequence gaps, messages received), from the
-    recorder summary, else recomputed from the records."""
-    summary = run.recorder_summary
-    gaps = (summary.sequences if summary is not None else run.sequences).gaps
-    out: dict[str, list[int]] = {}
-    for topic, stats in run.channels.items():
-        if topic.startswith("/_recorder"):
-            continue
-        entry = out.setdefault(sender_of(topic), [0, 0])
-        entry[0] += int(gaps.get(topic, 0))
-        entry[1] += stats.count
-    return {k: (v[0], v[1]) for k, v in out.items()}
-
-
-def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
-    """Per robot, (start, end, what) in true time: process pauses and crashes (from ``/faults/processes``),
-    partitions (from the scenario) and death (the truth's ``alive`` turning false)."""
-    known = run.truth.t[np.isfinite(run.truth.t)]
-    end = float(known.max()) if known.size else 0.0
-    out: dict[int, list[tuple[float, float, str]]] = {i: [] for i in range(run.n)}
-    opened: dict[tuple[int, str], float] = {}
-    for p in run.process_faults:
-        if p.kind in ("pause", "crash"):
-            opened[(p.robot, p.kind)] = p.t
-        elif p.kind in ("resume", "restart"):
-            begun = opened.pop((p.robot, "pause" if p.kind == "resume" else "crash"), None)
-            if begun is not None and p.robot in out:
-                out[p.robot].append((begun, p.t, "paused" if p.kind == "resume" else "crashed"))
-    for (robot, kind), begun in opened.items():
-        if robot in out:
-            out[robot].append((begun, max(end, begun), "paused" if kind == "pause" else "crashed"))
-    s = run.scenario
-    if s is not None:
-        for part in s.faults.partitions:
-            # members are filled in by the world from the start graph; without them, shade everyone
-            members = part.members or ((part.robot,) if part.kind == "isolate" else tuple(range(run.n)))
-            for i in members:
-                if i in out:
-                    out[i].append((part.start, min(part.end, s.faults.active_until), "partition"))
-    tr = run.truth
-    for i in range(min(run.n, tr.alive.shape[1])):
-        out[i] += [(start, stop, "dead") for start, stop in _runs(~tr.alive[:, i], tr.t, end)]
-    return out
-
-
-def _runs(mask: np.ndarray, t: np.ndarray, end: float) -> list[tuple[float, float]]:
-    """(start, stop) of each run of True in ``mask`` (T,) sampled at times ``t`` (T,); the last runs to ``end``."""
-    edges = np.diff(np.concatenate([[0], mask.astype(int), [0]]))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    return [(float(t[a]), float(t[b]) if b < len(t) else end) for a, b in zip(starts, stops)]
 
 
 # ----------------------------------------------------------------------------- figures
@@ -262,9 +136,13 @@ def plot_trajectories(run: RunLog, path: Path) -> Path:
     _neighbours, cells = voronoi_graph(region, np.where(np.isfinite(final), final, centre), alive)
     cells = [c for i, c in enumerate(cells) if alive[i]]
     basis = run.basis_functions
-    return trajectory_panels(path, [(f"{run.run_id}: {tr.tick.size} ticks, t = {np.nanmax(tr.t):.1f} s", traj, cells)],
-                             region, centres=None if basis is None else basis.centres,
-                             title="trajectories (Fig. 4): start o, end x, final Voronoi cells")
+    return trajectory_panels(
+        path,
+        [(f"{run.run_id}: {tr.tick.size} ticks, t = {np.nanmax(tr.t):.1f} s", traj, cells)],
+        region,
+        centres=None if basis is None else basis.centres,
+        title="trajectories (Fig. 4): start o, end x, final Voronoi cells",
+    )
 
 
 def plot_cost(run: RunLog, path: Path) -> Path:
@@ -283,8 +161,16 @@ def plot_cost(run: RunLog, path: Path) -> Path:
         if last.size:
             ax.set_title(f"final H = {last[-1] / kmeans:.3f} x the k-means reference", fontsize=10)
     else:
-        ax.text(0.98, 0.95, "no clairvoyant / k-means reference in the log", transform=ax.transAxes,
-                ha="right", va="top", fontsize=9, color="0.3")
+        ax.text(
+            0.98,
+            0.95,
+            "no clairvoyant / k-means reference in the log",
+            transform=ax.transAxes,
+            ha="right",
+            va="top",
+            fontsize=9,
+            color="0.3",
+        )
     ax.set_xlabel("true time (s)")
     ax.set_ylabel("coverage cost H")
     ax.legend(fontsize=8)
@@ -302,10 +188,12 @@ def plot_convergence(run: RunLog, path: Path) -> Path:
     if not tr.t.size:
         raise Skip("no ground-truth samples (/world/truth)")
     alive = tr.alive if tr.alive.shape == tr.centroid_error.shape else np.ones_like(tr.centroid_error, bool)
-    series = [("consensus spread max |a_i - a_j|", tr.consensus, "C0", "-"),
-              ("max |p_i - C_hat_i|", _finite_max(np.where(alive, tr.centroid_error, np.nan), 1), "C1", "-"),
-              ("max |a_hat_i - a|", _finite_max(np.where(alive, tr.param_error, np.nan), 1), "C2", "-"),
-              ("bound (17)", tr.bound, "k", "--")]
+    series = [
+        ("consensus spread max |a_i - a_j|", tr.consensus, "C0", "-"),
+        ("max |p_i - C_hat_i|", finite_max(np.where(alive, tr.centroid_error, np.nan), 1), "C1", "-"),
+        ("max |a_hat_i - a|", finite_max(np.where(alive, tr.param_error, np.nan), 1), "C2", "-"),
+        ("bound (17)", tr.bound, "k", "--"),
+    ]
     fig, ax = _figure((6.4, 3.8))
     drawn = 0
     for label, values, colour, style in series:
@@ -333,20 +221,39 @@ def plot_modes(run: RunLog, path: Path) -> Path:
     fig, ax = _figure((7.5, max(2.5, 0.28 * n + 1.4)))
     for i, intervals in rows.items():
         for start, end, phase in intervals:
-            ax.barh(i, end - start, left=start, height=0.7, color=PHASE_COLOURS.get(phase, (0.3, 0.3, 0.9)),
-                    edgecolor="none")
+            ax.barh(
+                i,
+                end - start,
+                left=start,
+                height=0.7,
+                color=PHASE_COLOURS.get(phase, (0.3, 0.3, 0.9)),
+                edgecolor="none",
+            )
         for start, end, _what in periods.get(i, []):
-            ax.barh(i, end - start, left=start, height=0.9, color=(0.85, 0.1, 0.1, 0.25), hatch="//",
-                    edgecolor=(0.7, 0.0, 0.0, 0.6), lw=0)
+            ax.barh(
+                i,
+                end - start,
+                left=start,
+                height=0.9,
+                color=(0.85, 0.1, 0.1, 0.25),
+                hatch="//",
+                edgecolor=(0.7, 0.0, 0.0, 0.6),
+                lw=0,
+            )
         if len(table):
             lost = table.t[table.lost & (table.receiver == i)]
             ax.plot(lost, np.full(lost.shape, i - 0.42), "|", color="k", ms=3, mew=0.5)
     handles = [Patch(color=c, label=p) for p, c in PHASE_COLOURS.items()]
-    handles.append(Patch(facecolor=(0.85, 0.1, 0.1, 0.25), edgecolor=(0.7, 0.0, 0.0, 0.6), hatch="//",
-                         label="fault (pause, crash, partition, dead)"))
+    handles.append(
+        Patch(
+            facecolor=(0.85, 0.1, 0.1, 0.25),
+            edgecolor=(0.7, 0.0, 0.0, 0.6),
+            hatch="//",
+            label="fault (pause, crash, partition, dead)",
+        )
+    )
     note = "lost messages: ticks under the row" if len(table) else "no network fault records"
-    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), title=note,
-              title_fontsize=7)
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), title=note, title_fontsize=7)
     ax.set_yticks(range(n))
     ax.set_yticklabels([f"robot {i}" for i in range(n)], fontsize=7 if n > 20 else 9)
     ax.invert_yaxis()
@@ -389,8 +296,9 @@ def plot_clock_offsets(run: RunLog, path: Path) -> Path:
         colour = cmap(k % 10) if len(curves) <= 10 else cmap(k / max(1, len(curves) - 1))
         started = np.flatnonzero(t >= 0)  # before the start, robots have no run clock to stamp with
         started = started[envelope(offset[started])]
-        ax.plot(t[started], 1e3 * offset[started], lw=0.8, color=colour,
-                label=f"robot {i}" if len(curves) <= 10 else None)
+        ax.plot(
+            t[started], 1e3 * offset[started], lw=0.8, color=colour, label=f"robot {i}" if len(curves) <= 10 else None
+        )
     s = run.scenario
     if s is not None and s.clocks.offsets:
         for k, off in enumerate(s.clocks.offsets):
@@ -417,8 +325,15 @@ def plot_loss(run: RunLog, path: Path) -> Path:
         meas = np.array([link.measured for link in links])
         count = np.array([link.decisions for link in links])
         sd = np.sqrt(np.maximum(conf * (1 - conf), 0) / np.maximum(count, 1))
-        ax.errorbar(conf, meas, yerr=2 * sd, fmt="o", ms=3, alpha=0.7,
-                    label="link, with 2 sd of a binomial (bursty loss spreads wider)")
+        ax.errorbar(
+            conf,
+            meas,
+            yerr=2 * sd,
+            fmt="o",
+            ms=3,
+            alpha=0.7,
+            label="link, with 2 sd of a binomial (bursty loss spreads wider)",
+        )
         top = max(0.05, float(np.nanmax(np.concatenate([conf, meas]))) * 1.15)
         ax.plot([0, top], [0, top], color="k", lw=0.8, ls=":")
         ax.set_xlim(-0.01, top)
@@ -429,8 +344,14 @@ def plot_loss(run: RunLog, path: Path) -> Path:
         ax.set_title(f"{len(links)} links; {other} more lost to partitions and collisions", fontsize=9)
         ax.legend(fontsize=7)
     ax = axes[-1]
-    names = sorted(senders, key=lambda k: (not k.startswith("robot"), int(k.split()[1]) if k.startswith("robot")
-                                           and k.split()[1].isdigit() else 0, k))
+    names = sorted(
+        senders,
+        key=lambda k: (
+            not k.startswith("robot"),
+            int(k.split()[1]) if k.startswith("robot") and k.split()[1].isdigit() else 0,
+            k,
+        ),
+    )
     fraction = np.array([senders[k][0] / max(1, senders[k][0] + senders[k][1]) for k in names])
     ax.bar(range(len(names)), fraction, color="C1")
     ax.set_xticks(range(len(names)))
@@ -440,8 +361,9 @@ def plot_loss(run: RunLog, path: Path) -> Path:
     if not fraction.any():
         ax.text(0.5, 0.5, "no sequence gaps", transform=ax.transAxes, ha="center", va="center", color="0.3")
     if not links:
-        ax.set_title("no fault injection: configured loss = 0 on every link;\nmeasured: sequence gaps per sender",
-                     fontsize=9)
+        ax.set_title(
+            "no fault injection: configured loss = 0 on every link;\nmeasured: sequence gaps per sender", fontsize=9
+        )
     else:
         ax.set_title("sequence gaps per sender, at the recorder", fontsize=9)
     return _save(fig, path)

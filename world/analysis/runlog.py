@@ -48,8 +48,16 @@ from protocol.wire import MODE_NAMES, decode
 from world.analysis.collect import ChannelStats, Collector, EventRecord
 from world.analysis.tables import FaultTable, FloodTable, StateTable, Trajectories, TruthSeries
 
-__all__ = ["MODE_NAMES", "ChannelStats", "EventRecord", "ModeChange", "RunLog", "RunLogBuilder", "read_run",
-           "sender_of"]
+__all__ = [
+    "MODE_NAMES",
+    "ChannelStats",
+    "EventRecord",
+    "ModeChange",
+    "RunLog",
+    "RunLogBuilder",
+    "read_run",
+    "sender_of",
+]
 
 
 @dataclass(frozen=True)
@@ -193,8 +201,9 @@ class RunLog:
         basis, b = self.basis_functions, self.basis
         if basis is None or b is None or np.asarray(a).size != b.m:
             return None
-        return basis.on_grid(np.asarray(a, dtype=float), basis.factor_x(np.asarray(b.grid_x)),
-                             basis.factor_y(np.asarray(b.grid_y)))
+        return basis.on_grid(
+            np.asarray(a, dtype=float), basis.factor_x(np.asarray(b.grid_x)), basis.factor_y(np.asarray(b.grid_y))
+        )
 
     def final_a_hat(self) -> np.ndarray:
         """(n, m) each robot's last parameter estimate a_hat (NaN rows for robots without a state)."""
@@ -229,13 +238,19 @@ class RunLog:
             last = max((c.last_ns for c in self.channels.values()), default=None)
             at = f"{float(self.run_time(last)):.2f}" if last is not None else "nan"
             out.append(f"everything recorded after the last complete chunk (messages end at run time {at} s)")
-        for name, what in (("run", "the run metadata"), ("scenario", "the scenario"),
-                           ("stop", "the stop record"), ("recorder", "the recorder's summary (gaps are "
-                                                                     "recomputed from the records)")):
+        for name, what in (
+            ("run", "the run metadata"),
+            ("scenario", "the scenario"),
+            ("stop", "the stop record"),
+            ("recorder", "the recorder's summary (gaps are recomputed from the records)"),
+        ):
             if name not in self.metadata:
                 out.append(what)
-        for name, present in (("phi.npy", "phi" in self.grids), ("phi_optimal.npy", "phi_optimal" in self.grids),
-                              ("basis.json", self.basis is not None)):
+        for name, present in (
+            ("phi.npy", "phi" in self.grids),
+            ("phi_optimal.npy", "phi_optimal" in self.grids),
+            ("basis.json", self.basis is not None),
+        ):
             if not present:
                 out.append(f"attachment {name}")
         if self.final_status is None:
@@ -326,6 +341,7 @@ def read_run(path: str | Path, *, check_crcs: bool = True, strict: bool = False)
     log = scan_log(path, take, check_crcs=check_crcs)
     builder.metadata(log)  # what came after the first message, and the damage found since
     if builder.scenario is None:
-        raise LogReadError(f"{path}: expected a rac run log, got one without a readable scenario "
-                           f"({log.damage.describe()})")
+        raise LogReadError(
+            f"{path}: expected a rac run log, got one without a readable scenario ({log.damage.describe()})"
+        )
     return builder.finish()

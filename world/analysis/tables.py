@@ -30,8 +30,9 @@ class _Columns:
     def __init__(self, dtype: list[tuple[str, str]]) -> None:
         self.dtype = dict(dtype)
         self.columns = {name: array(_CODES[code]) for name, code in dtype}
-        self.appends = [column.extend if self.dtype[name] == "2f8" else column.append
-                        for name, column in self.columns.items()]
+        self.appends = [
+            column.extend if self.dtype[name] == "2f8" else column.append for name, column in self.columns.items()
+        ]
 
     def add(self, *values: float | int) -> None:
         for append, value in zip(self.appends, values):
@@ -73,14 +74,14 @@ class _Rows:
 
     def array(self, width: int) -> np.ndarray:
         """(rows, width, *shape): padded with ``fill`` or cut to ``width``."""
-        parts = self.blocks + ([self.current[:self.used]] if self.current is not None else [])
+        parts = self.blocks + ([self.current[: self.used]] if self.current is not None else [])
         self.blocks, self.current = [], None
         have = self.width or 0
         whole = np.concatenate(parts) if parts else np.zeros((0, have, *self.shape), dtype=self.dtype)
         if have == width:
             return whole
         out = np.full((len(whole), width, *self.shape), self.fill, dtype=self.dtype)
-        out[:, :min(have, width)] = whole[:, :width]
+        out[:, : min(have, width)] = whole[:, :width]
         return out
 
 
@@ -131,8 +132,17 @@ class TruthColumns:
         self.alive = _Rows("?", True)  # a robot the sample does not mention counts as alive
 
     def add(self, s: TruthMsg, width: int) -> None:
-        self.scalars.add(s.t, _number(s.cost), _number(s.cost_model), _number(s.lyapunov), _number(s.consensus),
-                         _number(s.bound), _number(s.min_eig_sum), s.missed_ticks, s.converged)
+        self.scalars.add(
+            s.t,
+            _number(s.cost),
+            _number(s.cost_model),
+            _number(s.lyapunov),
+            _number(s.consensus),
+            _number(s.bound),
+            _number(s.min_eig_sum),
+            s.missed_ticks,
+            s.converged,
+        )
         self.positions.add(s.positions, width)
         self.per_robot["centroid_error"].add(s.centroid_error, width)
         self.per_robot["param_error"].add(s.param_error, width)
@@ -144,12 +154,23 @@ class TruthColumns:
     def series(self, n: int) -> TruthSeries:
         a = self.scalars.arrays()
         rows = {name: r.array(n) for name, r in self.per_robot.items()}
-        return TruthSeries(t=a["t"], cost=a["cost"], cost_model=a["cost_model"], lyapunov=a["lyapunov"],
-                           positions=self.positions.array(n), centroid_error=rows["centroid_error"],
-                           consensus=a["consensus"], param_error=rows["param_error"], bound=a["bound"],
-                           min_eig_sum=a["min_eig_sum"], errors={k: rows[k] for k in _ERRORS},
-                           modes=self.modes.array(n).astype(int), alive=self.alive.array(n),
-                           missed_ticks=a["missed_ticks"], converged=a["converged"])
+        return TruthSeries(
+            t=a["t"],
+            cost=a["cost"],
+            cost_model=a["cost_model"],
+            lyapunov=a["lyapunov"],
+            positions=self.positions.array(n),
+            centroid_error=rows["centroid_error"],
+            consensus=a["consensus"],
+            param_error=rows["param_error"],
+            bound=a["bound"],
+            min_eig_sum=a["min_eig_sum"],
+            errors={k: rows[k] for k in _ERRORS},
+            modes=self.modes.array(n).astype(int),
+            alive=self.alive.array(n),
+            missed_ticks=a["missed_ticks"],
+            converged=a["converged"],
+        )
 
 
 @dataclass(frozen=True)
@@ -176,9 +197,21 @@ class StateTable:
 
 
 class StateColumns:
-    DTYPE = [("robot", "i4"), ("tick", "i8"), ("seq", "i8"), ("stamp", "f8"), ("log_time", "i8"),
-             ("publish_time", "i8"), ("mode", "i1"), ("phase", "i1"), ("position", "2f8"), ("centroid", "2f8"),
-             ("lam_max", "f8"), ("lam_min", "f8"), ("beta_norm", "f8")]
+    DTYPE = [
+        ("robot", "i4"),
+        ("tick", "i8"),
+        ("seq", "i8"),
+        ("stamp", "f8"),
+        ("log_time", "i8"),
+        ("publish_time", "i8"),
+        ("mode", "i1"),
+        ("phase", "i1"),
+        ("position", "2f8"),
+        ("centroid", "2f8"),
+        ("lam_max", "f8"),
+        ("lam_min", "f8"),
+        ("beta_norm", "f8"),
+    ]
     PHASE = {name: k for k, name in enumerate(PHASES)}
 
     def __init__(self) -> None:
@@ -186,15 +219,39 @@ class StateColumns:
 
     def add(self, msg: RobotStateMsg, log_time: int, publish_time: int) -> None:
         """A state (or a lean one: the same fields, tuples for arrays)."""
-        self.columns.add(msg.robot, msg.tick, msg.seq, msg.stamp, log_time, publish_time, msg.mode,
-                         self.PHASE[msg.phase], msg.position, msg.centroid, msg.lam_max, msg.lam_min, msg.beta_norm)
+        self.columns.add(
+            msg.robot,
+            msg.tick,
+            msg.seq,
+            msg.stamp,
+            log_time,
+            publish_time,
+            msg.mode,
+            self.PHASE[msg.phase],
+            msg.position,
+            msg.centroid,
+            msg.lam_max,
+            msg.lam_min,
+            msg.beta_norm,
+        )
 
     def table(self) -> StateTable:
         a = self.columns.arrays()
-        return StateTable(robot=a["robot"], tick=a["tick"], seq=a["seq"], stamp=a["stamp"], log_time=a["log_time"],
-                          publish_time=a["publish_time"], mode=a["mode"], phase=a["phase"],
-                          position=a["position"], centroid=a["centroid"], lam_max=a["lam_max"], lam_min=a["lam_min"],
-                          beta_norm=a["beta_norm"])
+        return StateTable(
+            robot=a["robot"],
+            tick=a["tick"],
+            seq=a["seq"],
+            stamp=a["stamp"],
+            log_time=a["log_time"],
+            publish_time=a["publish_time"],
+            mode=a["mode"],
+            phase=a["phase"],
+            position=a["position"],
+            centroid=a["centroid"],
+            lam_max=a["lam_max"],
+            lam_min=a["lam_min"],
+            beta_norm=a["beta_norm"],
+        )
 
 
 @dataclass(frozen=True)
@@ -258,8 +315,17 @@ class FaultColumns:
     """Fault decisions; their kind and reason as small codes until the end."""
 
     def __init__(self) -> None:
-        self.columns = _Columns([("t", "f8"), ("kind", "i1"), ("sender", "i4"), ("receiver", "i4"), ("seq", "i8"),
-                                 ("reason", "i1"), ("copies", "i4")])
+        self.columns = _Columns(
+            [
+                ("t", "f8"),
+                ("kind", "i1"),
+                ("sender", "i4"),
+                ("receiver", "i4"),
+                ("seq", "i8"),
+                ("reason", "i1"),
+                ("copies", "i4"),
+            ]
+        )
         self.kinds: dict[str, int] = {}
         self.reasons: dict[str, int] = {}
 
@@ -272,8 +338,15 @@ class FaultColumns:
 
     def table(self) -> FaultTable:
         a = self.columns.arrays()
-        return FaultTable(t=a["t"], kind=_named(self.kinds, a["kind"]), sender=a["sender"], receiver=a["receiver"],
-                          seq=a["seq"], reason=_named(self.reasons, a["reason"]), copies=a["copies"])
+        return FaultTable(
+            t=a["t"],
+            kind=_named(self.kinds, a["kind"]),
+            sender=a["sender"],
+            receiver=a["receiver"],
+            seq=a["seq"],
+            reason=_named(self.reasons, a["reason"]),
+            copies=a["copies"],
+        )
 
 
 def _named(codes: dict[str, int], values: np.ndarray) -> np.ndarray:
@@ -389,4 +462,3 @@ class NeighbourCheck:
         pending, self.pending = self.pending, []
         for robot, tick, used in pending:
             self._judge(robot, tick, used, observations)
-

@@ -17,10 +17,13 @@ from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
 from world.cli.common import base_dir, load, parse_seeds, scenario_args, warn_at_start, write_out
 from world.cli.experiments import add_bench_parser, add_experiment_parsers
 
-NODES = {"robot": ("agents", "one robot process"), "world": ("world.nodes.world_process", "the world process of a run"),
-         "recorder": ("world.nodes.recorder", "the recorder of a run"),
-         "router": ("world.nodes.router", "the Zenoh router of a host"),
-         "live": ("world.nodes.live", "a run's live Foxglove WebSocket view")}
+NODES = {
+    "robot": ("agents", "one robot process"),
+    "world": ("world.nodes.world_process", "the world process of a run"),
+    "recorder": ("world.nodes.recorder", "the recorder of a run"),
+    "router": ("world.nodes.router", "the Zenoh router of a host"),
+    "live": ("world.nodes.live", "a run's live Foxglove WebSocket view"),
+}
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -33,9 +36,14 @@ def cmd_config(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from world.nodes.launcher import Launcher, print_report
 
-    launcher = Launcher(load(args), logs_dir=Path(args.logs), base_dir=base_dir(args), run_id=args.run_id,
-                        local_robots=tuple(args.robots) if args.robots is not None else None,
-                        live_port=args.live)
+    launcher = Launcher(
+        load(args),
+        logs_dir=Path(args.logs),
+        base_dir=base_dir(args),
+        run_id=args.run_id,
+        local_robots=tuple(args.robots) if args.robots is not None else None,
+        live_port=args.live,
+    )
     report = launcher.run()
     print_report(report)
     return report.exit_code
@@ -70,7 +78,8 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 def cmd_inspect(args: argparse.Namespace) -> int:
     from protocol.wire import dumps
     from world.analysis.runlog import read_run
-    from world.analysis.summary import render, summarize
+    from world.analysis.summary import summarize
+    from world.analysis.summary_text import render
 
     summary = summarize(read_run(args.log, strict=args.strict))
     write_out(dumps(summary.as_json(), indent=1) + "\n" if args.json else render(summary, everything=args.all))
@@ -85,14 +94,17 @@ def cmd_check(args: argparse.Namespace) -> int:
     only = args.only.split(",") if args.only else None
     unknown = sorted(set(only or ()) - set(CHECKS))
     if unknown:
-        print(f"rac: error: --only: expected names among {', '.join(CHECKS)}, got {', '.join(unknown)}",
-              file=sys.stderr)
+        print(
+            f"rac: error: --only: expected names among {', '.join(CHECKS)}, got {', '.join(unknown)}", file=sys.stderr
+        )
         return ExitStatus.USAGE
     run = read_run(args.log, strict=args.strict)
     verdicts = run_checks(run, only=only)
     if args.json:
-        write_out(dumps({"log": str(args.log), "damage": run.damage.describe(),
-                      "verdicts": [v.as_dict() for v in verdicts]}) + "\n")
+        write_out(
+            dumps({"log": str(args.log), "damage": run.damage.describe(), "verdicts": [v.as_dict() for v in verdicts]})
+            + "\n"
+        )
     else:
         lines = [f"{args.log}: {run.damage.describe()}"]
         width = max(len(v.name) for v in verdicts)
@@ -133,11 +145,21 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_args(p)
     p.add_argument("--logs", default="logs", help="where the MCAP log and process logs go (default logs/)")
     p.add_argument("--run-id", help="run id (default: time and a random suffix)")
-    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
-                   help="serve the run live to Foxglove over its WebSocket protocol on 127.0.0.1:PORT (default 8765)")
-    p.add_argument("--robots", type=parse_seeds, metavar="IDS",
-                   help="start only these robots here, e.g. 0-3 (the others run on other hosts and join the router "
-                        "named by network.connect; see docs/deployment.md)")
+    p.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        metavar="PORT",
+        help="serve the run live to Foxglove over its WebSocket protocol on 127.0.0.1:PORT (default 8765)",
+    )
+    p.add_argument(
+        "--robots",
+        type=parse_seeds,
+        metavar="IDS",
+        help="start only these robots here, e.g. 0-3 (the others run on other hosts and join the router "
+        "named by network.connect; see docs/deployment.md)",
+    )
     p.set_defaults(func=cmd_run)
 
     for name, (_module, text) in NODES.items():  # handled before parsing (see main); listed for --help
@@ -145,8 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("lockstep", help="run a scenario in one process, in simulated time")
     scenario_args(p)
-    p.add_argument("--log", metavar="MCAP", help="also write the run's records as a log that rac inspect, check "
-                                                 "and plot read")
+    p.add_argument(
+        "--log", metavar="MCAP", help="also write the run's records as a log that rac inspect, check and plot read"
+    )
     p.set_defaults(func=cmd_lockstep)
 
     add_experiment_parsers(sub)
@@ -155,16 +178,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
     p.add_argument("--json", action="store_true", help="the same summary as JSON")
     p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
-    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
-                                                         "and an observation's samples too): slower")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="decode every field of every record (a robot state's a_hat and an observation's samples too): slower",
+    )
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
     p.add_argument("log", help="a run's MCAP file")
     p.add_argument("--json", action="store_true", help="verdicts as JSON")
     p.add_argument("--only", help="comma-separated checker names")
-    p.add_argument("--strict", action="store_true", help="decode every field of every record (a robot state's a_hat "
-                                                         "and an observation's samples too): slower")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="decode every field of every record (a robot state's a_hat and an observation's samples too): slower",
+    )
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")

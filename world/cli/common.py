@@ -10,8 +10,15 @@ from pathlib import Path
 
 def scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the built-in defaults)")
-    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. -s robots.count=25 (repeatable)")
+    p.add_argument(
+        "-s",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario key, e.g. -s robots.count=25 (repeatable)",
+    )
 
 
 def scheduler(text: str) -> str:
@@ -25,9 +32,13 @@ def scheduler(text: str) -> str:
 
 
 def scheduler_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scheduler", type=scheduler, metavar="tcp://HOST:PORT",
-                   help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
-                        "cluster of N worker processes on this machine, made for the sweep)")
+    p.add_argument(
+        "--scheduler",
+        type=scheduler,
+        metavar="tcp://HOST:PORT",
+        help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
+        "cluster of N worker processes on this machine, made for the sweep)",
+    )
 
 
 def load(args: argparse.Namespace):

@@ -43,8 +43,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
         paths.update(write_estimators(out, scenario, truth, outcomes, estimators))
         print()
         print(estimator_table(truth, outcomes, estimators))
-    print(f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote " +
-          ", ".join(str(p) for p in paths.values()))
+    print(
+        f"\n{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote "
+        + ", ".join(str(p) for p in paths.values())
+    )
     return ExitStatus.OK if all(c.holds for c in found) else ExitStatus.FAILED
 
 
@@ -77,8 +79,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     axes = [parse_axis(text) for text in args.param]
     out = Path(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
     stats: dict[str, int] = {}
-    rows = run_sweep(scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs",
-                     scheduler=args.scheduler, stats=stats)
+    rows = run_sweep(
+        scenario,
+        axes,
+        args.seeds,
+        backend=args.backend,
+        workers=args.workers,
+        logs_dir=out / "runs",
+        scheduler=args.scheduler,
+        stats=stats,
+    )
     result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
     print(result["table"])
     if args.scheduler:
@@ -115,8 +125,15 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
     scenario = load_scenario(None, [*SCALE_SCENARIO, *args.overrides])
     started = time.perf_counter()
     try:
-        rows = run_scale(scenario, robots=robots, seeds=args.seeds or [0, 1], variants=variants, workers=args.workers,
-                         cap_base=args.cap_base, cap_per_robot=args.cap_per_robot)
+        rows = run_scale(
+            scenario,
+            robots=robots,
+            seeds=args.seeds or [0, 1],
+            variants=variants,
+            workers=args.workers,
+            cap_base=args.cap_base,
+            cap_per_robot=args.cap_per_robot,
+        )
     except ValueError as exc:
         print(f"rac: error: --{exc}", file=sys.stderr)
         return ExitStatus.USAGE
@@ -157,18 +174,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.json:
             print(dumps(figures))
         else:
-            print_figures("core: one robot's control step in a full lockstep run (cell, integrals, dead zone, "
-                           "adaptation)", figures)
+            print_figures(
+                "core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)",
+                figures,
+            )
     if args.suite in ("processes", "all"):
         try:
             counts = tuple(int(c) for c in args.robots.split(","))
             speedup = args.speedup if args.speedup == "auto" else float(args.speedup)
         except ValueError:
-            print(f"rac: error: --robots {args.robots!r} / --speedup {args.speedup!r}: expected counts like "
-                  "10,25 and a number or auto", file=sys.stderr)
+            print(
+                f"rac: error: --robots {args.robots!r} / --speedup {args.speedup!r}: expected counts like "
+                "10,25 and a number or auto",
+                file=sys.stderr,
+            )
             return ExitStatus.USAGE
-        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs), speedup=speedup,
-                                   duration=args.duration):
+        for row in bench_processes(scenario, counts, logs_dir=Path(args.logs), speedup=speedup, duration=args.duration):
             if args.json:
                 print(dumps(row))
             else:
@@ -190,22 +211,33 @@ def _bench_large_log(args: argparse.Namespace) -> int:
     tools = tuple(args.tools.split(","))
     unknown = sorted(set(tools) - {"inspect", "check", "plot"})
     if unknown:
-        print(f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}",
-              file=sys.stderr)
+        print(
+            f"rac: error: --tools: expected names among inspect, check, plot, got {', '.join(unknown)}", file=sys.stderr
+        )
         return ExitStatus.USAGE
-    figures = bench_large_log(load(args), gb=args.gb, log=log, keep=args.keep, real_s=args.real_s,
-                              window_s=args.window_s, tools=tools,
-                              progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True))
+    figures = bench_large_log(
+        load(args),
+        gb=args.gb,
+        log=log,
+        keep=args.keep,
+        real_s=args.real_s,
+        window_s=args.window_s,
+        tools=tools,
+        progress=lambda text: print(f"generating {log}: {text}", file=sys.stderr, flush=True),
+    )
     write_out(dumps(figures, indent=1) + "\n")
     return ExitStatus.OK
 
 
 def add_bench_parser(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("suite", choices=("core", "processes", "inspect", "links", "large-log", "all"),
-                   help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
-                        "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
-                        "check and plot on it)")
+    p.add_argument(
+        "suite",
+        choices=("core", "processes", "inspect", "links", "large-log", "all"),
+        help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
+        "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
+        "check and plot on it)",
+    )
     scenario_args(p)
     p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
     p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
@@ -215,13 +247,25 @@ def add_bench_parser(sub) -> None:
     p.add_argument("--link", choices=("tcp", "udp"), default="tcp", help="links: the routers' link protocol")
     p.add_argument("--logs", default="logs", help="where the benchmark runs' logs go")
     p.add_argument("--gb", type=float, default=1.0, help="large-log: the log's size in GB (default 1)")
-    p.add_argument("--log", metavar="MCAP", help="large-log: the log to measure, generated there if it does not exist "
-                                               "(default: rac-large-log-<gb>gb.mcap in the temporary folder)")
+    p.add_argument(
+        "--log",
+        metavar="MCAP",
+        help="large-log: the log to measure, generated there if it does not exist "
+        "(default: rac-large-log-<gb>gb.mcap in the temporary folder)",
+    )
     p.add_argument("--keep", action="store_true", help="large-log: keep a log it generated (default: deleted)")
-    p.add_argument("--real-s", type=float, help="large-log: simulated seconds of the real lockstep run before the "
-                                                "steady state is continued (default: the scenario's run.duration)")
-    p.add_argument("--window-s", type=float, default=10.0, help="large-log: seconds of the real run's end repeated "
-                                                                "to continue it (default 10)")
+    p.add_argument(
+        "--real-s",
+        type=float,
+        help="large-log: simulated seconds of the real lockstep run before the "
+        "steady state is continued (default: the scenario's run.duration)",
+    )
+    p.add_argument(
+        "--window-s",
+        type=float,
+        default=10.0,
+        help="large-log: seconds of the real run's end repeated to continue it (default 10)",
+    )
     p.add_argument("--tools", default="inspect,check,plot", help="large-log: which tools to measure")
     p.set_defaults(func=cmd_bench)
 
@@ -232,44 +276,74 @@ def add_experiment_parsers(sub) -> None:
     p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
-    p.add_argument("--estimators", metavar="LIST",
-                   help="also run the robust algorithm with these estimator.dead_zone variants, e.g. "
-                        "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)")
+    p.add_argument(
+        "--estimators",
+        metavar="LIST",
+        help="also run the robust algorithm with these estimator.dead_zone variants, e.g. "
+        "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)",
+    )
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("basis", help="how well each basis size fits the field, and what per_side = auto picks")
     scenario_args(p)
-    p.add_argument("--sizes", type=_parse_sizes, default=list(range(5, 41, 5)),
-                   help="centres per side to fit (default 5,10,...,40; e.g. 5-40 for every one)")
+    p.add_argument(
+        "--sizes",
+        type=_parse_sizes,
+        default=list(range(5, 41, 5)),
+        help="centres per side to fit (default 5,10,...,40; e.g. 5-40 for every one)",
+    )
     p.add_argument("--out", help="output folder for basis.md and basis.png (default: logs/basis-<time>)")
     p.set_defaults(func=cmd_basis)
 
     p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
     scenario_args(p)
-    p.add_argument("--param", action="append", default=[], metavar="KEY=V1,V2,...",
-                   help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)",
+    )
     p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4])
     p.add_argument("--backend", choices=("lockstep", "processes"), default="lockstep")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="parallel lockstep runs; at most this many process runs at once, as the cores allow")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="parallel lockstep runs; at most this many process runs at once, as the cores allow",
+    )
     scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("study", help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
-                                     "or scale (how the algorithm's times grow with n)")
-    p.add_argument("form", nargs="?", choices=("faults", "scale"), default="faults",
-                   help="which study (default faults)")
+    p = sub.add_parser(
+        "study",
+        help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
+        "or scale (how the algorithm's times grow with n)",
+    )
+    p.add_argument(
+        "form", nargs="?", choices=("faults", "scale"), default="faults", help="which study (default faults)"
+    )
     p.add_argument("--seeds", type=parse_seeds, default=None, help="default 0-11 (faults), 0,1 (scale)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/study-<time> or logs/scale-<time>)")
     p.add_argument("--robots", default="10,25,50,100", help="scale: team sizes n")
-    p.add_argument("--variants", default="default,perimeter,zeta",
-                   help="scale: default (the paper), perimeter (the remedy: consensus weights l_ij / sum_k l_ik), "
-                        "zeta (the paper's gain zeta sqrt(n / 10))")
+    p.add_argument(
+        "--variants",
+        default="default,perimeter,zeta",
+        help="scale: default (the paper), perimeter (the remedy: consensus weights l_ij / sum_k l_ik), "
+        "zeta (the paper's gain zeta sqrt(n / 10))",
+    )
     p.add_argument("--cap-base", type=float, default=60.0, help="scale: each run's time limit is this ...")
     p.add_argument("--cap-per-robot", type=float, default=6.0, help="scale: ... plus this times n (simulated s)")
-    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="scale: override a key of the study's scenario (repeatable)")
+    p.add_argument(
+        "-s",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scale: override a key of the study's scenario (repeatable)",
+    )
     p.set_defaults(func=cmd_study)

@@ -19,8 +19,9 @@ from world.sim.fields import Field, build_field
 DEFAULT_SIZES = tuple(range(5, 41, 5))
 
 
-def basis_table(scenario: Scenario, sizes: list[int], *, base_dir: Path | None = None
-                ) -> tuple[Field, float, list[SizeFit]]:
+def basis_table(
+    scenario: Scenario, sizes: list[int], *, base_dir: Path | None = None
+) -> tuple[Field, float, list[SizeFit]]:
     """(the field, phi's range over Q, one fit per size)."""
     field = build_field(scenario.field, make_region(scenario.region.vertices), base_dir=base_dir)
     spread = field_range(field, make_region(scenario.region.vertices))
@@ -30,21 +31,30 @@ def basis_table(scenario: Scenario, sizes: list[int], *, base_dir: Path | None =
 def render_table(fits: list[SizeFit], spread: float, scenario: Scenario) -> str:
     """Markdown: one row per size."""
     target = scenario.basis.auto_target
-    lines = ["| per side | m | phi_eps_max | / phi's range | LP objective | L2 of the LP reconstruction | "
-             "control step (ms) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| per side | m | phi_eps_max | / phi's range | LP objective | L2 of the LP reconstruction | "
+        "control step (ms) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for f in fits:
         flag = "" if f.phi_eps_max <= target * spread else " (over target)"
-        lines.append(f"| {f.per_side} | {f.m} | {f.phi_eps_max:.4f} | {f.phi_eps_max / spread:.1%}{flag} | "
-                     f"{f.eps_lp:.4f} | {f.l2:.4f} | {1e3 * f.step_s:.2f} |")
+        lines.append(
+            f"| {f.per_side} | {f.m} | {f.phi_eps_max:.4f} | {f.phi_eps_max / spread:.1%}{flag} | "
+            f"{f.eps_lp:.4f} | {f.l2:.4f} | {1e3 * f.step_s:.2f} |"
+        )
     lines.append("")
-    lines.append(f"phi's range over Q: {spread:.4f}. Target for basis.per_side = auto: phi_eps_max at most "
-                 f"{target:.0%} of it ({target * spread:.4f}), control step at most "
-                 f"{1e3 * scenario.basis.auto_step_budget:.2f} ms. Runs warn above {WARN_FRACTION:.0%}.")
+    lines.append(
+        f"phi's range over Q: {spread:.4f}. Target for basis.per_side = auto: phi_eps_max at most "
+        f"{target:.0%} of it ({target * spread:.4f}), control step at most "
+        f"{1e3 * scenario.basis.auto_step_budget:.2f} ms. Runs warn above {WARN_FRACTION:.0%}."
+    )
     coarse = [f for f in fits if f.phi_eps_max > f.eps_lp * 1.1]
     if coarse:
-        lines.append(f"At {', '.join(str(f.per_side) for f in coarse)} per side the verified phi_eps_max exceeds "
-                     f"the LP's own by over 10%: truth.lp_resolution = {scenario.truth.lp_resolution} is coarse "
-                     "for that basis (a finer LP grid fits better and takes longer).")
+        lines.append(
+            f"At {', '.join(str(f.per_side) for f in coarse)} per side the verified phi_eps_max exceeds "
+            f"the LP's own by over 10%: truth.lp_resolution = {scenario.truth.lp_resolution} is coarse "
+            "for that basis (a finer LP grid fits better and takes longer)."
+        )
     return "\n".join(lines)
 
 
@@ -80,5 +90,11 @@ def run_basis(scenario: Scenario, sizes: list[int], out: Path, *, base_dir: Path
     table = render_table(fits, spread, scenario)
     out.mkdir(parents=True, exist_ok=True)
     (out / "basis.md").write_text(table + f"\n\nbasis.per_side = auto picks {why}\n")
-    return {"table": table, "auto": per_side, "why": why, "fits": fits,
-            "figure": plot_fits(out / "basis.png", fits, spread, scenario), "markdown": out / "basis.md"}
+    return {
+        "table": table,
+        "auto": per_side,
+        "why": why,
+        "fits": fits,
+        "figure": plot_fits(out / "basis.png", fits, spread, scenario),
+        "markdown": out / "basis.md",
+    }

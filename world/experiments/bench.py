@@ -70,9 +70,15 @@ def bench_core(scenario: Scenario) -> dict[str, float]:
     }
 
 
-def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50, 100), *, logs_dir: Path,
-                    speedup: float | str = "auto", duration: float | None = None,
-                    fidelity_for: tuple[int, ...] = (10,)) -> list[dict]:
+def bench_processes(
+    scenario: Scenario,
+    counts: tuple[int, ...] = (10, 25, 50, 100),
+    *,
+    logs_dir: Path,
+    speedup: float | str = "auto",
+    duration: float | None = None,
+    fidelity_for: tuple[int, ...] = (10,),
+) -> list[dict]:
     """The scenario as real processes at several team sizes: the issue-13 figures per size (speed-up,
     outcome, simulated and wall s, robot CPU per tick against the median control step measured in the
     same run, missed ticks, memory, startup), and for the sizes in ``fidelity_for`` the final true cost
@@ -92,19 +98,27 @@ def bench_processes(scenario: Scenario, counts: tuple[int, ...] = (10, 25, 50, 1
         robots = [u for name, u in report.usage.items() if name.startswith("robot")]
         costs = runtime_costs(read_run(report.log_path)) if report.log_path is not None else None
         row = {
-            "robots": n, "speedup": report.speedup, "outcome": report.outcome, "sim_s": report.simulated_s,
+            "robots": n,
+            "speedup": report.speedup,
+            "outcome": report.outcome,
+            "sim_s": report.simulated_s,
             "wall_s": report.wall_s,
             "robot_cpu_per_tick_ms": costs and costs["robot_cpu_per_tick_ms"],
-            "control_step_ms": costs and costs["control_step_ms"], "ratio": costs and costs["ratio"],
+            "control_step_ms": costs and costs["control_step_ms"],
+            "ratio": costs and costs["ratio"],
             "missed_tick_fraction": w.missed_ticks / w.ticks if w is not None and w.ticks else None,
             "rss_mb_per_robot": statistics.fmean(u.rss_mb for u in robots) if robots else None,
             "startup_s": report.startup_s,
-            "robots_reporting": costs and costs["robots_reporting"], "step_share": costs and costs["step_share"],
+            "robots_reporting": costs and costs["robots_reporting"],
+            "step_share": costs and costs["step_share"],
             "world_cpu_s": report.usage["world"].cpu_s if "world" in report.usage else None,
             "recorder_cpu_s": report.usage["recorder"].cpu_s if "recorder" in report.usage else None,
             "router_cpu_s": report.usage["router"].cpu_s if "router" in report.usage else None,
-            "messages": r.messages if r else None, "sequence_gaps": r.sequences.total_gaps if r else None,
-            "cost_ratio": w.cost_ratio if w else None, "log": str(report.log_path), "log_problem": report.log_problem,
+            "messages": r.messages if r else None,
+            "sequence_gaps": r.sequences.total_gaps if r else None,
+            "cost_ratio": w.cost_ratio if w else None,
+            "log": str(report.log_path),
+            "log_problem": report.log_problem,
         }
         if n in fidelity_for and w is not None and w.cost is not None:
             lock = run_lockstep(s, compute_truth(s))
@@ -117,7 +131,8 @@ def bench_inspect(path: str | Path) -> dict[str, Any]:
     """How long ``rac inspect`` takes on one log, and its peak memory: reading, summarising (with the
     checkers), rendering."""
     from world.analysis.runlog import read_run
-    from world.analysis.summary import checkers_section, render, summarize
+    from world.analysis.summary import checkers_section, summarize
+    from world.analysis.summary_text import render
 
     started = time.perf_counter()
     run = read_run(path)
@@ -132,11 +147,21 @@ def bench_inspect(path: str | Path) -> dict[str, Any]:
     render(summary)
     render_s = time.perf_counter() - t
     total = time.perf_counter() - started
-    return {"path": str(path), "file_bytes": run.file_bytes, "file_mb": run.file_bytes / 1e6,
-            "messages": run.records, "robots": run.n, "chunks": run.damage.chunks_read,
-            "inspect_s": total, "s_per_gb": total / (run.file_bytes / 1e9) if run.file_bytes else None,
-            "read_s": read_s, "summary_s": summary_s, "checkers_s": checks_s, "render_s": render_s,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "path": str(path),
+        "file_bytes": run.file_bytes,
+        "file_mb": run.file_bytes / 1e6,
+        "messages": run.records,
+        "robots": run.n,
+        "chunks": run.damage.chunks_read,
+        "inspect_s": total,
+        "s_per_gb": total / (run.file_bytes / 1e9) if run.file_bytes else None,
+        "read_s": read_s,
+        "summary_s": summary_s,
+        "checkers_s": checks_s,
+        "render_s": render_s,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 # ----------------------------------------------------------------------------- the log tools on a large log
@@ -161,8 +186,9 @@ print(json.dumps({"wall_s": time.perf_counter() - started, "cpu_s": usage.ru_uti
 def measure(args: list[str]) -> dict[str, Any]:
     """One command in a process of its own: wall and CPU seconds, peak RSS and exit status."""
     with tempfile.TemporaryFile() as err:
-        done = subprocess.run([sys.executable, "-I", "-c", _MEASURE, *args], stdout=subprocess.PIPE, stderr=err,
-                              check=True)
+        done = subprocess.run(
+            [sys.executable, "-I", "-c", _MEASURE, *args], stdout=subprocess.PIPE, stderr=err, check=True
+        )
         err.seek(0)
         tail = err.read()[-400:].decode("utf-8", errors="replace").strip()
     row = json.loads(done.stdout)
@@ -175,10 +201,12 @@ def tool_commands(log: Path, plots: Path) -> dict[str, list[str]]:
     """The commands measured: the bare pass of the reader (the reference), then each log tool (with -P: the
     installed code, not a ``world`` folder that happens to be in the current directory)."""
     python = [sys.executable, "-P"]
-    return {"bare_read": [*python, "-c", BARE_READ, str(log)],
-            "inspect": [*python, "-m", "world.cli", "inspect", str(log)],
-            "check": [*python, "-m", "world.cli", "check", str(log)],
-            "plot": [*python, "-m", "world.cli", "plot", str(log), "--out", str(plots)]}
+    return {
+        "bare_read": [*python, "-c", BARE_READ, str(log)],
+        "inspect": [*python, "-m", "world.cli", "inspect", str(log)],
+        "check": [*python, "-m", "world.cli", "check", str(log)],
+        "plot": [*python, "-m", "world.cli", "plot", str(log), "--out", str(plots)],
+    }
 
 
 def _with_rates(row: dict[str, Any], gb: float, bare: dict[str, Any] | None) -> dict[str, Any]:
@@ -191,7 +219,7 @@ def _with_rates(row: dict[str, Any], gb: float, bare: dict[str, Any] | None) -> 
 def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", "plot")) -> dict[str, Any]:
     """Each log tool on ``log`` in its own process, with the reader's bare pass as the reference measured in
     the same run (the machine is shared: ratios to it say more than seconds)."""
-    from protocol.reading import finished_summary
+    from protocol.log_end import finished_summary
 
     size = log.stat().st_size
     gb = size / 1e9
@@ -199,8 +227,14 @@ def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", 
     messages = None
     if recorder is not None and "summary" in recorder:
         messages = json.loads(recorder["summary"]).get("messages")
-    out: dict[str, Any] = {"log": str(log), "file_bytes": size, "file_gb": gb, "messages": messages,
-                           "cpus": os.cpu_count(), "load_before": list(os.getloadavg())}
+    out: dict[str, Any] = {
+        "log": str(log),
+        "file_bytes": size,
+        "file_gb": gb,
+        "messages": messages,
+        "cpus": os.cpu_count(),
+        "load_before": list(os.getloadavg()),
+    }
     with tempfile.TemporaryDirectory(prefix="rac-bench-plots-") as plots:
         commands = tool_commands(log, Path(plots))
         bare = _with_rates(measure(commands["bare_read"]), gb, None)
@@ -209,15 +243,30 @@ def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", 
             out[name] = _with_rates(measure(commands[name]), gb, bare)
     out["load_after"] = list(os.getloadavg())
     out["goal"] = {"peak_rss_mb": GOAL_RSS_MB, "s_per_gb": GOAL_S_PER_GB, "min_file_gb": 1.0}
-    out["meets_goal"] = {name: bool(gb >= 1.0 and out[name]["peak_rss_mb"] <= GOAL_RSS_MB
-                                    and out[name]["s_per_gb"] <= GOAL_S_PER_GB and out[name]["exit"] in (0, 1, 2))
-                         for name in tools if name in ("inspect", "check")}
+    out["meets_goal"] = {
+        name: bool(
+            gb >= 1.0
+            and out[name]["peak_rss_mb"] <= GOAL_RSS_MB
+            and out[name]["s_per_gb"] <= GOAL_S_PER_GB
+            and out[name]["exit"] in (0, 1, 2)
+        )
+        for name in tools
+        if name in ("inspect", "check")
+    }
     return out
 
 
-def bench_large_log(scenario: Scenario, *, gb: float, log: Path, keep: bool, real_s: float | None = None,
-                    window_s: float = 10.0, tools: tuple[str, ...] = ("inspect", "check", "plot"),
-                    progress=None) -> dict[str, Any]:
+def bench_large_log(
+    scenario: Scenario,
+    *,
+    gb: float,
+    log: Path,
+    keep: bool,
+    real_s: float | None = None,
+    window_s: float = 10.0,
+    tools: tuple[str, ...] = ("inspect", "check", "plot"),
+    progress=None,
+) -> dict[str, Any]:
     """``rac bench large-log``: a log of ``gb`` GB at ``log`` (generated unless it exists: see
     ``world.experiments.large_log``), then the log tools on it. The log is deleted after unless ``keep``
     or it was there before."""
@@ -227,8 +276,9 @@ def bench_large_log(scenario: Scenario, *, gb: float, log: Path, keep: bool, rea
     existed = log.exists()
     if not existed:
         started = time.process_time()
-        generated = write_large_log(scenario, log, target_bytes=int(gb * 1e9), real_s=real_s, window_s=window_s,
-                                    progress=progress)
+        generated = write_large_log(
+            scenario, log, target_bytes=int(gb * 1e9), real_s=real_s, window_s=window_s, progress=progress
+        )
         generated["generate_cpu_s"] = time.process_time() - started
         generated["generate_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     try:

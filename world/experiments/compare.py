@@ -84,15 +84,29 @@ def run_one(table: dict, algorithm: str, seed: int, variant: str = "") -> RunOut
     if algorithm == "clairvoyant":  # it knows phi and learns nothing: its estimate's figures mean nothing
         for key in ("l2", "linf", "l2_over_optimal", "max_param_error", "consensus", "bound"):
             metrics[key] = math.nan
-    return RunOutcome(algorithm=algorithm, seed=seed, metrics=metrics, a_hat=result.final_states[0].a_hat,
-                      trajectory=result.trajectory, toured=[int(i) for i in np.flatnonzero(counts)],
-                      tour_counts=counts.tolist(), variant=variant, eigenvalues=spectrum.eigenvalues,
-                      final_eigenvalues=spectrum.final())
+    return RunOutcome(
+        algorithm=algorithm,
+        seed=seed,
+        metrics=metrics,
+        a_hat=result.final_states[0].a_hat,
+        trajectory=result.trajectory,
+        toured=[int(i) for i in np.flatnonzero(counts)],
+        tour_counts=counts.tolist(),
+        variant=variant,
+        eigenvalues=spectrum.eigenvalues,
+        final_eigenvalues=spectrum.final(),
+    )
 
 
-def run_comparison(scenario: Scenario, seeds: list[int], *, workers: int = 2,
-                   algorithms: tuple[str, ...] = ALGORITHMS, estimators: tuple[str, ...] = (),
-                   truth: Truth | None = None) -> tuple[Truth, list[RunOutcome]]:
+def run_comparison(
+    scenario: Scenario,
+    seeds: list[int],
+    *,
+    workers: int = 2,
+    algorithms: tuple[str, ...] = ALGORITHMS,
+    estimators: tuple[str, ...] = (),
+    truth: Truth | None = None,
+) -> tuple[Truth, list[RunOutcome]]:
     """The paper's runs (algorithms x seeds) and, for each of ``estimators`` (estimator.dead_zone values), the
     robust algorithm with that dead zone (``RunOutcome.variant`` set). The scenario's own dead zone reuses
     the robust runs: the same scenario gives the same run."""
@@ -145,40 +159,66 @@ def claims(truth: Truth, outcomes: list[RunOutcome]) -> list[Claim]:
     if robust:
         toured = [o.metrics["centres_toured"] / o.metrics["centres_total"] for o in robust]
         twice = max(o.metrics["centres_toured_twice"] for o in robust)
-        out.append(Claim("every basis centre lies in some robust robot's tour",
-                         f"{min(toured):.0%} of centres toured in the worst seed, "
-                         f"{'each exactly once' if twice == 0 else f'up to {twice:.0f} in two tours'}",
-                         min(toured) == 1.0))
+        out.append(
+            Claim(
+                "every basis centre lies in some robust robot's tour",
+                f"{min(toured):.0%} of centres toured in the worst seed, "
+                f"{'each exactly once' if twice == 0 else f'up to {twice:.0f} in two tours'}",
+                min(toured) == 1.0,
+            )
+        )
         ratio = [o.metrics["l2"] / truth.optimal.l2 for o in robust]
-        out.append(Claim("robust L2(phi_hat - phi) <= 2x the optimal reconstruction's",
-                         f"{_mean(ratio):.2f}x on average, {max(ratio):.2f}x worst (goal 1.5x)", max(ratio) <= 2.0))
+        out.append(
+            Claim(
+                "robust L2(phi_hat - phi) <= 2x the optimal reconstruction's",
+                f"{_mean(ratio):.2f}x on average, {max(ratio):.2f}x worst (goal 1.5x)",
+                max(ratio) <= 2.0,
+            )
+        )
         pe = max(o.metrics["max_centroid_error"] for o in robust)
         cs = max(o.metrics["consensus"] for o in robust)
-        out.append(Claim("final robust max |p_i - C_hat_i| <= 0.01 and consensus spread <= 0.01",
-                         f"{pe:.4f} and {cs:.4f} worst", pe <= 0.01 and cs <= 0.01))
+        out.append(
+            Claim(
+                "final robust max |p_i - C_hat_i| <= 0.01 and consensus spread <= 0.01",
+                f"{pe:.4f} and {cs:.4f} worst",
+                pe <= 0.01 and cs <= 0.01,
+            )
+        )
         cost = [o.metrics["cost_ratio"] for o in robust]
         clair = [o.metrics["cost_ratio"] for o in by["clairvoyant"]]
-        out.append(Claim("robust final true cost / k-means optimum <= 1.06 on average",
-                         f"{_mean(cost):.3f} +- {_sd(cost):.3f} (clairvoyant {_mean(clair):.3f})", _mean(cost) <= 1.06))
+        out.append(
+            Claim(
+                "robust final true cost / k-means optimum <= 1.06 on average",
+                f"{_mean(cost):.3f} +- {_sd(cost):.3f} (clairvoyant {_mean(clair):.3f})",
+                _mean(cost) <= 1.06,
+            )
+        )
     if robust and standard:
         ratio = _mean([o.metrics["l2"] for o in standard]) / _mean([o.metrics["l2"] for o in robust])
-        out.append(Claim("the standard algorithm stays local: its L2 >= 4x the robust one's",
-                         f"{ratio:.1f}x", ratio >= 4.0))
+        out.append(
+            Claim("the standard algorithm stays local: its L2 >= 4x the robust one's", f"{ratio:.1f}x", ratio >= 4.0)
+        )
     return out
 
 
 def metrics_table(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | None = None) -> str:
     """Markdown: mean +- sd over seeds per algorithm, and bound (17) beside the true error."""
     outcomes = paper_runs(outcomes)
-    rows = [("cost / k-means optimum", "cost_ratio", 3), ("L2(phi_hat - phi)", "l2", 4),
-            ("L2 / optimal reconstruction's", "l2_over_optimal", 2), ("Linf(phi_hat - phi)", "linf", 3),
-            ("max abs(p_i - C_hat_i)", "max_centroid_error", 4), ("consensus spread", "consensus", 4),
-            ("max abs(a_hat_i - a)", "max_param_error", 3), ("bound (17)", "bound", 2),
-            ("converged at (s)", "end_time", 1), ("centres toured", "centres_toured", 0)]
+    rows = [
+        ("cost / k-means optimum", "cost_ratio", 3),
+        ("L2(phi_hat - phi)", "l2", 4),
+        ("L2 / optimal reconstruction's", "l2_over_optimal", 2),
+        ("Linf(phi_hat - phi)", "linf", 3),
+        ("max abs(p_i - C_hat_i)", "max_centroid_error", 4),
+        ("consensus spread", "consensus", 4),
+        ("max abs(a_hat_i - a)", "max_param_error", 3),
+        ("bound (17)", "bound", 2),
+        ("converged at (s)", "end_time", 1),
+        ("centres toured", "centres_toured", 0),
+    ]
     present = [a for a in ALGORITHMS if any(o.algorithm == a for o in outcomes)]
     seeds = sorted({o.seed for o in outcomes})
-    lines = [f"| seeds {seeds[0]}-{seeds[-1]} | " + " | ".join(present) + " |",
-             "|---|" + "---|" * len(present)]
+    lines = [f"| seeds {seeds[0]}-{seeds[-1]} | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
     for label, key, digits in rows:
         cells = []
         for a in present:
@@ -186,8 +226,10 @@ def metrics_table(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario |
             cells.append("-" if not vals else f"{_mean(vals):.{digits}f} +- {_sd(vals):.{digits}f}")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append(f"Optimal reconstruction (LP, eq 5): phi_eps_max = {truth.optimal.phi_eps_max:.4f}, "
-                 f"L2 = {truth.optimal.l2:.4f}. Weighted k-means optimum (50 restarts): H = {truth.kmeans_cost:.6f}.")
+    lines.append(
+        f"Optimal reconstruction (LP, eq 5): phi_eps_max = {truth.optimal.phi_eps_max:.4f}, "
+        f"L2 = {truth.optimal.l2:.4f}. Weighted k-means optimum (50 restarts): H = {truth.kmeans_cost:.6f}."
+    )
     lines += bound_lines(truth, outcomes, scenario)
     return "\n".join(lines)
 
@@ -199,8 +241,11 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
         return []
     bound = _mean([o.metrics["bound"] for o in robust])
     error = _mean([o.metrics["max_param_error"] for o in robust])
-    out = ["", f"Bound (17), robust runs: {bound:.3g} against a true max |a_hat_i - a| of {error:.3g} "
-               f"({bound / error:.0f}x the true error)."]
+    out = [
+        "",
+        f"Bound (17), robust runs: {bound:.3g} against a true max |a_hat_i - a| of {error:.3g} "
+        f"({bound / error:.0f}x the true error).",
+    ]
     if scenario is not None:
         e = scenario.estimator
         verdict = bound_verdict(bound, largest_param_error(truth.optimal.a, a_min=e.a_min, a_max=e.a_max))
@@ -208,12 +253,15 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
     eig = [o.final_eigenvalues for o in robust if o.final_eigenvalues is not None]
     if eig:
         low, high = _mean([float(v[0]) for v in eig]), _mean([float(v[-1]) for v in eig])
-        numerator = _mean([o.metrics["bound"] * float(o.final_eigenvalues[0]) for o in robust
-                           if o.final_eigenvalues is not None])
-        out[-1] += (f" At the end the eigenvalues of sum_i Lambda_i run from {low:.3g} to {high:.3g} "
-                    f"(fig_bound_eigenvalues.png): the bound divides by the smallest, and its numerator, "
-                    f"sum_j 2 |Lambda_j^1/2| (|Lambda_j^-1/2 beta_j| phi_eps_max + |Lambda_j^-1/2 Lambda_0| a_max) = "
-                    f"{numerator:.3g}, adds up every robot's worst case along its whole path.")
+        numerator = _mean(
+            [o.metrics["bound"] * float(o.final_eigenvalues[0]) for o in robust if o.final_eigenvalues is not None]
+        )
+        out[-1] += (
+            f" At the end the eigenvalues of sum_i Lambda_i run from {low:.3g} to {high:.3g} "
+            f"(fig_bound_eigenvalues.png): the bound divides by the smallest, and its numerator, "
+            f"sum_j 2 |Lambda_j^1/2| (|Lambda_j^-1/2 beta_j| phi_eps_max + |Lambda_j^-1/2 Lambda_0| a_max) = "
+            f"{numerator:.3g}, adds up every robot's worst case along its whole path."
+        )
     return out
 
 
@@ -236,8 +284,9 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
             _, cells = voronoi_graph(g.region, o.trajectory[-1])
             traj_panels.append((f"{label}, seed {o.seed}", o.trajectory, cells))
     if traj_panels:
-        paths["fig4"] = figures.trajectory_panels(out_dir / "fig4_trajectories.png", traj_panels, g.region,
-                                                  centres=g.basis.centres)
+        paths["fig4"] = figures.trajectory_panels(
+            out_dir / "fig4_trajectories.png", traj_panels, g.region, centres=g.basis.centres
+        )
     spectra = []
     for o in (first["robust"], first["standard"]):
         if o is not None and o.algorithm == "robust" and o.eigenvalues is not None:
@@ -257,11 +306,21 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
         writer.writerow(["algorithm", "seed", *keys])
         for o in outcomes:
             writer.writerow([o.algorithm, o.seed, *(o.metrics[k] for k in keys)])
-    (out_dir / "metrics.json").write_text(dumps({
-        "scenario": scenario_to_dict(scenario),
-        "optimal": {"phi_eps_max": truth.optimal.phi_eps_max, "eps_lp": truth.optimal.eps_lp,
-                    "l2": truth.optimal.l2, "kmeans_cost": truth.kmeans_cost},
-        "runs": [{"algorithm": o.algorithm, "seed": o.seed, "metrics": o.metrics} for o in outcomes],
-        "claims": [c.__dict__ for c in found]}, indent=1))
+    (out_dir / "metrics.json").write_text(
+        dumps(
+            {
+                "scenario": scenario_to_dict(scenario),
+                "optimal": {
+                    "phi_eps_max": truth.optimal.phi_eps_max,
+                    "eps_lp": truth.optimal.eps_lp,
+                    "l2": truth.optimal.l2,
+                    "kmeans_cost": truth.kmeans_cost,
+                },
+                "runs": [{"algorithm": o.algorithm, "seed": o.seed, "metrics": o.metrics} for o in outcomes],
+                "claims": [c.__dict__ for c in found],
+            },
+            indent=1,
+        )
+    )
     paths.update(table=out_dir / "metrics.md", csv=out_dir / "metrics.csv", json=out_dir / "metrics.json")
     return paths

@@ -41,8 +41,9 @@ def dask_client(address: str, *, timeout: float = CONNECT_TIMEOUT_S) -> Iterator
     try:
         if address.startswith("local"):
             workers = int(address[6:]) if ":" in address else max(1, os.cpu_count() or 1)
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, host="127.0.0.1",
-                                   dashboard_address=None, processes=True)
+            cluster = LocalCluster(
+                n_workers=workers, threads_per_worker=1, host="127.0.0.1", dashboard_address=None, processes=True
+            )
             address = cluster.scheduler_address
         try:
             client = Client(address, timeout=timeout)
@@ -65,8 +66,9 @@ def _suspicious(dask_scheduler: Any, keys: list[str]) -> dict[str, int]:
     return out
 
 
-def run_on_dask(client: Any, func: Callable[..., dict], jobs: list[tuple], *,
-                on_row: Callable[[dict], None]) -> tuple[list[dict], int]:
+def run_on_dask(
+    client: Any, func: Callable[..., dict], jobs: list[tuple], *, on_row: Callable[[dict], None]
+) -> tuple[list[dict], int]:
     """``func(*job)`` for every job as one task each; ``on_row`` sees each row as it arrives. Returns the
     rows (in completion order) and how many times a point was run again after its worker died."""
     from distributed import as_completed

@@ -67,8 +67,12 @@ class Hosts:
 
     def netem(self, k: int, spec: list[str]) -> None:
         """``tc netem`` on host k's outgoing link, e.g. ["loss", "10%", "delay", "5ms"]."""
-        proc = subprocess.run(["ip", "netns", "exec", self.names[k], "tc", "qdisc", "replace", "dev", "eth0", "root",
-                               "netem", *spec], capture_output=True, text=True, timeout=30)
+        proc = subprocess.run(
+            ["ip", "netns", "exec", self.names[k], "tc", "qdisc", "replace", "dev", "eth0", "root", "netem", *spec],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         if proc.returncode != 0:
             raise OSError(f"tc netem {' '.join(spec)} on {self.names[k]}: {proc.stderr.strip()}")
 

@@ -116,8 +116,13 @@ def shifted(window: Window, topic: str, record: Any, k: int) -> Any:
         last = window.last_truth or record
         return replace(last, t=record.t + dt_s, tick=record.tick + dticks)
     if isinstance(record, FaultBatch):
-        return replace(record, decisions=tuple(
-            replace(d, t=d.t + dt_s, seq=d.seq + _shift_seq_of(window, d.kind, d.sender, k)) for d in record.decisions))
+        return replace(
+            record,
+            decisions=tuple(
+                replace(d, t=d.t + dt_s, seq=d.seq + _shift_seq_of(window, d.kind, d.sender, k))
+                for d in record.decisions
+            ),
+        )
     seq = record.seq + k * window.seq_step(topic)
     if isinstance(record, Observation):
         return replace(record, seq=seq, stamp=record.stamp + dt_s, tick=record.tick + dticks)
@@ -133,8 +138,11 @@ def _whole(value: float, unit: float) -> bool:
 
 def check_continuable(s: Scenario, real_s: float, window_s: float) -> None:
     """Raise ConfigError unless the last ``window_s`` of a ``real_s`` run can be repeated faithfully."""
-    for unit, what in ((s.run.dt, "run.dt"), (s.control.tdma_period, "control.tdma_period"),
-                       (s.truth.metrics_interval, "truth.metrics_interval")):
+    for unit, what in (
+        (s.run.dt, "run.dt"),
+        (s.control.tdma_period, "control.tdma_period"),
+        (s.truth.metrics_interval, "truth.metrics_interval"),
+    ):
         if not _whole(window_s, unit):
             raise ConfigError("the window", f"a whole number of {what} ({unit:g} s)", window_s)
     if not 0 < window_s <= real_s / 2:
@@ -154,8 +162,13 @@ def _write_copy(writer: RunLogWriter, window: Window, k: int) -> None:
         new = shifted(window, topic, record, k)
         own_clock = isinstance(record, (RobotStateMsg, CommandMsg, FloodMsg))
         moved = int(round((new.stamp - record.stamp) * 1e9)) if own_clock else shift
-        writer.add(topic, new, log_time=log_time + shift, publish_time=publish_time + moved,
-                   sequence=sequence + k * window.sequence_step(topic))
+        writer.add(
+            topic,
+            new,
+            log_time=log_time + shift,
+            publish_time=publish_time + moved,
+            sequence=sequence + k * window.sequence_step(topic),
+        )
 
 
 def _ns(seconds: float) -> int:
@@ -177,8 +190,15 @@ def _close(writer: RunLogWriter, final: tuple | None, window: Window, copies: in
     writer.finish(path=str(path))
 
 
-def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s: float | None = None,
-                    window_s: float = 10.0, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def write_large_log(
+    scenario: Scenario,
+    path: Path,
+    *,
+    target_bytes: int,
+    real_s: float | None = None,
+    window_s: float = 10.0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Write a log of at least ``target_bytes`` at ``path`` (see the module's docstring); its figures."""
     real_s = real_s or scenario.run.duration
     s = replace_in(scenario, **{"run.duration": real_s, "run.stop_on_convergence": False})
@@ -186,16 +206,31 @@ def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s
     truth = compute_truth(s)
     resolved = resolve_scenario(s, truth)
     rates = [c.rate for c in clock_models(resolved.clocks, resolved.robots.count, resolved.run.seed)]
-    window = Window(start_ns=_ns(real_s - window_s), end_ns=_ns(real_s), seconds=window_s,
-                    ticks=round(window_s / s.run.dt), rates=rates)
+    window = Window(
+        start_ns=_ns(real_s - window_s),
+        end_ns=_ns(real_s),
+        seconds=window_s,
+        ticks=round(window_s / s.run.dt),
+        rates=rates,
+    )
     check_continuable(resolved, real_s, window_s)  # before the run, which may take minutes
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as stream:
         writer = RunLogWriter(stream, limits=Limits.of(resolved))
-        writer.metadata("run", {"run_id": path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS),
-                                "runtime": "lockstep, continued (world.experiments.large_log)"})
-        writer.context(scenario_to_toml(resolved, with_docs=False), scenario_to_json(resolved), run_context(truth),
-                       unix_ns=LOCKSTEP_EPOCH_NS)
+        writer.metadata(
+            "run",
+            {
+                "run_id": path.stem,
+                "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS),
+                "runtime": "lockstep, continued (world.experiments.large_log)",
+            },
+        )
+        writer.context(
+            scenario_to_toml(resolved, with_docs=False),
+            scenario_to_json(resolved),
+            run_context(truth),
+            unix_ns=LOCKSTEP_EPOCH_NS,
+        )
         tee = _Tee(writer, window)
         result = run_lockstep(s, truth, sink=tee)
         real_wall = time.perf_counter() - started
@@ -209,9 +244,18 @@ def write_large_log(scenario: Scenario, path: Path, *, target_bytes: int, real_s
         end_s = result.end_time + copies * window_s
         _close(writer, tee.final, window, copies, end_s, path)
     last = result.samples[-1] if result.samples else None
-    return {"path": str(path), "file_bytes": path.stat().st_size, "messages": sum(writer.counts.values()),
-            "robots": resolved.robots.count, "real_s": real_s, "real_bytes": real_bytes, "real_wall_s": real_wall,
-            "real_final_consensus": None if last is None else last.consensus,
-            "real_final_max_centroid_error": None if last is None else float(np.nanmax(last.centroid_error)),
-            "window_s": window_s, "copies": copies, "simulated_s": end_s,
-            "generate_wall_s": time.perf_counter() - started}
+    return {
+        "path": str(path),
+        "file_bytes": path.stat().st_size,
+        "messages": sum(writer.counts.values()),
+        "robots": resolved.robots.count,
+        "real_s": real_s,
+        "real_bytes": real_bytes,
+        "real_wall_s": real_wall,
+        "real_final_consensus": None if last is None else last.consensus,
+        "real_final_max_centroid_error": None if last is None else float(np.nanmax(last.centroid_error)),
+        "window_s": window_s,
+        "copies": copies,
+        "simulated_s": end_s,
+        "generate_wall_s": time.perf_counter() - started,
+    }

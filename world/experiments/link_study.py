@@ -27,10 +27,22 @@ from world.nodes.processes import ProcessGroup
 
 LOSSES = (0.0, 0.05, 0.1, 0.2)
 # the multi-host test's scenario (10 robots, a 6 x 6 basis, the dead zone off), at real time
-LINK_SCENARIO = ["robots.count=10", "basis.per_side=6", "integration.resolution=60", "truth.lp_resolution=30",
-                 "truth.verify_resolution=90", "truth.kmeans_restarts=5", "truth.metrics_interval=0.25",
-                 "run.duration=40.0", "control.tdma_period=0.4", "network.speedup=1", "estimator.dead_zone=off",
-                 "estimator.zeta=15", "run.convergence.consensus_tol=0.02", "run.convergence.position_tol=0.01"]
+LINK_SCENARIO = [
+    "robots.count=10",
+    "basis.per_side=6",
+    "integration.resolution=60",
+    "truth.lp_resolution=30",
+    "truth.verify_resolution=90",
+    "truth.kmeans_restarts=5",
+    "truth.metrics_interval=0.25",
+    "run.duration=40.0",
+    "control.tdma_period=0.4",
+    "network.speedup=1",
+    "estimator.dead_zone=off",
+    "estimator.zeta=15",
+    "run.convergence.consensus_tol=0.02",
+    "run.convergence.position_tol=0.01",
+]
 
 
 def kernel_loss(hosts: Hosts, k: int, rate: float) -> str:
@@ -43,10 +55,17 @@ def kernel_loss(hosts: Hosts, k: int, rate: float) -> str:
     except OSError as exc:
         if "unknown" not in str(exc) or shutil.which("nft") is None:
             raise
-    rules = (f"add table inet rac\nadd chain inet rac out {{ type filter hook output priority 0; }}\n"
-             f"add rule inet rac out oifname \"eth0\" numgen random mod 10000 < {round(rate * 10000)} counter drop\n")
-    proc = subprocess.run(["ip", "netns", "exec", hosts.names[k], "nft", "-f", "-"], input=rules, text=True,
-                          capture_output=True, timeout=30)
+    rules = (
+        f"add table inet rac\nadd chain inet rac out {{ type filter hook output priority 0; }}\n"
+        f'add rule inet rac out oifname "eth0" numgen random mod 10000 < {round(rate * 10000)} counter drop\n'
+    )
+    proc = subprocess.run(
+        ["ip", "netns", "exec", hosts.names[k], "nft", "-f", "-"],
+        input=rules,
+        text=True,
+        capture_output=True,
+        timeout=30,
+    )
     if proc.returncode != 0:
         raise OSError(f"nft on {hosts.names[k]}: {proc.stderr.strip()}")
     return "nftables"
@@ -56,8 +75,12 @@ def dropped_packets(hosts: Hosts) -> int | None:
     """Packets the nftables rules dropped on every host (None where netem or nothing dropped them)."""
     total, found = 0, False
     for ns in hosts.names:
-        proc = subprocess.run(["ip", "netns", "exec", ns, "nft", "list", "table", "inet", "rac"], capture_output=True,
-                              text=True, timeout=30)
+        proc = subprocess.run(
+            ["ip", "netns", "exec", ns, "nft", "list", "table", "inet", "rac"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         for part in proc.stdout.split("counter packets ")[1:] if proc.returncode == 0 else ():
             total += int(part.split()[0])
             found = True
@@ -79,10 +102,15 @@ def _figures(run, blocks: list[tuple[int, ...]]) -> dict:
 
     _, latencies, _ = flood_latencies(run)
     p50, p99, worst = _latency_ms(run, tuple(i for b in blocks[1:] for i in b))
-    return {"flood_latency_s": max(latencies.values()) if latencies else math.nan,
-            "cost": float(run.truth.cost[-1]) if len(run.truth.cost) else math.nan,
-            "end_time": run.end_time, "delay_p50_ms": p50, "delay_p99_ms": p99, "delay_max_ms": worst,
-            "model_lost": int(run.faults.lost.sum())}
+    return {
+        "flood_latency_s": max(latencies.values()) if latencies else math.nan,
+        "cost": float(run.truth.cost[-1]) if len(run.truth.cost) else math.nan,
+        "end_time": run.end_time,
+        "delay_p50_ms": p50,
+        "delay_p99_ms": p99,
+        "delay_max_ms": worst,
+        "model_lost": int(run.faults.lost.sum()),
+    }
 
 
 def process_run(out: Path, rate: float, *, link: str, overrides: list[str]) -> dict:
@@ -123,14 +151,16 @@ def model_run(rate: float, *, overrides: list[str]) -> dict:
 
     scenario = load_scenario(None, overrides)
     if rate > 0:
-        scenario = replace_in(scenario, **{"faults.loss": "bernoulli", "faults.loss_rate": rate,
-                                           "faults.scope": "robots"})
+        scenario = replace_in(
+            scenario, **{"faults.loss": "bernoulli", "faults.loss_rate": rate, "faults.scope": "robots"}
+        )
     _, run = lockstep_run(scenario, compute_truth(scenario))
     return {"loss": rate, **_figures(run, spread(scenario.robots.count, 3))}
 
 
-def run_link_study(out: Path, *, losses: tuple[float, ...] = LOSSES, link: str = "tcp",
-                   overrides: list[str] | None = None) -> dict:
+def run_link_study(
+    out: Path, *, losses: tuple[float, ...] = LOSSES, link: str = "tcp", overrides: list[str] | None = None
+) -> dict:
     """Every loss rate as processes over kernel-lossy links and in lockstep with the model: rows, a
     markdown table and a figure."""
     why = cannot_make_hosts()
@@ -145,14 +175,17 @@ def run_link_study(out: Path, *, losses: tuple[float, ...] = LOSSES, link: str =
         rows.append({"kernel": kernel, "model": model})
         print(markdown_row(kernel, model), flush=True)
     table = "\n".join([MARKDOWN_HEAD, *[markdown_row(r["kernel"], r["model"]) for r in rows]])
-    (out / "links.md").write_text(f"# Kernel loss on the host links ({link}) against the receiver-side model\n\n"
-                                  f"{table}\n")
+    (out / "links.md").write_text(
+        f"# Kernel loss on the host links ({link}) against the receiver-side model\n\n{table}\n"
+    )
     figure = plot_links(out / "links.png", rows)
     return {"rows": rows, "table": table, "figure": figure}
 
 
-MARKDOWN_HEAD = ("| loss | kernel: flood latency (s) | kernel: delay p50 / p99 / max (ms) | kernel: outcome | "
-                 "model: flood latency (s) | model: messages lost | cost kernel / model |\n" + "|---" * 7 + "|")
+MARKDOWN_HEAD = (
+    "| loss | kernel: flood latency (s) | kernel: delay p50 / p99 / max (ms) | kernel: outcome | "
+    "model: flood latency (s) | model: messages lost | cost kernel / model |\n" + "|---" * 7 + "|"
+)
 
 
 def markdown_row(kernel: dict, model: dict) -> str:
@@ -163,9 +196,11 @@ def markdown_row(kernel: dict, model: dict) -> str:
     delays = " / ".join(fmt(kernel.get(k), ".0f") for k in ("delay_p50_ms", "delay_p99_ms", "delay_max_ms"))
     dropped = kernel.get("kernel_dropped")
     how = kernel.get("kernel", "?") + (f", {dropped} packets dropped" if dropped is not None else "")
-    return (f"| {kernel['loss']:g} ({how}) | {fmt(kernel.get('flood_latency_s'), '.2f')} | "
-            f"{delays} | {outcome} | {fmt(model.get('flood_latency_s'), '.2f')} | {model.get('model_lost', 0)} | "
-            f"{fmt(kernel.get('cost'), '.5f')} / {fmt(model.get('cost'), '.5f')} |")
+    return (
+        f"| {kernel['loss']:g} ({how}) | {fmt(kernel.get('flood_latency_s'), '.2f')} | "
+        f"{delays} | {outcome} | {fmt(model.get('flood_latency_s'), '.2f')} | {model.get('model_lost', 0)} | "
+        f"{fmt(kernel.get('cost'), '.5f')} / {fmt(model.get('cost'), '.5f')} |"
+    )
 
 
 def plot_links(path: Path, rows: list[dict]) -> Path:

@@ -67,11 +67,15 @@ class MultiHost:
     def link_endpoint(self) -> str:
         return f"{self.link}/{self.hosts.address(0)}:{LINK_PORT}"
 
-    def router_args(self, k: int, *, listen: str = LOCAL, extra: Path | None = None,
-                    link_timeout: float = 20.0) -> list[str]:
+    def router_args(
+        self, k: int, *, listen: str = LOCAL, extra: Path | None = None, link_timeout: float = 20.0
+    ) -> list[str]:
         args = ["-m", "world.nodes.router", "--listen", listen]
-        args += ["--link-listen", self.link_endpoint] if k == 0 else ["--link-connect", self.link_endpoint,
-                                                                       "--link-timeout", str(link_timeout)]
+        args += (
+            ["--link-listen", self.link_endpoint]
+            if k == 0
+            else ["--link-connect", self.link_endpoint, "--link-timeout", str(link_timeout)]
+        )
         extra = extra or (self.router_extra[k] if self.router_extra else None)
         return args + (["--extra", str(extra)] if extra else [])
 
@@ -84,18 +88,32 @@ class MultiHost:
             procs.append(proc)
         return procs
 
-    def start_run(self, run_id: str, overrides: list[str], *, logs: Path, blocks: list[tuple[int, ...]]
-                  ) -> subprocess.Popen:
+    def start_run(
+        self, run_id: str, overrides: list[str], *, logs: Path, blocks: list[tuple[int, ...]]
+    ) -> subprocess.Popen:
         """The launcher on host 0 (world, recorder and its own block of robots) and the other hosts' robots;
         returns the launcher, whose exit ends the run (every robot stops on its stop message)."""
         env = self.client_env or {}
-        args = ["-m", "world.cli", "run", "--logs", str(logs), "--run-id", run_id,
-                "--robots", ",".join(map(str, blocks[0]))]
+        args = [
+            "-m",
+            "world.cli",
+            "run",
+            "--logs",
+            str(logs),
+            "--run-id",
+            run_id,
+            "--robots",
+            ",".join(map(str, blocks[0])),
+        ]
         for o in [*overrides, f"network.connect='{LOCAL}'"]:
             args += ["-s", o]
         launcher = self.spawn(f"{run_id}-launcher", args, self.hosts.names[0], env)
         for k, block in enumerate(blocks[1:], start=1):
             for i in block:
-                self.spawn(f"{run_id}-robot{i}", ["-m", "agents", "--connect", LOCAL, "--run-id", run_id,
-                                                  "--robot", str(i)], self.hosts.names[k], env)
+                self.spawn(
+                    f"{run_id}-robot{i}",
+                    ["-m", "agents", "--connect", LOCAL, "--run-id", run_id, "--robot", str(i)],
+                    self.hosts.names[k],
+                    env,
+                )
         return launcher

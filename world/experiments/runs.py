@@ -15,8 +15,9 @@ from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth, run_context
 
 
-def lockstep_run(scenario, truth: Truth, *, log_path: Path | None = None,
-                 on_tick: Callable | None = None) -> tuple[RunResult, RunLog]:
+def lockstep_run(
+    scenario, truth: Truth, *, log_path: Path | None = None, on_tick: Callable | None = None
+) -> tuple[RunResult, RunLog]:
     """Run a scenario in lockstep; the result and its records as a RunLog (and at ``log_path``, an MCAP log)."""
     resolved = resolve_scenario(scenario, truth)
     context = run_context(truth)
@@ -27,10 +28,12 @@ def lockstep_run(scenario, truth: Truth, *, log_path: Path | None = None,
         log_path.parent.mkdir(parents=True, exist_ok=True)
         stream = log_path.open("wb")
         writer = RunLogWriter(stream, limits=Limits.of(resolved))
-        writer.metadata("run", {"run_id": log_path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS),
-                                "runtime": "lockstep"})
-        writer.context(scenario_to_toml(resolved, with_docs=False), scenario_to_json(resolved), context,
-                       unix_ns=LOCKSTEP_EPOCH_NS)
+        writer.metadata(
+            "run", {"run_id": log_path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS), "runtime": "lockstep"}
+        )
+        writer.context(
+            scenario_to_toml(resolved, with_docs=False), scenario_to_json(resolved), context, unix_ns=LOCKSTEP_EPOCH_NS
+        )
         sink = Tee(builder, writer)
     try:
         result = run_lockstep(scenario, truth, sink=sink, on_tick=on_tick)

@@ -49,13 +49,22 @@ class Variant:
     overrides: Callable[[Scenario], dict[str, Any]]  # the keys it sets, given the scenario at its n
 
 
-VARIANTS = {v.name: v for v in (
-    Variant("default", "the paper: l_ij weights, zeta as configured", lambda s: {}),
-    Variant("perimeter", "remedy: l_ij / sum_k l_ik (estimator.consensus_weights = perimeter)",
-            lambda s: {"estimator.consensus_weights": "perimeter"}),
-    Variant("zeta", "the paper's gain raised with n: zeta sqrt(n / 10)",
-            lambda s: {"estimator.zeta": s.estimator.zeta * math.sqrt(s.robots.count / 10)}),
-)}
+VARIANTS = {
+    v.name: v
+    for v in (
+        Variant("default", "the paper: l_ij weights, zeta as configured", lambda s: {}),
+        Variant(
+            "perimeter",
+            "remedy: l_ij / sum_k l_ik (estimator.consensus_weights = perimeter)",
+            lambda s: {"estimator.consensus_weights": "perimeter"},
+        ),
+        Variant(
+            "zeta",
+            "the paper's gain raised with n: zeta sqrt(n / 10)",
+            lambda s: {"estimator.zeta": s.estimator.zeta * math.sqrt(s.robots.count / 10)},
+        ),
+    )
+}
 
 
 def duration_cap(n: int, *, base: float, per_robot: float) -> float:
@@ -79,15 +88,25 @@ def phase_starts(intervals: list[tuple[float, float, str]]) -> dict[str, float]:
 def critical_path(starts: list[dict[str, float]], *, n_T: float, end: float, converged: bool) -> dict[str, float]:
     """The time to converge cut into SEGMENTS (NaN where a phase was never reached); they add up to the
     time to converge, or to the run's end when it did not converge."""
+
     def latest(phase: str) -> float:
         values = [s.get(phase, math.nan) for s in starts]
         return max(values) if values and all(math.isfinite(v) for v in values) else math.nan
 
     all_explore, last_plan, last_tour, all_cover = latest("stopped"), latest("wait"), latest("tour"), latest("cover")
-    return {"t_all_explore": all_explore, "t_last_plan": last_plan, "t_last_tour_start": last_tour,
-            "t_all_cover": all_cover, "t_converge": end if converged else math.nan,
-            "partition": all_explore, "flood": last_plan - all_explore, "wait": last_tour - last_plan,
-            "tours": all_cover - last_tour, "settle": end - all_cover, "n_T": n_T}
+    return {
+        "t_all_explore": all_explore,
+        "t_last_plan": last_plan,
+        "t_last_tour_start": last_tour,
+        "t_all_cover": all_cover,
+        "t_converge": end if converged else math.nan,
+        "partition": all_explore,
+        "flood": last_plan - all_explore,
+        "wait": last_tour - last_plan,
+        "tours": all_cover - last_tour,
+        "settle": end - all_cover,
+        "n_T": n_T,
+    }
 
 
 def first_below(t: np.ndarray, values: np.ndarray, tol: float, *, after: float) -> float:
@@ -138,18 +157,30 @@ def scale_row(run, result, *, kmeans_cost: float) -> dict[str, Any]:
     s = run.scenario
     n, tol = s.robots.count, s.run.convergence
     n_T = n * s.control.tdma_period
-    row: dict[str, Any] = {"n": n, "seed": s.run.seed, "converged": bool(result.converged), "end": result.end_time,
-                           "duration": s.run.duration}
-    row.update(critical_path([phase_starts(run.phase_intervals(i)) for i in range(n)], n_T=n_T,
-                             end=result.end_time, converged=result.converged))
+    row: dict[str, Any] = {
+        "n": n,
+        "seed": s.run.seed,
+        "converged": bool(result.converged),
+        "end": result.end_time,
+        "duration": s.run.duration,
+    }
+    row.update(
+        critical_path(
+            [phase_starts(run.phase_intervals(i)) for i in range(n)],
+            n_T=n_T,
+            end=result.end_time,
+            converged=result.converged,
+        )
+    )
     tr = run.truth
     after = row["t_all_cover"] if math.isfinite(row["t_all_cover"]) else math.inf
     known = tr.alive & np.isfinite(tr.centroid_error)
     centroid = np.where(known.any(axis=1), np.max(np.where(known, tr.centroid_error, -np.inf), axis=1), np.nan)
     row["t_positions"] = first_below(tr.t, centroid, tol.position_tol, after=after)
     row["t_consensus"] = first_below(tr.t, tr.consensus, tol.consensus_tol, after=after)
-    row["t_converge_extrapolated"] = (row["t_converge"] if result.converged else
-                                      extrapolated_time(tr.t, tr.consensus, tol.consensus_tol, after=after))
+    row["t_converge_extrapolated"] = (
+        row["t_converge"] if result.converged else extrapolated_time(tr.t, tr.consensus, tol.consensus_tol, after=after)
+    )
     last, latencies, _ = flood_latencies(run)
     row["flood_latency_max"] = max(latencies.values()) if latencies else math.nan
     row["hops"] = hop_diameter(run, last)
@@ -176,8 +207,12 @@ def run_case(table: dict, n: int, seed: int, variant: str, duration: float) -> d
     truth = compute_truth(scenario)
     started, cpu = time.perf_counter(), time.process_time()
     result, run = lockstep_run(scenario, truth)
-    row = {"variant": variant, **scale_row(run, result, kmeans_cost=truth.kmeans_cost),
-           "zeta": scenario.estimator.zeta, "consensus_weights": scenario.estimator.consensus_weights}
+    row = {
+        "variant": variant,
+        **scale_row(run, result, kmeans_cost=truth.kmeans_cost),
+        "zeta": scenario.estimator.zeta,
+        "consensus_weights": scenario.estimator.consensus_weights,
+    }
     row["wall_s"], row["cpu_s"] = time.perf_counter() - started, time.process_time() - cpu
     return row
 
@@ -185,8 +220,17 @@ def run_case(table: dict, n: int, seed: int, variant: str, duration: float) -> d
 # ----------------------------------------------------------------------------- the study
 
 
-def run_scale(scenario: Scenario, *, robots: list[int], seeds: list[int], variants: list[str], workers: int,
-              cap_base: float, cap_per_robot: float, show_progress: bool = True) -> list[dict[str, Any]]:
+def run_scale(
+    scenario: Scenario,
+    *,
+    robots: list[int],
+    seeds: list[int],
+    variants: list[str],
+    workers: int,
+    cap_base: float,
+    cap_per_robot: float,
+    show_progress: bool = True,
+) -> list[dict[str, Any]]:
     """Every (n, seed, variant), the largest n first (they take longest), ``workers`` at a time."""
     from world.sim.truth import compute_truth
 
@@ -196,8 +240,12 @@ def run_scale(scenario: Scenario, *, robots: list[int], seeds: list[int], varian
     for n in robots:  # the LP and k-means once per n, in the cache, before the workers need them
         compute_truth(replace_in(scenario, **{"robots.count": n}))
     table = scenario_to_dict(scenario)
-    jobs = [(n, seed, v, duration_cap(n, base=cap_base, per_robot=cap_per_robot))
-            for n in sorted(robots, reverse=True) for v in variants for seed in seeds]
+    jobs = [
+        (n, seed, v, duration_cap(n, base=cap_base, per_robot=cap_per_robot))
+        for n in sorted(robots, reverse=True)
+        for v in variants
+        for seed in seeds
+    ]
     rows: list[dict[str, Any]] = []
     with tqdm(total=len(jobs), unit="run", disable=not show_progress, desc="scale") as bar:
         if workers <= 1:
@@ -219,8 +267,22 @@ def _mean(values: list[float]) -> float:
     return float(np.mean(finite)) if finite else math.nan
 
 
-SUMMED = ("t_all_explore", "t_all_cover", "t_positions", "t_consensus", "t_converge_extrapolated",
-          "flood_latency_max", "hops", "n_T", "cost_ratio_kmeans", "l2", "spread_end", "wall_s", "cpu_s", *SEGMENTS)
+SUMMED = (
+    "t_all_explore",
+    "t_all_cover",
+    "t_positions",
+    "t_consensus",
+    "t_converge_extrapolated",
+    "flood_latency_max",
+    "hops",
+    "n_T",
+    "cost_ratio_kmeans",
+    "l2",
+    "spread_end",
+    "wall_s",
+    "cpu_s",
+    *SEGMENTS,
+)
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -231,10 +293,14 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups[(r["variant"], r["n"])].append(r)
     out = []
     for (variant, n), members in groups.items():
-        s: dict[str, Any] = {"variant": variant, "n": n, "runs": len(members),
-                             "converged": sum(1 for m in members if m["converged"]),
-                             "duration": max(m["duration"] for m in members),
-                             "t_converge": _mean([m["t_converge"] for m in members])}
+        s: dict[str, Any] = {
+            "variant": variant,
+            "n": n,
+            "runs": len(members),
+            "converged": sum(1 for m in members if m["converged"]),
+            "duration": max(m["duration"] for m in members),
+            "t_converge": _mean([m["t_converge"] for m in members]),
+        }
         s.update({k: _mean([m[k] for m in members]) for k in SUMMED})
         checks = sorted({k for m in members for k in m if k.startswith("check:")})
         for c in checks:  # e.g. 2t/0f/0u
@@ -256,10 +322,23 @@ def write_scale(out: Path, rows: list[dict[str, Any]], *, minutes: float) -> dic
         writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    (out / "scale.json").write_text(dumps({"minutes": minutes, "variants": {k: v.text for k, v in VARIANTS.items()},
-                                           "runs": rows, "summary": summary}, indent=1))
+    (out / "scale.json").write_text(
+        dumps(
+            {
+                "minutes": minutes,
+                "variants": {k: v.text for k, v in VARIANTS.items()},
+                "runs": rows,
+                "summary": summary,
+            },
+            indent=1,
+        )
+    )
     text = tables(summary)
     (out / "scale.md").write_text(f"# Scale study: {len(rows)} lockstep runs in {minutes:.1f} min\n\n{text}\n")
-    paths = {"json": out / "scale.json", "csv": out / "scale.csv", "md": out / "scale.md",
-             "figure": scale_figure(out / "scale.png", rows, summary)}
+    paths = {
+        "json": out / "scale.json",
+        "csv": out / "scale.csv",
+        "md": out / "scale.md",
+        "figure": scale_figure(out / "scale.png", rows, summary),
+    }
     return {"summary": summary, "table": text, "paths": paths}

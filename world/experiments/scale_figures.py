@@ -15,8 +15,13 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 STYLE = {"default": ("tab:blue", "-", "o"), "perimeter": ("tab:red", "--", "s"), "zeta": ("tab:green", ":", "^")}
-SEGMENT_COLOURS = {"partition": "tab:gray", "flood": "tab:purple", "wait": "tab:orange", "tours": "tab:olive",
-                   "settle": "tab:cyan"}
+SEGMENT_COLOURS = {
+    "partition": "tab:gray",
+    "flood": "tab:purple",
+    "wait": "tab:orange",
+    "tours": "tab:olive",
+    "settle": "tab:cyan",
+}
 
 
 def _fmt(v: Any, digits: int = 1) -> str:
@@ -32,36 +37,70 @@ def converge_cell(s: dict[str, Any]) -> str:
         return f"{_fmt(s['t_converge'])} s ({head})"
     guess = s["t_converge_extrapolated"]
     known = f"; those that did: {_fmt(s['t_converge'])} s" if s["converged"] else ""
-    return (f"> {_fmt(s['duration'], 0)} s cap ({head}{known}); spread {_fmt(s['spread_end'], 3)}, "
-            f"extrapolated {_fmt(guess, 0)} s")
+    return (
+        f"> {_fmt(s['duration'], 0)} s cap ({head}{known}); spread {_fmt(s['spread_end'], 3)}, "
+        f"extrapolated {_fmt(guess, 0)} s"
+    )
 
 
 def tables(summary: list[dict[str, Any]]) -> str:
     variants = list(dict.fromkeys(s["variant"] for s in summary))
     by = {(s["variant"], s["n"]): s for s in summary}
     ns = sorted({s["n"] for s in summary})
-    lines = ["## Time to converge", "", "| n | n T (s) | " + " | ".join(variants) + " |",
-             "|---|---|" + "---|" * len(variants)]
+    lines = [
+        "## Time to converge",
+        "",
+        "| n | n T (s) | " + " | ".join(variants) + " |",
+        "|---|---|" + "---|" * len(variants),
+    ]
     for n in ns:
         cells = [converge_cell(by[(v, n)]) if (v, n) in by else "" for v in variants]
         nT = next(by[(v, n)]["n_T"] for v in variants if (v, n) in by)
         lines.append(f"| {n} | {_fmt(nT)} | " + " | ".join(cells) + " |")
-    lines += ["", "## Where the time goes (means over seeds, simulated s)", "",
-              "| variant | n | partition | flood | wait (n T) | tours | all cover at | settle | positions settled at "
-              "| consensus reached at | converged at |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Where the time goes (means over seeds, simulated s)",
+        "",
+        "| variant | n | partition | flood | wait (n T) | tours | all cover at | settle | positions settled at "
+        "| consensus reached at | converged at |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in summary:
-        lines.append(f"| {s['variant']} | {s['n']} | " + " | ".join(_fmt(s[k]) for k in (
-            "partition", "flood", "wait", "tours", "t_all_cover", "settle", "t_positions", "t_consensus",
-            "t_converge")) + " |")
+        lines.append(
+            f"| {s['variant']} | {s['n']} | "
+            + " | ".join(
+                _fmt(s[k])
+                for k in (
+                    "partition",
+                    "flood",
+                    "wait",
+                    "tours",
+                    "t_all_cover",
+                    "settle",
+                    "t_positions",
+                    "t_consensus",
+                    "t_converge",
+                )
+            )
+            + " |"
+        )
     checks = sorted({k for s in summary for k in s if k.startswith("check:")})
-    lines += ["", "## Quality, flood and verdicts (true/false/unknown counts over seeds)", "",
-              "| variant | n | cost / k-means | L2 | flood latency max (s) | n T (s) | final spread | "
-              + " | ".join(c.removeprefix("check:") for c in checks) + " | CPU per run (s) |",
-              "|---|---|---|---|---|---|---|" + "---|" * len(checks) + "---|"]
+    lines += [
+        "",
+        "## Quality, flood and verdicts (true/false/unknown counts over seeds)",
+        "",
+        "| variant | n | cost / k-means | L2 | flood latency max (s) | n T (s) | final spread | "
+        + " | ".join(c.removeprefix("check:") for c in checks)
+        + " | CPU per run (s) |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(checks) + "---|",
+    ]
     for s in summary:
-        lines.append(f"| {s['variant']} | {s['n']} | {_fmt(s['cost_ratio_kmeans'], 3)} | {_fmt(s['l2'], 4)} | "
-                     f"{_fmt(s['flood_latency_max'], 2)} | {_fmt(s['n_T'])} | {_fmt(s['spread_end'], 4)} | "
-                     + " | ".join(str(s.get(c, "")) for c in checks) + f" | {_fmt(s['cpu_s'], 0)} |")
+        lines.append(
+            f"| {s['variant']} | {s['n']} | {_fmt(s['cost_ratio_kmeans'], 3)} | {_fmt(s['l2'], 4)} | "
+            f"{_fmt(s['flood_latency_max'], 2)} | {_fmt(s['n_T'])} | {_fmt(s['spread_end'], 4)} | "
+            + " | ".join(str(s.get(c, "")) for c in checks)
+            + f" | {_fmt(s['cpu_s'], 0)} |"
+        )
     return "\n".join(lines)
 
 
@@ -84,14 +123,26 @@ def _times(ax: Axes, summary: list[dict[str, Any]], variants: list[str]) -> None
         ax.plot(n, cover, color=colour, ls=line, marker=marker, mfc="none", lw=0.8, label=f"{v}: all cover")
         rows = sorted((s for s in summary if s["variant"] == v), key=lambda s: s["n"])
         done = [s for s in rows if s["converged"] == s["runs"]]
-        ax.plot([s["n"] for s in done], [s["t_converge"] for s in done], color=colour, ls=line, marker=marker,
-                label=f"{v}: converged")
+        ax.plot(
+            [s["n"] for s in done],
+            [s["t_converge"] for s in done],
+            color=colour,
+            ls=line,
+            marker=marker,
+            label=f"{v}: converged",
+        )
         open_ = [s for s in rows if s["converged"] < s["runs"]]
         if open_:
-            ax.plot([s["n"] for s in open_], [s["t_converge_extrapolated"] for s in open_], color=colour,
-                    ls="none", marker="*", ms=10, label=f"{v}: not by the cap (extrapolated)")
-            ax.plot([s["n"] for s in open_], [s["duration"] for s in open_], color=colour, ls="none", marker="_",
-                    ms=14)
+            ax.plot(
+                [s["n"] for s in open_],
+                [s["t_converge_extrapolated"] for s in open_],
+                color=colour,
+                ls="none",
+                marker="*",
+                ms=10,
+                label=f"{v}: not by the cap (extrapolated)",
+            )
+            ax.plot([s["n"] for s in open_], [s["duration"] for s in open_], color=colour, ls="none", marker="_", ms=14)
     n = np.array(sorted({s["n"] for s in summary}), dtype=float)
     nT = [next(s["n_T"] for s in summary if s["n"] == k) for k in n]
     ax.plot(n, nT, "k:", lw=1, label="n T")
@@ -113,8 +164,16 @@ def _segments(ax: Axes, summary: list[dict[str, Any]], variants: list[str]) -> N
         for seg, colour in SEGMENT_COLOURS.items():
             h = np.array([by[(v, n)][seg] if (v, n) in by else 0.0 for n in ns], dtype=float)
             h = np.nan_to_num(h)
-            ax.bar(x, h, width * 0.95, bottom=bottom, color=colour, label=seg if k == 0 else None,
-                   edgecolor="black" if v != "default" else None, lw=0.4)
+            ax.bar(
+                x,
+                h,
+                width * 0.95,
+                bottom=bottom,
+                color=colour,
+                label=seg if k == 0 else None,
+                edgecolor="black" if v != "default" else None,
+                lw=0.4,
+            )
             bottom += h
         for xi, top in zip(x, bottom):
             ax.text(xi, top, v[0], ha="center", va="bottom", fontsize=6)
@@ -138,12 +197,19 @@ def _curves(ax: Axes, summary: list[dict[str, Any]], variants: list[str], key: s
 
 def _flood(ax: Axes, rows: list[dict[str, Any]], summary: list[dict[str, Any]]) -> None:
     n = np.array([r["n"] for r in rows], dtype=float)
-    ax.scatter(n, [r["flood_latency_max"] for r in rows], s=12, color="tab:purple", label="largest flood latency, "
-               "each run")
+    ax.scatter(
+        n, [r["flood_latency_max"] for r in rows], s=12, color="tab:purple", label="largest flood latency, each run"
+    )
     ns = np.array(sorted({s["n"] for s in summary}), dtype=float)
     T = next(r["n_T"] / r["n"] for r in rows)
-    ax.scatter(n, [r["hops"] * T for r in rows], s=18, marker="_", color="black",
-               label="D T: hop diameter at the last switch, times T")
+    ax.scatter(
+        n,
+        [r["hops"] * T for r in rows],
+        s=18,
+        marker="_",
+        color="black",
+        label="D T: hop diameter at the last switch, times T",
+    )
     ax.plot(ns, ns * T, "k:", label="n T (the wait)")
     _log_n(ax, ns)
     ax.set_yscale("log")

@@ -19,8 +19,12 @@ from protocol.config import load_scenario
 from protocol.scenario import Scenario
 from world.experiments.sweeps import Axis, run_sweep, write_sweep
 
-STUDY_SCENARIO = ["basis.per_side=10", "integration.resolution=100", "truth.metrics_interval=1.0",
-                  "faults.active_until=25.0"]
+STUDY_SCENARIO = [
+    "basis.per_side=10",
+    "integration.resolution=100",
+    "truth.metrics_interval=1.0",
+    "faults.active_until=25.0",
+]
 
 
 @dataclass(frozen=True)
@@ -38,10 +42,8 @@ SWEEPS = (
     Sweep("loss-bernoulli", (Axis("faults.loss_rate", LOSS),), ("faults.loss=bernoulli",)),
     Sweep("loss-bursty", (Axis("faults.loss_rate", LOSS),), ("faults.loss=gilbert", "faults.burst_length=4")),
     # skew against the slot guard: slots of T/n = 50 ms, broadcasts mid-slot, radios busy 5 ms per broadcast
-    Sweep("clock-offset", (Axis("clocks.offset_max", (0.0, 0.02, 0.04, 0.06, 0.08, 0.1)),),
-          ("faults.airtime=0.005",)),
-    Sweep("clock-drift", (Axis("clocks.drift_ppm_max", (0.0, 50.0, 100.0, 150.0, 200.0)),),
-          ("faults.airtime=0.005",)),
+    Sweep("clock-offset", (Axis("clocks.offset_max", (0.0, 0.02, 0.04, 0.06, 0.08, 0.1)),), ("faults.airtime=0.005",)),
+    Sweep("clock-drift", (Axis("clocks.drift_ppm_max", (0.0, 50.0, 100.0, 150.0, 200.0)),), ("faults.airtime=0.005",)),
     Sweep("partition", (Axis("faults.partitions", ((), ({"kind": "bisection", "start": 1.0, "end": 6.0},))),)),
     Sweep("crash", (Axis("faults.processes", ((), ({"kind": "crash", "robot": 3, "at": 4.0, "duration": 0.0},))),)),
 )
@@ -56,8 +58,9 @@ def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: str | Non
     for sweep in SWEEPS:
         print(f"study: {sweep.name} ({len(seeds)} seeds per point)", flush=True)
         stats: dict[str, int] = {}
-        rows = run_sweep(sweep.scenario(STUDY_SCENARIO), list(sweep.axes), seeds, workers=workers,
-                         scheduler=scheduler, stats=stats)
+        rows = run_sweep(
+            sweep.scenario(STUDY_SCENARIO), list(sweep.axes), seeds, workers=workers, scheduler=scheduler, stats=stats
+        )
         total += len(rows)
         retried += stats["retried"]
         n = sweep.scenario(STUDY_SCENARIO).robots.count
@@ -67,6 +70,5 @@ def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: str | Non
     for name, r in results.items():
         md += [f"## {name}", "", r["table"], ""]
     (out / "study.md").write_text("\n".join(md))
-    (out / "study.json").write_text(json.dumps({"runs": total, "minutes": elapsed / 60,
-                                                "sweeps": list(results)}))
+    (out / "study.json").write_text(json.dumps({"runs": total, "minutes": elapsed / 60, "sweeps": list(results)}))
     return {"runs": total, "seconds": elapsed, "results": results, "retried": retried}

@@ -17,8 +17,9 @@ def flood_miss_probability(p: float, n_periods: int, hops: int) -> float:
     return float(binom.cdf(hops - 1, n_periods, 1 - p))
 
 
-def sweep_figures(out: Path, name: str, rows: list[dict], summary: list[dict], keys: list[str], *,
-                  n_periods: int | None) -> dict[str, Path]:
+def sweep_figures(
+    out: Path, name: str, rows: list[dict], summary: list[dict], keys: list[str], *, n_periods: int | None
+) -> dict[str, Path]:
     """A heat map of P(valid) per property over two axes, or curves over one."""
     paths: dict[str, Path] = {}
     checks = sorted({k for s in summary for k in s if k.startswith("check:")})
@@ -40,7 +41,7 @@ def sweep_figures(out: Path, name: str, rows: list[dict], summary: list[dict], k
             ax.set_xticks(range(len(xs)), [str(x) for x in xs], fontsize=7)
             ax.set_yticks(range(len(ys)), [str(y) for y in ys], fontsize=7)
             ax.set_title(c.removeprefix("check:"), fontsize=9)
-        for ax in np.atleast_1d(axes).ravel()[len(checks):]:
+        for ax in np.atleast_1d(axes).ravel()[len(checks) :]:
             ax.axis("off")
         fig.colorbar(im, ax=np.atleast_1d(axes).ravel().tolist(), shrink=0.6, label="P(valid)")
         fig.suptitle(f"{name}: P(valid) over {keys[0]} (x) and {keys[1]} (y)", fontsize=10)
@@ -72,8 +73,12 @@ def sweep_figures(out: Path, name: str, rows: list[dict], summary: list[dict], k
             if key == "faults.loss_rate" and n_periods is not None and hops:
                 d = int(np.median(hops))
                 gx = np.linspace(0.0, max(float(x.max()), 0.01), 100)
-                a2.plot(gx, [flood_miss_probability(p, n_periods, d) for p in gx], "k--",
-                        label=f"analytic, independent loss: P(Bin({n_periods}, 1-p) < D = {d})")
+                a2.plot(
+                    gx,
+                    [flood_miss_probability(p, n_periods, d) for p in gx],
+                    "k--",
+                    label=f"analytic, independent loss: P(Bin({n_periods}, 1-p) < D = {d})",
+                )
             a2.set_ylim(-0.02, 1.02)
             a2.set_xlabel(key)
             a2.set_ylabel("P(miss)")

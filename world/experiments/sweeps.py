@@ -120,14 +120,21 @@ def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, l
     final = run.last_truth
     l2 = final.errors.l2[final.alive] if final is not None else np.zeros(0)
     l2 = l2[np.isfinite(l2)]
-    row = {"seed": seed, **overrides, "wall_s": wall, "end_time": run.end_time,
-           "cost": float(tr.cost[-1]) if len(tr.cost) else math.nan,
-           "cost_ratio_kmeans": float(tr.cost[-1] / truth.kmeans_cost) if len(tr.cost) else math.nan,
-           "consensus": float(tr.consensus[-1]) if len(tr.consensus) else math.nan,
-           "l2": float(l2.mean()) if l2.size else math.nan,
-           "max_flood_latency": max(latencies.values()) if latencies else math.nan,
-           "diameter": hops, "n_T": scenario.robots.count * scenario.control.tdma_period,
-           "messages_faulted": len(run.faults), "messages_lost": int(run.faults.lost.sum())}
+    row = {
+        "seed": seed,
+        **overrides,
+        "wall_s": wall,
+        "end_time": run.end_time,
+        "cost": float(tr.cost[-1]) if len(tr.cost) else math.nan,
+        "cost_ratio_kmeans": float(tr.cost[-1] / truth.kmeans_cost) if len(tr.cost) else math.nan,
+        "consensus": float(tr.consensus[-1]) if len(tr.consensus) else math.nan,
+        "l2": float(l2.mean()) if l2.size else math.nan,
+        "max_flood_latency": max(latencies.values()) if latencies else math.nan,
+        "diameter": hops,
+        "n_T": scenario.robots.count * scenario.control.tdma_period,
+        "messages_faulted": len(run.faults),
+        "messages_lost": int(run.faults.lost.sum()),
+    }
     if digest is not None:
         row["digest"] = digest
     if backend != "lockstep":
@@ -160,10 +167,20 @@ def points_at_once(scenario: Scenario, *, cores: int, limit: int) -> int:
     return max(1, min(limit, int(cores // need)))
 
 
-def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend: str = "lockstep",
-              workers: int = 2, logs_dir: Path = Path("logs"), show_progress: bool = True,
-              extra_points: list[dict[str, Any]] | None = None, scheduler: str | None = None,
-              stats: dict[str, int] | None = None, on_row: Callable[[dict], None] | None = None) -> list[dict]:
+def run_sweep(
+    scenario: Scenario,
+    axes: list[Axis],
+    seeds: list[int],
+    *,
+    backend: str = "lockstep",
+    workers: int = 2,
+    logs_dir: Path = Path("logs"),
+    show_progress: bool = True,
+    extra_points: list[dict[str, Any]] | None = None,
+    scheduler: str | None = None,
+    stats: dict[str, int] | None = None,
+    on_row: Callable[[dict], None] | None = None,
+) -> list[dict]:
     """Every grid point times every seed, each run checked. ``scheduler``: run the points on that Dask
     cluster. ``stats`` (if given) receives ``runs`` and ``retried`` (points run again after a worker
     died); ``on_row`` sees every row as it arrives."""
@@ -178,6 +195,7 @@ def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend
     rows: list[dict] = []
     retried = 0
     with tqdm(total=len(jobs), unit="run", disable=not show_progress, desc="sweep") as bar:
+
         def arrived(row: dict) -> None:
             bar.update()
             if on_row is not None:
@@ -191,8 +209,9 @@ def run_sweep(scenario: Scenario, axes: list[Axis], seeds: list[int], *, backend
             if retried:
                 bar.set_postfix_str(f"{retried} re-run after a worker died")
         else:
-            at_once = workers if backend == "lockstep" else points_at_once(scenario, cores=os.cpu_count() or 1,
-                                                                          limit=workers)
+            at_once = (
+                workers if backend == "lockstep" else points_at_once(scenario, cores=os.cpu_count() or 1, limit=workers)
+            )
             rows = _run_local(jobs, at_once, backend, arrived)
     if stats is not None:
         stats.update(runs=len(rows), retried=retried)
@@ -208,8 +227,11 @@ def _run_local(jobs: list[tuple], at_once: int, backend: str, arrived: Callable[
             rows.append(run_point(*job))
             arrived(rows[-1])
         return rows
-    pool: Executor = (ProcessPoolExecutor(max_workers=at_once, mp_context=multiprocessing.get_context("spawn"))
-                      if backend == "lockstep" else ThreadPoolExecutor(max_workers=at_once))
+    pool: Executor = (
+        ProcessPoolExecutor(max_workers=at_once, mp_context=multiprocessing.get_context("spawn"))
+        if backend == "lockstep"
+        else ThreadPoolExecutor(max_workers=at_once)
+    )
     with pool:
         for future in as_completed([pool.submit(run_point, *job) for job in jobs]):
             rows.append(future.result())
@@ -248,8 +270,14 @@ def summarize(rows: list[dict], keys: list[str]) -> list[dict]:
             decided = [m[c] for m in members if m.get(c) in ("true", "false")]
             valid = sum(1 for d in decided if d == "true")
             lo, hi = wilson(valid, len(decided))
-            s[c] = {"valid": valid, "decided": len(decided), "unknown": len(members) - len(decided),
-                    "p": valid / len(decided) if decided else math.nan, "lo": lo, "hi": hi}
+            s[c] = {
+                "valid": valid,
+                "decided": len(decided),
+                "unknown": len(members) - len(decided),
+                "p": valid / len(decided) if decided else math.nan,
+                "lo": lo,
+                "hi": hi,
+            }
         s["n_T"] = members[0].get("n_T")
         for figure in ("cost_ratio_kmeans", "l2", "end_time", "max_flood_latency", "messages_lost"):
             vals = [m[figure] for m in members if isinstance(m.get(figure), (int, float)) and math.isfinite(m[figure])]

@@ -27,7 +27,7 @@ from protocol.config import replace_in, scenario_to_toml
 from protocol.errors import ConfigError, RuntimeFailure, WireError
 from protocol.keys import Keys
 from protocol.lifecycle import LEASE_ENV, ExitStatus, lease_for
-from protocol.reading import finished_summary, last_log_time
+from protocol.log_end import finished_summary, last_log_time
 from protocol.records import RecorderSummary, StopMsg, WorldSummary
 from protocol.scenario import Scenario
 from protocol.transport import wall_ns
@@ -77,8 +77,7 @@ def check_local_robots(scenario: Scenario, local: tuple[int, ...] | None) -> tup
     if bad or len(set(local)) != len(local):
         raise ConfigError("--robots", f"distinct robot ids in [0, {n})", list(local))
     if len(local) < n and not scenario.network.connect:
-        raise ConfigError("--robots", "every robot, unless network.connect names a router the others join",
-                          list(local))
+        raise ConfigError("--robots", "every robot, unless network.connect names a router the others join", list(local))
     remote = sorted({f.robot for f in scenario.faults.processes} - set(local))
     if remote:
         raise ConfigError("faults.processes", "robots this launcher starts (it signals them by pid)", remote)
@@ -104,13 +103,24 @@ class RunReport:
 
 
 class Launcher:
-    def __init__(self, scenario: Scenario, *, logs_dir: Path = Path("logs"), base_dir: Path | None = None,
-                 run_id: str | None = None, progress: Callable[[str], None] | None = print,
-                 extra_robot_args: dict[int, list[str]] | None = None,
-                 local_robots: tuple[int, ...] | None = None, live_port: int | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        logs_dir: Path = Path("logs"),
+        base_dir: Path | None = None,
+        run_id: str | None = None,
+        progress: Callable[[str], None] | None = print,
+        extra_robot_args: dict[int, list[str]] | None = None,
+        local_robots: tuple[int, ...] | None = None,
+        live_port: int | None = None,
+    ) -> None:
         if scenario.run.algorithm == "clairvoyant":
-            raise ConfigError("run.algorithm", "robust or standard for multi-process runs "
-                              "(the clairvoyant baseline runs with rac compare)", "clairvoyant")
+            raise ConfigError(
+                "run.algorithm",
+                "robust or standard for multi-process runs (the clairvoyant baseline runs with rac compare)",
+                "clairvoyant",
+            )
         self.local_robots = check_local_robots(scenario, local_robots)
         if live_port is not None and not 0 <= live_port <= 65535:
             raise ConfigError("--live", "a port in 0-65535", live_port)
@@ -161,8 +171,11 @@ class Launcher:
         return {LEASE_ENV: f"{lease_for(self.scenario.robots.count):g}"}
 
     def spawn_robot(self, i: int) -> None:
-        child = self.group.spawn(f"robot{i}", ["-m", "agents", *self._common(), "--robot", str(i),
-                                               *self.extra_robot_args.get(i, [])], env=self._env())
+        child = self.group.spawn(
+            f"robot{i}",
+            ["-m", "agents", *self._common(), "--robot", str(i), *self.extra_robot_args.get(i, [])],
+            env=self._env(),
+        )
         try:  # the world, the router and the recorder go first when every robot steps at once
             os.setpriority(os.PRIO_PROCESS, child.pid, ROBOT_NICENESS)
         except OSError as exc:  # it has already exited: the monitor will say so
@@ -174,19 +187,27 @@ class Launcher:
             check_endpoint(endpoint, what="network.connect")
         else:
             endpoint = free_loopback_endpoint()
-            self.group.spawn("router", ["-m", "world.nodes.router", "--listen", endpoint, "--parent-pid",
-                                        str(os.getpid())], env=self._env())
+            self.group.spawn(
+                "router",
+                ["-m", "world.nodes.router", "--listen", endpoint, "--parent-pid", str(os.getpid())],
+                env=self._env(),
+            )
             if not wait_for_port(endpoint, 20.0):
                 raise RuntimeFailure(f"the router did not come up on {endpoint}")
         self.endpoint = endpoint
-        self.group.spawn("world", ["-m", "world.nodes.world_process", *self._common(), "--scenario",
-                                   str(scenario_file)], env=self._env())
-        self.group.spawn("recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)],
-                         env=self._env())
+        self.group.spawn(
+            "world",
+            ["-m", "world.nodes.world_process", *self._common(), "--scenario", str(scenario_file)],
+            env=self._env(),
+        )
+        self.group.spawn(
+            "recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)], env=self._env()
+        )
         if self.live_port is not None:
             self.group.spawn("live", ["-m", "world.nodes.live", *self._common(), "--port", str(self.live_port)])
-            self.progress(f"live view on ws://127.0.0.1:{self.live_port} (Foxglove WebSocket; layout: "
-                          f"world/foxglove/layout.json)")
+            self.progress(
+                f"live view on ws://127.0.0.1:{self.live_port} (Foxglove WebSocket; layout: world/foxglove/layout.json)"
+            )
         for i in self.local_robots:
             self.spawn_robot(i)
 
@@ -212,15 +233,31 @@ class Launcher:
             self.report.prepare_s = time.monotonic() - started
             self._start(scenario_file)
             transport = ZenohTransport(self.endpoint)
-            faults = ProcessFaultScheduler(self.scenario.faults.processes, self.group, transport, self.keys,
-                                           restart=self.spawn_robot, progress=self.progress)
+            faults = ProcessFaultScheduler(
+                self.scenario.faults.processes,
+                self.group,
+                transport,
+                self.keys,
+                restart=self.spawn_robot,
+                progress=self.progress,
+            )
             assert self.truth is not None
-            monitor = RunMonitor(self.scenario, self.keys, transport, self.group, faults, progress=self.progress,
-                                 kmeans_cost=self.truth.kmeans_cost, launched_at=started)
+            monitor = RunMonitor(
+                self.scenario,
+                self.keys,
+                transport,
+                self.group,
+                faults,
+                progress=self.progress,
+                kmeans_cost=self.truth.kmeans_cost,
+                launched_at=started,
+            )
             n = self.scenario.robots.count
             here = "" if len(self.local_robots) == n else f" ({len(self.local_robots)} started here)"
-            self.progress(f"run {self.run_id}: {n} robots{here} on {self.endpoint}; "
-                          f"logs in {self.run_dir}/, traffic to {self.mcap_path}")
+            self.progress(
+                f"run {self.run_id}: {n} robots{here} on {self.endpoint}; "
+                f"logs in {self.run_dir}/, traffic to {self.mcap_path}"
+            )
             vital = ("world", "recorder") if self.scenario.network.connect else ("router", "world", "recorder")
             watched = asyncio.run(monitor.watch(vital=vital))
             if monitor.clock_started is not None:
@@ -246,8 +283,9 @@ class Launcher:
         self._conclude(watched, monitor, interrupted)
         return self.report
 
-    def _teardown(self, transport: ZenohTransport | None, faults: ProcessFaultScheduler | None,
-                  watched: Watched) -> None:
+    def _teardown(
+        self, transport: ZenohTransport | None, faults: ProcessFaultScheduler | None, watched: Watched
+    ) -> None:
         self.group.sample()
         if faults is not None:
             faults.cancel()
@@ -257,8 +295,9 @@ class Launcher:
             self.group.stop(grace=0.0, term_wait=ROUTER_DEAD_TEARDOWN_S)
         else:
             if transport is not None and watched.final is None:  # the world sends its own stop at the end
-                transport.publish(self.keys.control("stop"), encode(StopMsg(reason=watched.outcome[:400])),
-                                  seq=0, stamp_ns=wall_ns())
+                transport.publish(
+                    self.keys.control("stop"), encode(StopMsg(reason=watched.outcome[:400])), seq=0, stamp_ns=wall_ns()
+                )
             robots = [c.name for c in self.group.children if c.name.startswith("robot")]
             self.group.stop([*robots, "world"])
             self.group.stop(["recorder", "live"], grace=15.0)
@@ -308,8 +347,9 @@ class Launcher:
             return summary, "the world never sent its final status, so the log cannot hold it"
         seen = summary.sequences.last.get("/world/status")
         if seen != watched.final_seq or summary.sequences.gaps.get("/world/status"):
-            return summary, (f"the log lacks the world's final status (status message {watched.final_seq}; the "
-                             f"log's last is {seen})")
+            return summary, (
+                f"the log lacks the world's final status (status message {watched.final_seq}; the log's last is {seen})"
+            )
         return summary, None
 
     def _covers(self, log_time_ns: int | None, watched: Watched) -> str:
@@ -328,14 +368,23 @@ def print_report(report: RunReport, out=None) -> None:
     out = out or sys.stdout
     w = report.world
     t = f"{report.simulated_s:.2f}" if report.simulated_s is not None else "no"
-    prepared = (f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP and k-means on first use)"
-                if report.prepare_s >= 1.0 else "")
-    print(f"\nrun {report.run_id}: {report.outcome} after {t} simulated s, {report.wall_s:.1f} s wall{prepared}",
-          file=out)
+    prepared = (
+        f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP and k-means on first use)"
+        if report.prepare_s >= 1.0
+        else ""
+    )
+    print(
+        f"\nrun {report.run_id}: {report.outcome} after {t} simulated s, {report.wall_s:.1f} s wall{prepared}", file=out
+    )
     if w is not None:
-        for key, label in (("cost_ratio", "cost / k-means optimum"), ("l2", "L2(phi_hat - phi)"),
-                           ("max_centroid_error", "max |p_i - C_hat_i|"), ("consensus", "consensus spread"),
-                           ("missed_ticks", "world ticks missed"), ("alive", "robots alive at the end")):
+        for key, label in (
+            ("cost_ratio", "cost / k-means optimum"),
+            ("l2", "L2(phi_hat - phi)"),
+            ("max_centroid_error", "max |p_i - C_hat_i|"),
+            ("consensus", "consensus spread"),
+            ("missed_ticks", "world ticks missed"),
+            ("alive", "robots alive at the end"),
+        ):
             value = getattr(w, key)
             if value is not None:
                 print(f"  {label:<24} {value:.4f}" if isinstance(value, float) else f"  {label:<24} {value}", file=out)
@@ -346,8 +395,10 @@ def print_report(report: RunReport, out=None) -> None:
         print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
     r = report.recorder
     if r is not None:
-        print(f"  {'recorded':<24} {r.messages} messages, {r.sequences.total_gaps} sequence gaps, "
-              f"{r.rejected} rejected", file=out)
+        print(
+            f"  {'recorded':<24} {r.messages} messages, {r.sequences.total_gaps} sequence gaps, {r.rejected} rejected",
+            file=out,
+        )
     if report.log_problem is not None:
         print(f"  {'log':<24} INCOMPLETE: {report.log_problem}", file=out)
     if report.log_path is not None:

@@ -70,8 +70,12 @@ class LiveView:
         channel = self.channels.get(topic)
         if channel is None:
             name, data = topic_schema(kind)
-            channel = foxglove.Channel(topic, message_encoding="json", context=self.context,
-                                       schema=foxglove.Schema(name=name, encoding="jsonschema", data=data))
+            channel = foxglove.Channel(
+                topic,
+                message_encoding="json",
+                context=self.context,
+                schema=foxglove.Schema(name=name, encoding="jsonschema", data=data),
+            )
             self.channels[topic] = channel
         return channel
 
@@ -101,8 +105,9 @@ class LiveView:
             self.counts["replayed"] += 1
 
 
-async def serve(transport: Transport, keys: Keys, limits: Limits, *, port: int,
-                parent_pid: int | None = None, ready: Any = None) -> Counter:
+async def serve(
+    transport: Transport, keys: Keys, limits: Limits, *, port: int, parent_pid: int | None = None, ready: Any = None
+) -> Counter:
     """Serve the run on ws://127.0.0.1:``port`` until its stop message, a signal or the parent's death."""
     import foxglove
 
@@ -111,8 +116,9 @@ async def serve(transport: Transport, keys: Keys, limits: Limits, *, port: int,
     context = foxglove.Context()
     view = LiveView(keys, limits, context)
     try:
-        server = foxglove.start_server(name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context,
-                                       server_listener=_Listener(inbox))
+        server = foxglove.start_server(
+            name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context, server_listener=_Listener(inbox)
+        )
     except RuntimeError as exc:  # the SDK's FoxgloveError: the port is taken, say
         raise RuntimeFailure(f"cannot serve on 127.0.0.1:{port} ({exc})") from None
     handle = transport.subscribe(keys.everything, inbox.deliver)
@@ -152,8 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rac live", description="A run, live, over the Foxglove WebSocket protocol.")
     p.add_argument("--connect", required=True, help="router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--run-id", required=True)
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port on 127.0.0.1 (default {DEFAULT_PORT}; "
-                                                                   "0: any free one)")
+    p.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, help=f"port on 127.0.0.1 (default {DEFAULT_PORT}; 0: any free one)"
+    )
     p.add_argument("--scenario-timeout", type=float, default=60.0)
     p.add_argument("--parent-pid", type=int)
     return p
@@ -182,8 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         toml = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
         if toml is None:
-            print(f"rac live: error: no scenario served on {keys.scenario} within {args.scenario_timeout} s",
-                  file=sys.stderr)
+            print(
+                f"rac live: error: no scenario served on {keys.scenario} within {args.scenario_timeout} s",
+                file=sys.stderr,
+            )
             return ExitStatus.FAILED
         try:
             limits = Limits.of(decode_scenario(toml))
@@ -197,8 +206,11 @@ def main(argv: list[str] | None = None) -> int:
             return ExitStatus.FAILED
     finally:
         transport.close()
-    print(f"live view: {counts['forwarded']} messages forwarded, {counts['replayed']} replayed to late clients, "
-          f"{counts['rejected']} rejected", flush=True)
+    print(
+        f"live view: {counts['forwarded']} messages forwarded, {counts['replayed']} replayed to late clients, "
+        f"{counts['rejected']} rejected",
+        flush=True,
+    )
     return ExitStatus.OK
 
 

@@ -49,9 +49,18 @@ class Watched:
 
 
 class RunMonitor:
-    def __init__(self, scenario: Scenario, keys: Keys, transport: Transport, group: ProcessGroup,
-                 faults: ProcessFaultScheduler, *, progress: Callable[[str], None], kmeans_cost: float,
-                 launched_at: float | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        keys: Keys,
+        transport: Transport,
+        group: ProcessGroup,
+        faults: ProcessFaultScheduler,
+        *,
+        progress: Callable[[str], None],
+        kmeans_cost: float,
+        launched_at: float | None = None,
+    ) -> None:
         self.launched_at = launched_at  # time.monotonic() of the launch, for the startup line
         self.scenario = scenario
         self.keys = keys
@@ -70,9 +79,16 @@ class RunMonitor:
     async def watch(self, *, vital: tuple[str, ...] = VITAL) -> Watched:
         """Until the world's final status, a vital process's death, a recorder failure, or the time limit."""
         self._inbox = AsyncInbox()
-        handles = [self.transport.subscribe(key, self._inbox.deliver)
-                   for key in (self.keys.world("status"), self.keys.world("truth"), self.keys.world("log"),
-                               self.keys.control("start"), self.keys.recorder_status)]
+        handles = [
+            self.transport.subscribe(key, self._inbox.deliver)
+            for key in (
+                self.keys.world("status"),
+                self.keys.world("truth"),
+                self.keys.world("log"),
+                self.keys.control("start"),
+                self.keys.recorder_status,
+            )
+        ]
         try:
             return await self._watch(vital)
         finally:
@@ -123,8 +139,12 @@ class RunMonitor:
         except WireError as exc:
             self.watched.rejected += 1
             if self.watched.rejected in (1, 100, 10_000):
-                log.warning("launcher: rejected a message on %s: %s (%d so far)", env.key[:200], str(exc)[:200],
-                            self.watched.rejected)
+                log.warning(
+                    "launcher: rejected a message on %s: %s (%d so far)",
+                    env.key[:200],
+                    str(exc)[:200],
+                    self.watched.rejected,
+                )
             return None
 
     def _on(self, env: Envelope) -> bool:
@@ -157,8 +177,11 @@ class RunMonitor:
                 return False
             if status.status == "running" and self.clock_started is None:
                 self.clock_started = time.monotonic()
-                after = (f" {self.clock_started - self.launched_at:.1f} s after the launch"
-                         if self.launched_at is not None else "")
+                after = (
+                    f" {self.clock_started - self.launched_at:.1f} s after the launch"
+                    if self.launched_at is not None
+                    else ""
+                )
                 self.progress(f"all processes connected; the clock has started{after}")
             elif status.status in ("done", "failed"):
                 self.watched.final, self.watched.final_seq = status, env.seq
@@ -179,5 +202,7 @@ class RunMonitor:
         l2_text = f"  L2 {l2.mean():.4f}" if l2.size else ""
         spread_text = f"  spread {truth.consensus:.4f}" if truth.consensus is not None else ""
         cost_text = f"H={cost:.4e}" if cost is not None else "H=-"
-        return (f"t={truth.t:6.2f}s  {counts}  alive {int(truth.alive.sum())}  {cost_text}{ratio}{l2_text}"
-                f"{spread_text}  missed ticks {truth.missed_ticks}")
+        return (
+            f"t={truth.t:6.2f}s  {counts}  alive {int(truth.alive.sum())}  {cost_text}{ratio}{l2_text}"
+            f"{spread_text}  missed ticks {truth.missed_ticks}"
+        )

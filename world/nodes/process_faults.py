@@ -20,8 +20,16 @@ Restart = Callable[[int], None]  # start robot i's process again
 
 
 class ProcessFaultScheduler:
-    def __init__(self, faults: tuple[ProcessFaultConfig, ...], group: ProcessGroup, transport: Transport, keys: Keys,
-                 *, restart: Restart, progress: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        faults: tuple[ProcessFaultConfig, ...],
+        group: ProcessGroup,
+        transport: Transport,
+        keys: Keys,
+        *,
+        restart: Restart,
+        progress: Callable[[str], None],
+    ) -> None:
         self.faults = faults
         self.group = group
         self.transport = transport

@@ -79,8 +79,9 @@ class ProcessGroup:
         self.run_dir = run_dir
         self.children: list[Child] = []
 
-    def spawn(self, name: str, args: list[str], *, netns: str | None = None,
-              env: dict[str, str] | None = None) -> Child:
+    def spawn(
+        self, name: str, args: list[str], *, netns: str | None = None, env: dict[str, str] | None = None
+    ) -> Child:
         """``python args...`` as a child named ``name`` (inside network namespace ``netns`` when given: ``ip
         netns exec`` execs Python, so the pid stays the child's own), with ``env`` added to its environment."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -88,9 +89,14 @@ class ProcessGroup:
         handle = path.open("ab")
         prefix = ["ip", "netns", "exec", netns] if netns else []
         try:
-            proc = subprocess.Popen([*prefix, sys.executable, *args], stdout=handle, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env={**child_env(), **(env or {})},
-                                    start_new_session=True)
+            proc = subprocess.Popen(
+                [*prefix, sys.executable, *args],
+                stdout=handle,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env={**child_env(), **(env or {})},
+                start_new_session=True,
+            )
         finally:
             handle.close()
         child = Child(name=name, proc=proc, log_path=path)

@@ -47,9 +47,19 @@ def _describe(exc: OSError) -> str:
 
 
 class RecorderProcess:
-    def __init__(self, transport: Transport, keys: Keys, path: Path, *, scenario_toml: bytes,
-                 context: RunContext | None, flush_interval: float = 1.0, stop_grace: float = 0.5,
-                 parent_pid: int | None = None, wall: Callable[[], int] = wall_ns) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        keys: Keys,
+        path: Path,
+        *,
+        scenario_toml: bytes,
+        context: RunContext | None,
+        flush_interval: float = 1.0,
+        stop_grace: float = 0.5,
+        parent_pid: int | None = None,
+        wall: Callable[[], int] = wall_ns,
+    ) -> None:
         self.transport = transport
         self.wall = wall
         self.keys = keys
@@ -76,8 +86,12 @@ class RecorderProcess:
                 writer = RunLogWriter(stream, limits=self.limits)
                 writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(self.wall())})
                 if self.context is not None:
-                    writer.context(scenario_to_toml(self.scenario, with_docs=False), scenario_to_json(self.scenario),
-                                   self.context, unix_ns=self.wall())
+                    writer.context(
+                        scenario_to_toml(self.scenario, with_docs=False),
+                        scenario_to_json(self.scenario),
+                        self.context,
+                        unix_ns=self.wall(),
+                    )
                 writer.flush()
             except OSError as exc:
                 raise RecorderFailed(f"cannot write {self.path}: {_describe(exc)}") from None
@@ -95,8 +109,11 @@ class RecorderProcess:
                 raise RecorderFailed(f"cannot finish {self.path}: {_describe(exc)}") from None
             self._announce(self.summary)
         except RecorderFailed as exc:
-            self.summary = (writer.summary("failed", error=str(exc), path=str(self.path)) if writer is not None else
-                            RecorderSummary(status="failed", error=str(exc), path=str(self.path)))
+            self.summary = (
+                writer.summary("failed", error=str(exc), path=str(self.path))
+                if writer is not None
+                else RecorderSummary(status="failed", error=str(exc), path=str(self.path))
+            )
             log.error("%s", exc)
             self._announce(self.summary)
         finally:
@@ -110,8 +127,15 @@ class RecorderProcess:
                 except OSError:
                     pass  # the failure is already reported
         s = self.summary
-        log.info("recorder %s: %d messages (%d bytes) to %s; %d sequence gaps, %d rejected", s.status, s.messages,
-                 s.bytes, self.path, s.sequences.total_gaps, s.rejected)
+        log.info(
+            "recorder %s: %d messages (%d bytes) to %s; %d sequence gaps, %d rejected",
+            s.status,
+            s.messages,
+            s.bytes,
+            self.path,
+            s.sequences.total_gaps,
+            s.rejected,
+        )
         return s
 
     def _announce(self, summary: RecorderSummary) -> None:
@@ -163,8 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", required=True)
     p.add_argument("--out", help="MCAP file (default: logs/<run-id>.mcap)")
     p.add_argument("--flush", type=float, default=1.0, help="seconds between flushes (default 1)")
-    p.add_argument("--scenario-timeout", type=float, default=60.0,
-                   help="wall seconds to wait for the world to serve the scenario")
+    p.add_argument(
+        "--scenario-timeout", type=float, default=60.0, help="wall seconds to wait for the world to serve the scenario"
+    )
     p.add_argument("--parent-pid", type=int)
     return p
 
@@ -191,8 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         toml = fetch_when_served(transport, keys.scenario, keys.alive("world"), args.scenario_timeout)
         if toml is None:
-            print(f"rac recorder: error: no scenario served on {keys.scenario} within {args.scenario_timeout} s",
-                  file=sys.stderr)
+            print(
+                f"rac recorder: error: no scenario served on {keys.scenario} within {args.scenario_timeout} s",
+                file=sys.stderr,
+            )
             return ExitStatus.FAILED
         raw = transport.query(keys.context, timeout=10.0)
         context = None
@@ -202,8 +229,15 @@ def main(argv: list[str] | None = None) -> int:
             except WireError as exc:
                 log.warning("the world served an unusable run context (%s); the log goes without attachments", exc)
         try:
-            recorder = RecorderProcess(transport, keys, out, scenario_toml=toml, context=context,
-                                       flush_interval=args.flush, parent_pid=args.parent_pid)
+            recorder = RecorderProcess(
+                transport,
+                keys,
+                out,
+                scenario_toml=toml,
+                context=context,
+                flush_interval=args.flush,
+                parent_pid=args.parent_pid,
+            )
         except WireError as exc:
             print(f"rac recorder: error: the world served an unusable scenario ({exc})", file=sys.stderr)
             return ExitStatus.FAILED

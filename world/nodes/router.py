@@ -21,15 +21,29 @@ from protocol.lifecycle import ExitStatus, configure_logging
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rac router", description="The Zenoh router of a host, for runs.")
-    p.add_argument("--listen", required=True, help="for this host's clients: tcp/127.0.0.1:PORT or "
-                                                   "unixsock-stream/PATH")
-    p.add_argument("--link-listen", action="append", default=[], metavar="ENDPOINT",
-                   help="accept other hosts' routers on this named address, e.g. tls/10.0.0.1:7448 (repeatable; "
-                        "never 0.0.0.0)")
-    p.add_argument("--link-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="link to the router listening there, e.g. tls/10.0.0.1:7448 (repeatable)")
-    p.add_argument("--link-timeout", type=float, default=30.0,
-                   help="seconds for --link-connect links to come up before the router gives up (default 30)")
+    p.add_argument(
+        "--listen", required=True, help="for this host's clients: tcp/127.0.0.1:PORT or unixsock-stream/PATH"
+    )
+    p.add_argument(
+        "--link-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="accept other hosts' routers on this named address, e.g. tls/10.0.0.1:7448 (repeatable; never 0.0.0.0)",
+    )
+    p.add_argument(
+        "--link-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="link to the router listening there, e.g. tls/10.0.0.1:7448 (repeatable)",
+    )
+    p.add_argument(
+        "--link-timeout",
+        type=float,
+        default=30.0,
+        help="seconds for --link-connect links to come up before the router gives up (default 30)",
+    )
     p.add_argument("--extra", help="JSON file with extra router configuration (tls, auth, access_control)")
     p.add_argument("--parent-pid", type=int, help="stop when this process (the launcher) dies")
     return p
@@ -43,8 +57,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         extra = load_extra_config(args.extra) if args.extra else None
-        session = open_router(args.listen, link_listen=tuple(args.link_listen), link_connect=tuple(args.link_connect),
-                              link_timeout_s=args.link_timeout, extra=extra)
+        session = open_router(
+            args.listen,
+            link_listen=tuple(args.link_listen),
+            link_connect=tuple(args.link_connect),
+            link_timeout_s=args.link_timeout,
+            extra=extra,
+        )
     except ConfigError as exc:
         print(f"rac router: error: {exc}", file=sys.stderr)
         return ExitStatus.USAGE
@@ -54,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    links = "".join(f"; routers on {e}" for e in args.link_listen) + "".join(f"; linked to {e}"
-                                                                            for e in args.link_connect)
+    links = "".join(f"; routers on {e}" for e in args.link_listen) + "".join(
+        f"; linked to {e}" for e in args.link_connect
+    )
     print(f"router listening on {args.listen}{links}", flush=True)
     try:
         while not stop.wait(0.5):

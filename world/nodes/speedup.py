@@ -56,9 +56,11 @@ def choose_speedup(costs: Costs) -> tuple[float, str]:
     spare = costs.cores * UTILISATION - n * IDLE_CORES_PER_ROBOT
     raw = spare * costs.dt * 1e3 / per_tick_ms if spare > 0 else 0.0
     speedup = min(1.0, max(0.01, round(raw, 2 if raw < 0.1 else 1 if raw >= 1 else 2)))
-    why = (f"{costs.cores} cores at {UTILISATION:.0%}; a tick ({costs.dt * 1e3:g} ms simulated) costs {n} robots x "
-           f"({costs.step_ms:.2f} ms step + {RUNTIME_MS_PER_TICK} ms runtime) + world {costs.world_ms:.1f} ms + "
-           f"{messages_per_tick(n):.0f} messages x {MESSAGE_MS} ms = {per_tick_ms:.0f} ms of CPU")
+    why = (
+        f"{costs.cores} cores at {UTILISATION:.0%}; a tick ({costs.dt * 1e3:g} ms simulated) costs {n} robots x "
+        f"({costs.step_ms:.2f} ms step + {RUNTIME_MS_PER_TICK} ms runtime) + world {costs.world_ms:.1f} ms + "
+        f"{messages_per_tick(n):.0f} messages x {MESSAGE_MS} ms = {per_tick_ms:.0f} ms of CPU"
+    )
     if raw > 1.0:
         why += " (real time is the most auto picks)"
     return speedup, why
@@ -75,8 +77,13 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
             return Costs(**json.loads(cache.read_text())), True
         except (OSError, ValueError, TypeError):
             pass
-    proc = subprocess.run([sys.executable, "-m", "world.sim.calibrate", str(scenario_toml)], capture_output=True,
-                          text=True, timeout=timeout, env=child_env())
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.sim.calibrate", str(scenario_toml)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=child_env(),
+    )
     if proc.returncode != 0:
         raise RuntimeFailure(f"network.speedup auto: the calibration failed: {proc.stderr.strip()[-500:]}")
     costs = Costs(**json.loads(proc.stdout))

@@ -50,12 +50,21 @@ _STOP = object()
 
 
 class WorldProcess:
-    def __init__(self, scenario: Scenario, truth: Truth, transport: Transport, keys: Keys, *,
-                 expect_recorder: bool = True, parent_pid: int | None = None,
-                 wall: Callable[[], int] = wall_ns) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        truth: Truth,
+        transport: Transport,
+        keys: Keys,
+        *,
+        expect_recorder: bool = True,
+        parent_pid: int | None = None,
+        wall: Callable[[], int] = wall_ns,
+    ) -> None:
         if scenario.network.speedup == "auto":
-            raise ConfigError("network.speedup", "a number (rac run resolves 'auto' before it starts the world)",
-                              "auto")
+            raise ConfigError(
+                "network.speedup", "a number (rac run resolves 'auto' before it starts the world)", "auto"
+            )
         self.scenario = resolve_scenario(scenario, truth)
         self.wall = wall
         self.truth = truth
@@ -114,8 +123,10 @@ class WorldProcess:
             self.transport.watch_tokens(self.keys.alive_all, lambda k, up: inbox.deliver(("token", k, up))),
             self.transport.declare_token(self.keys.alive("world")),
         ]
-        self._from_robots = [self.transport.subscribe_buffered(self.keys.robots(kind), capacity=ROBOT_BUFFER)
-                             for kind in ("cmd", "state")]
+        self._from_robots = [
+            self.transport.subscribe_buffered(self.keys.robots(kind), capacity=ROBOT_BUFFER)
+            for kind in ("cmd", "state")
+        ]
         handles += self._from_robots
         watcher = None
         if self.parent_pid is not None:
@@ -205,8 +216,11 @@ class WorldProcess:
             if late > dt / 2:
                 self.missed_ticks += 1
                 if self.missed_ticks in (1, 10, 100) or self.missed_ticks % 1000 == 0:
-                    self.log_line("warning", f"tick {tick} started {late * 1e3:.0f} ms (simulated) late; "
-                                             f"{self.missed_ticks} ticks missed so far")
+                    self.log_line(
+                        "warning",
+                        f"tick {tick} started {late * 1e3:.0f} ms (simulated) late; "
+                        f"{self.missed_ticks} ticks missed so far",
+                    )
             self._take_in_robots()
             converged = s.run.stop_on_convergence and self.model.converged()
             if tick > 0 and not converged:
@@ -224,8 +238,13 @@ class WorldProcess:
             if self.model.tick % viz_every == 0 or done:
                 self._viz(t)
             if done:
-                self.outcome = ("converged" if converged else "time limit" if self.model.tick >= total
-                                else f"every robot is gone at t = {self.model.t:.2f} s")
+                self.outcome = (
+                    "converged"
+                    if converged
+                    else "time limit"
+                    if self.model.tick >= total
+                    else f"every robot is gone at t = {self.model.t:.2f} s"
+                )
                 return
             tick += 1
 
@@ -292,8 +311,10 @@ class WorldProcess:
         role, i = parsed
         if role == "robot" and i is not None and i < self.n and self.model.alive[i] and self.clock is not None:
             self.model.drop_robot(i)
-            self.log_line("warning", f"robot {i}'s process is gone (liveliness); it leaves the topology "
-                                     f"at t = {self.model.t:.2f} s")
+            self.log_line(
+                "warning",
+                f"robot {i}'s process is gone (liveliness); it leaves the topology at t = {self.model.t:.2f} s",
+            )
 
     def _reject(self, key: str, reason: str) -> None:
         short = reason.split(":")[0]
@@ -309,21 +330,37 @@ class WorldProcess:
         m = self.model
         modes = [(-1 if i not in m.latest else int(PHASE_MODE[m.latest[i].phase])) for i in range(self.n)]
         cells = [c.vertices for c in m.cells]
-        self.publish(self.keys.viz("scene"), foxglove.scene_update(
-            stamp, m.positions, modes, cells, [np.array(tr) for tr in self.trails], m.alive.tolist(),
-            m.region.vertices), stamp_ns=stamp)
+        self.publish(
+            self.keys.viz("scene"),
+            foxglove.scene_update(
+                stamp,
+                m.positions,
+                modes,
+                cells,
+                [np.array(tr) for tr in self.trails],
+                m.alive.tolist(),
+                m.region.vertices,
+            ),
+            stamp_ns=stamp,
+        )
         g = self.truth.geometry.grid
         step = max(1, g.xs.size // 100)
         origin = (g.xs[0] - g.dx / 2, g.ys[0] - g.dy / 2)
         cell = (g.dx * step, g.dy * step)
         if m.tick % max(1, int(round(10.0 / self.scenario.run.dt))) == 0:
-            self.publish(self.keys.viz("phi"), foxglove.grid(stamp, self.truth.phi_grid[::step, ::step],
-                                                             origin=origin, cell_size=cell), stamp_ns=stamp)
+            self.publish(
+                self.keys.viz("phi"),
+                foxglove.grid(stamp, self.truth.phi_grid[::step, ::step], origin=origin, cell_size=cell),
+                stamp_ns=stamp,
+            )
         first = next((i for i in range(self.n) if i in m.latest), None)
         if first is not None:
             phi_hat = g.basis.on_grid(m.latest[first].a_hat, g.gx[::step], g.gy[::step])
-            self.publish(self.keys.viz("phi_hat"), foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell,
-                                                                 name="phi_hat"), stamp_ns=stamp)
+            self.publish(
+                self.keys.viz("phi_hat"),
+                foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell, name="phi_hat"),
+                stamp_ns=stamp,
+            )
 
     def summary(self) -> WorldSummary:
         s = self.last_sample
@@ -332,15 +369,24 @@ class WorldProcess:
             alive = s.alive
             l2, errors = s.errors.l2[alive], s.centroid_error[alive]
             kmeans = self.truth.kmeans_cost
-            extra = {"cost": s.cost, "cost_ratio": s.cost / kmeans if s.cost is not None and kmeans > 0 else None,
-                     "l2": float(l2.mean()) if l2.size and np.isfinite(l2).all() else None,
-                     "consensus": s.consensus,
-                     "max_centroid_error": float(errors.max()) if errors.size and np.isfinite(errors).all()
-                     else None}
-        return WorldSummary(outcome=self.outcome[:400], t=self.model.t, ticks=self.model.tick,
-                            missed_ticks=self.missed_ticks, worst_lateness_s=self.worst_lateness,
-                            zeroed_commands=self.model.zeroed_commands, received=dict(self.counts),
-                            alive=int(self.model.alive.sum()), **extra)
+            extra = {
+                "cost": s.cost,
+                "cost_ratio": s.cost / kmeans if s.cost is not None and kmeans > 0 else None,
+                "l2": float(l2.mean()) if l2.size and np.isfinite(l2).all() else None,
+                "consensus": s.consensus,
+                "max_centroid_error": float(errors.max()) if errors.size and np.isfinite(errors).all() else None,
+            }
+        return WorldSummary(
+            outcome=self.outcome[:400],
+            t=self.model.t,
+            ticks=self.model.tick,
+            missed_ticks=self.missed_ticks,
+            worst_lateness_s=self.worst_lateness,
+            zeroed_commands=self.model.zeroed_commands,
+            received=dict(self.counts),
+            alive=int(self.model.alive.sum()),
+            **extra,
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -366,8 +412,9 @@ def main(argv: list[str] | None = None) -> int:
         keys = Keys(args.run_id)
         scenario = load_scenario(args.scenario, args.overrides)
         if scenario.network.speedup == "auto":
-            raise ConfigError("network.speedup", "a number (rac run resolves 'auto' before it starts the world)",
-                              "auto")
+            raise ConfigError(
+                "network.speedup", "a number (rac run resolves 'auto' before it starts the world)", "auto"
+            )
         base = Path(args.scenario).resolve().parent if args.scenario else None
         truth = compute_truth(scenario, base_dir=base)
     except (ConfigError, FieldDataError) as exc:
@@ -379,8 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rac world: error: {exc}", file=sys.stderr)
         return ExitStatus.FAILED
     try:
-        world = WorldProcess(scenario, truth, transport, keys, expect_recorder=not args.no_recorder,
-                             parent_pid=args.parent_pid)
+        world = WorldProcess(
+            scenario, truth, transport, keys, expect_recorder=not args.no_recorder, parent_pid=args.parent_pid
+        )
         summary = asyncio.run(world.run())
     finally:
         transport.close()

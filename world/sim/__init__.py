@@ -8,5 +8,18 @@ from world.sim.resolve import resolve_scenario
 from world.sim.topology import voronoi_graph
 from world.sim.truth import Truth, compute_truth, run_context
 
-__all__ = ["Field", "Lockstep", "RunResult", "Truth", "WorldModel", "build_field", "compute_truth",
-           "initial_positions", "resolve_scenario", "run_context", "run_lockstep", "summary", "voronoi_graph"]
+__all__ = [
+    "Field",
+    "Lockstep",
+    "RunResult",
+    "Truth",
+    "WorldModel",
+    "build_field",
+    "compute_truth",
+    "initial_positions",
+    "resolve_scenario",
+    "run_context",
+    "run_lockstep",
+    "summary",
+    "voronoi_graph",
+]

@@ -63,8 +63,9 @@ def fit_size(scenario: Scenario, field: Field, per_side: int, *, timed: bool = T
     geometry = make_geometry(s)
     rec = reconstruction(s, field, geometry)
     step = control_step_seconds(s, geometry, field, phi_eps_max=rec.phi_eps_max) if timed else math.nan
-    return SizeFit(per_side=per_side, m=geometry.basis.m, phi_eps_max=rec.phi_eps_max, eps_lp=rec.eps_lp,
-                   l2=rec.l2, step_s=step)
+    return SizeFit(
+        per_side=per_side, m=geometry.basis.m, phi_eps_max=rec.phi_eps_max, eps_lp=rec.eps_lp, l2=rec.l2, step_s=step
+    )
 
 
 def lattice(region: Region, n: int) -> np.ndarray:
@@ -83,12 +84,12 @@ def lattice(region: Region, n: int) -> np.ndarray:
         side += 1
 
 
-def control_step_seconds(scenario: Scenario, geometry: Geometry, field: Field, *, phi_eps_max: float,
-                         steps: int = TIMED_STEPS) -> float:
+def control_step_seconds(
+    scenario: Scenario, geometry: Geometry, field: Field, *, phi_eps_max: float, steps: int = TIMED_STEPS
+) -> float:
     """Median wall time (s) of robot 0's control step (``core.on_observation``) over ``steps`` steps along
     the start of its tour, its n - 1 neighbours fixed on a lattice and known to it."""
-    params = core.make_params(replace_in(scenario, **{"run.algorithm": "robust"}), 0, phi_eps_max,
-                              geometry=geometry)
+    params = core.make_params(replace_in(scenario, **{"run.algorithm": "robust"}), 0, phi_eps_max, geometry=geometry)
     positions = lattice(geometry.region, params.n)
     p = positions[0]
     cell = voronoi_cell(geometry.region, p, {j: positions[j] for j in range(1, params.n)})
@@ -97,15 +98,29 @@ def control_step_seconds(scenario: Scenario, geometry: Geometry, field: Field, *
 
     def observe(state, tick: int, point: np.ndarray):
         sample = np.array([[point[0], point[1], float(field(point[None, :])[0])]])
-        obs = Observation(robot=0, seq=tick, stamp=tick * params.dt, tick=tick, position=point, samples=sample,
-                          neighbours=neighbours)
+        obs = Observation(
+            robot=0, seq=tick, stamp=tick * params.dt, tick=tick, position=point, samples=sample, neighbours=neighbours
+        )
         return core.on_observation(params, state, obs, tick * params.dt)
 
     state, _ = observe(state, 0, p)
     for j in neighbours:
-        msg = RobotStateMsg(robot=j, seq=0, stamp=0.0, tick=0, position=positions[j], a_hat=state.a_hat, mode=0,
-                            phase="partition", used=(), centroid=positions[j], lam_max=1.0, lam_min=1.0,
-                            beta_norm=0.0, mass=0.0)
+        msg = RobotStateMsg(
+            robot=j,
+            seq=0,
+            stamp=0.0,
+            tick=0,
+            position=positions[j],
+            a_hat=state.a_hat,
+            mode=0,
+            phase="partition",
+            used=(),
+            centroid=positions[j],
+            lam_max=1.0,
+            lam_min=1.0,
+            beta_norm=0.0,
+            mass=0.0,
+        )
         state, _ = core.on_message(params, state, msg)
     mine = params.tour_centres[cell.contains(params.tour_centres)]
     state = replace(state, phase="tour", tour=mine[plan_tour(p, mine)], tour_index=0)
@@ -143,16 +158,24 @@ def choose_per_side(scenario: Scenario, field: Field) -> tuple[int, list[SizeFit
         previous = size
     within = [f for f in tried if f.step_s <= b.auto_step_budget] or tried[:1]
     best = min(within, key=lambda f: f.phi_eps_max)
-    return best.per_side, tried, (f"{best.per_side} per side, the closest within the step budget "
-                                  f"({best.phi_eps_max:.3g}, {best.phi_eps_max / spread:.0%} of phi's range): no "
-                                  f"basis from {AUTO_SIZES[0]} to {AUTO_SIZES[1]} per side within "
-                                  f"{1e3 * b.auto_step_budget:.2f} ms fits phi_eps_max under {target:.3g}")
+    return (
+        best.per_side,
+        tried,
+        (
+            f"{best.per_side} per side, the closest within the step budget "
+            f"({best.phi_eps_max:.3g}, {best.phi_eps_max / spread:.0%} of phi's range): no "
+            f"basis from {AUTO_SIZES[0]} to {AUTO_SIZES[1]} per side within "
+            f"{1e3 * b.auto_step_budget:.2f} ms fits phi_eps_max under {target:.3g}"
+        ),
+    )
 
 
 def _why(fit: SizeFit, target: float, spread: float, budget: float) -> str:
-    return (f"{fit.per_side} per side: phi_eps_max {fit.phi_eps_max:.3g} <= {target:.3g} "
-            f"({fit.phi_eps_max / spread:.0%} of phi's range), control step {1e3 * fit.step_s:.2f} ms "
-            f"<= {1e3 * budget:.2f} ms")
+    return (
+        f"{fit.per_side} per side: phi_eps_max {fit.phi_eps_max:.3g} <= {target:.3g} "
+        f"({fit.phi_eps_max / spread:.0%} of phi's range), control step {1e3 * fit.step_s:.2f} ms "
+        f"<= {1e3 * budget:.2f} ms"
+    )
 
 
 def resolve_basis(scenario: Scenario, *, field: Field | None = None, base_dir=None) -> Scenario:
@@ -169,10 +192,14 @@ def basis_warning(phi_eps_max: float, spread: float, *, per_side: int, dead_zone
     """One line for the start of a run when phi_eps_max exceeds WARN_FRACTION of phi's range, else None."""
     if not spread > 0 or phi_eps_max <= WARN_FRACTION * spread:
         return None
-    head = (f"warning: phi_eps_max = {phi_eps_max:.3g} is {phi_eps_max / spread:.0%} of phi's range "
-            f"({spread:.3g}): the {per_side} x {per_side} basis cannot represent this field")
+    head = (
+        f"warning: phi_eps_max = {phi_eps_max:.3g} is {phi_eps_max / spread:.0%} of phi's range "
+        f"({spread:.3g}): the {per_side} x {per_side} basis cannot represent this field"
+    )
     if dead_zone in ("verbatim", "safe"):
-        return (f"{head}, and the {dead_zone} dead zone ignores every error it can explain by that much, so the "
-                f"estimate may stay near a_min; try -s estimator.dead_zone=l2 (or off), or a basis fitted with "
-                f"rac basis / -s basis.per_side=auto")
+        return (
+            f"{head}, and the {dead_zone} dead zone ignores every error it can explain by that much, so the "
+            f"estimate may stay near a_min; try -s estimator.dead_zone=l2 (or off), or a basis fitted with "
+            f"rac basis / -s basis.per_side=auto"
+        )
     return f"{head}; dead_zone = {dead_zone} does not depend on phi_eps_max, but rac basis shows what a finer one buys"

@@ -34,9 +34,13 @@ def calibrate(scenario_toml: Path) -> dict[str, Any]:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    return {"robots": scenario.robots.count, "cores": cores, "dt": scenario.run.dt,
-            "step_ms": float(np.median(steps)) * 1e3 if steps else 0.0,
-            "world_ms": max(0.0, (total - float(np.sum(steps))) / ticks * 1e3)}
+    return {
+        "robots": scenario.robots.count,
+        "cores": cores,
+        "dt": scenario.run.dt,
+        "step_ms": float(np.median(steps)) * 1e3 if steps else 0.0,
+        "world_ms": max(0.0, (total - float(np.sum(steps))) / ticks * 1e3),
+    }
 
 
 if __name__ == "__main__":

@@ -152,8 +152,9 @@ def load_raster(config: FieldConfig, path: Path) -> tuple[np.ndarray, np.ndarray
         elif suffix == ".npz":
             with np.load(path, allow_pickle=False) as data:
                 if config.npz_key not in data:
-                    raise FieldDataError(f"field.npz_key: expected one of {', '.join(sorted(data))}, "
-                                         f"got {config.npz_key!r}")
+                    raise FieldDataError(
+                        f"field.npz_key: expected one of {', '.join(sorted(data))}, got {config.npz_key!r}"
+                    )
                 grid = data[config.npz_key]
                 for key, name in ((config.npz_x_key, "npz_x_key"), (config.npz_y_key, "npz_y_key")):
                     if key and key not in data:
@@ -174,8 +175,9 @@ def load_raster(config: FieldConfig, path: Path) -> tuple[np.ndarray, np.ndarray
     _check_values(grid, f"field.path {path.name}")
     for coords, size, axis in ((xs, grid.shape[1], "x"), (ys, grid.shape[0], "y")):
         if coords is not None and (coords.shape != (size,) or np.any(np.diff(coords) <= 0)):
-            raise FieldDataError(f"field.npz_{axis}_key: expected {size} increasing coordinates, "
-                                 f"got shape {coords.shape}")
+            raise FieldDataError(
+                f"field.npz_{axis}_key: expected {size} increasing coordinates, got shape {coords.shape}"
+            )
     return grid, xs, ys
 
 
@@ -206,8 +208,10 @@ def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
             header = reader.fieldnames or []
             for name in [*config.columns, *(f[0] for f in filters)]:
                 if name not in header:
-                    raise FieldDataError(f"field.columns: expected a column {name!r} in {path.name}, "
-                                         f"got columns {', '.join(header) or 'none'}")
+                    raise FieldDataError(
+                        f"field.columns: expected a column {name!r} in {path.name}, "
+                        f"got columns {', '.join(header) or 'none'}"
+                    )
             for line, row in enumerate(reader, start=2):
                 if not all(_matches(row[col], want) for col, want in filters):
                     continue
@@ -215,8 +219,9 @@ def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
                     rows.append([float(row[c]) for c in config.columns])
                 except (TypeError, ValueError):
                     got = [row[c] for c in config.columns]
-                    raise FieldDataError(f"{path.name} line {line}: expected numbers in "
-                                         f"{', '.join(config.columns)}, got {got}") from None
+                    raise FieldDataError(
+                        f"{path.name} line {line}: expected numbers in {', '.join(config.columns)}, got {got}"
+                    ) from None
     except UnicodeDecodeError as exc:
         raise FieldDataError(f"field.path: {path.name} is not UTF-8 text ({exc.reason})") from None
     data = np.array(rows, dtype=float).reshape(-1, 3)
@@ -237,8 +242,7 @@ def _matches(cell: str, want: str) -> bool:
 def _samples(config: FieldConfig, path: Path, region: Region) -> Callable[[np.ndarray], np.ndarray]:
     data = load_samples(config, path)
     xy, v = data[:, :2], data[:, 2]
-    ex = config.extent or (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()),
-                           float(xy[:, 1].max()))
+    ex = config.extent or (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max()))
     if ex[0] >= ex[1] or ex[2] >= ex[3]:
         raise FieldDataError(f"field.path: samples in {path.name} span no area (extent {ex})")
     linear = LinearNDInterpolator(xy, v)

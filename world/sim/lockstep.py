@@ -109,10 +109,17 @@ def _topic(msg: Any) -> str:
 class Lockstep:
     """One run of a scenario; ``run()`` goes to its time limit or to convergence."""
 
-    def __init__(self, scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
-                 sample_interval: float | None = None, sink: LogSink | None = None,
-                 on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
-                 step_times: list[float] | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        truth: Truth,
+        *,
+        clocks: list[ClockModel] | None = None,
+        sample_interval: float | None = None,
+        sink: LogSink | None = None,
+        on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
+        step_times: list[float] | None = None,
+    ) -> None:
         self.scenario = s = resolve_scenario(scenario, truth)
         self.n = n = s.robots.count
         self.dt = s.run.dt
@@ -161,19 +168,32 @@ class Lockstep:
         for i in range(self.n):
             self.schedule_timer(i, 0.0)
         self.push(0.0, TICK, "tick", payload=0)
-        self.stamps.world("/control/start", StartMsg(start_unix_ns=LOCKSTEP_EPOCH_NS, speedup=1.0,
-                                                     run_id="lockstep"), 0.0)
+        self.stamps.world(
+            "/control/start", StartMsg(start_unix_ns=LOCKSTEP_EPOCH_NS, speedup=1.0, run_id="lockstep"), 0.0
+        )
         self.stamps.world("/world/status", StatusMsg(status="running", t=0.0, start_unix_ns=LOCKSTEP_EPOCH_NS), 0.0)
-        handlers = {"timer": self.on_timer, "tick": self.on_tick_event, "send": self.on_send,
-                    "release": self.on_release, "process": self.on_process}
+        handlers = {
+            "timer": self.on_timer,
+            "tick": self.on_tick_event,
+            "send": self.on_send,
+            "release": self.on_release,
+            "process": self.on_process,
+        }
         while self._queue and not self._done:
             ev = heapq.heappop(self._queue)
             handlers[ev.kind](ev)
         self._finish()
         self.stats["zeroed_commands"] = self.world.zeroed_commands
-        return RunResult(scenario=s, samples=self.samples, trajectory=np.array(self.trajectory), tours=self.tours,
-                         final_states=self.states, end_time=self.end_time, converged=self.converged,
-                         stats=self.stats)
+        return RunResult(
+            scenario=s,
+            samples=self.samples,
+            trajectory=np.array(self.trajectory),
+            tours=self.tours,
+            final_states=self.states,
+            end_time=self.end_time,
+            converged=self.converged,
+            stats=self.stats,
+        )
 
     # -- handlers
 
@@ -321,25 +341,45 @@ class Lockstep:
         self._flush_decisions(t)
         final = self.samples[-1] if self.samples else None
         outcome = "converged" if self.converged else "time limit"
-        summary = WorldSummary(outcome=outcome, t=t, ticks=self.world.tick, missed_ticks=0, worst_lateness_s=0.0,
-                               zeroed_commands=self.world.zeroed_commands, received={},
-                               alive=int(self.world.alive.sum()),
-                               cost=None if final is None else final.cost,
-                               consensus=None if final is None else final.consensus)
+        summary = WorldSummary(
+            outcome=outcome,
+            t=t,
+            ticks=self.world.tick,
+            missed_ticks=0,
+            worst_lateness_s=0.0,
+            zeroed_commands=self.world.zeroed_commands,
+            received={},
+            alive=int(self.world.alive.sum()),
+            cost=None if final is None else final.cost,
+            consensus=None if final is None else final.consensus,
+        )
         self.stamps.world("/world/status", StatusMsg(status="done", t=t, reason=outcome, summary=summary), t)
 
 
-def run_lockstep(scenario: Scenario, truth: Truth, *, clocks: list[ClockModel] | None = None,
-                 sample_interval: float | None = None, sink: LogSink | None = None,
-                 on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
-                 step_times: list[float] | None = None) -> RunResult:
+def run_lockstep(
+    scenario: Scenario,
+    truth: Truth,
+    *,
+    clocks: list[ClockModel] | None = None,
+    sample_interval: float | None = None,
+    sink: LogSink | None = None,
+    on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
+    step_times: list[float] | None = None,
+) -> RunResult:
     """Run a scenario to its time limit or to convergence, with its clocks and faults.
 
     ``sink`` receives every message as a log record; ``on_tick`` sees the world after each tick;
     ``step_times``, if given, receives the duration in seconds of every robot control step.
     """
-    return Lockstep(scenario, truth, clocks=clocks, sample_interval=sample_interval, sink=sink, on_tick=on_tick,
-                    step_times=step_times).run()
+    return Lockstep(
+        scenario,
+        truth,
+        clocks=clocks,
+        sample_interval=sample_interval,
+        sink=sink,
+        on_tick=on_tick,
+        step_times=step_times,
+    ).run()
 
 
 def summary(result: RunResult, truth: Truth) -> dict[str, float]:

@@ -29,6 +29,7 @@ def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
         for i, p in enumerate(pts):
             if not region.contains(p[None, :])[0]:
                 from protocol.errors import ConfigError
+
                 raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", list(p))
         return pts
     rng = np.random.default_rng([scenario.run.seed, 1])
@@ -177,9 +178,17 @@ class WorldModel:
     def observations(self) -> list[Observation]:
         out = []
         for i in np.flatnonzero(self.alive):
-            out.append(Observation(robot=int(i), seq=int(self.obs_seq[i]), stamp=self.t, tick=self.tick,
-                                   position=self.positions[i].copy(), samples=self.samples[i],
-                                   neighbours=self.neighbours[i]))
+            out.append(
+                Observation(
+                    robot=int(i),
+                    seq=int(self.obs_seq[i]),
+                    stamp=self.t,
+                    tick=self.tick,
+                    position=self.positions[i].copy(),
+                    samples=self.samples[i],
+                    neighbours=self.neighbours[i],
+                )
+            )
             self.obs_seq[i] += 1
         return out
 
@@ -207,8 +216,9 @@ class WorldModel:
         truth, n = self.truth, self.n
         ids = np.flatnonzero(self.alive)
         pos = self.positions[ids]
-        cost, cost_model = (coverage_costs(pos, truth.points, truth.weights, truth.model_weights) if len(ids)
-                            else (math.nan, math.nan))
+        cost, cost_model = (
+            coverage_costs(pos, truth.points, truth.weights, truth.model_weights) if len(ids) else (math.nan, math.nan)
+        )
         nan = np.full(n, math.nan)
         centroid_error, param_error = nan.copy(), nan.copy()
         modes = np.full(n, -1)
@@ -231,13 +241,33 @@ class WorldModel:
         if states:
             e = self.scenario.estimator
             arr = lambda name: np.array([getattr(s, name) for s in states.values()])  # noqa: E731
-            bound = theorem_bound(arr("lam_max"), arr("lam_min"), arr("beta_norm"), min_eig,
-                                  phi_eps_max=self.phi_eps_max, lambda0=e.lambda0, a_max=e.a_max)
-        return TruthMsg(t=self.t, tick=self.tick, positions=self.positions.copy(), cost=cost, cost_model=cost_model,
-                        lyapunov=lyapunov, centroid_error=centroid_error,
-                        consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
-                        param_error=param_error, bound=bound, min_eig_sum=min_eig, errors=ErrorSet(**errors),
-                        modes=modes, alive=self.alive.copy(), converged=converged, missed_ticks=missed_ticks)
+            bound = theorem_bound(
+                arr("lam_max"),
+                arr("lam_min"),
+                arr("beta_norm"),
+                min_eig,
+                phi_eps_max=self.phi_eps_max,
+                lambda0=e.lambda0,
+                a_max=e.a_max,
+            )
+        return TruthMsg(
+            t=self.t,
+            tick=self.tick,
+            positions=self.positions.copy(),
+            cost=cost,
+            cost_model=cost_model,
+            lyapunov=lyapunov,
+            centroid_error=centroid_error,
+            consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
+            param_error=param_error,
+            bound=bound,
+            min_eig_sum=min_eig,
+            errors=ErrorSet(**errors),
+            modes=modes,
+            alive=self.alive.copy(),
+            converged=converged,
+            missed_ticks=missed_ticks,
+        )
 
     @property
     def phi_eps_max(self) -> float:

@@ -77,5 +77,9 @@ def start_warning(scenario: Scenario, truth: Truth) -> str | None:
     resolved = resolve_scenario(scenario, truth)
     inside = truth.phi_grid[truth.inside]
     dead_zone = resolved.estimator.dead_zone if resolved.run.algorithm == "robust" else "off"
-    return basis_warning(float(resolved.estimator.phi_eps_max), float(inside.max() - inside.min()),
-                         per_side=truth.geometry.basis.nx, dead_zone=dead_zone)
+    return basis_warning(
+        float(resolved.estimator.phi_eps_max),
+        float(inside.max() - inside.min()),
+        per_side=truth.geometry.basis.nx,
+        dead_zone=dead_zone,
+    )

@@ -43,8 +43,9 @@ def voronoi_cells(region: Region, positions: np.ndarray, alive: np.ndarray | Non
     return voronoi_graph(region, positions, alive)[1]
 
 
-def voronoi_graph(region: Region, positions: np.ndarray,
-                  alive: np.ndarray | None = None) -> tuple[list[tuple[int, ...]], list[Cell]]:
+def voronoi_graph(
+    region: Region, positions: np.ndarray, alive: np.ndarray | None = None
+) -> tuple[list[tuple[int, ...]], list[Cell]]:
     """Neighbour ids per robot (sorted) and the true cells. Robots not ``alive`` are left out."""
     n = len(positions)
     alive = np.ones(n, dtype=bool) if alive is None else alive

@@ -96,8 +96,9 @@ class Reconstruction:
         return max(self.eps_lp, self.eps_verified)
 
 
-def solve_linf_lp(basis: GaussianBasis, field: Field, region: Region, *, a_min: float, a_max: float,
-                  resolution: int) -> tuple[np.ndarray, float]:
+def solve_linf_lp(
+    basis: GaussianBasis, field: Field, region: Region, *, a_min: float, a_max: float, resolution: int
+) -> tuple[np.ndarray, float]:
     """min_a max_q |K(q)^T a - phi(q)| over the grid, a in [a_min, a_max]^m, with HiGHS."""
     pts = sample_points(region, resolution)
     K = basis.evaluate(pts)
@@ -123,8 +124,15 @@ def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reco
     e, t = scenario.estimator, scenario.truth
     region, basis = geometry.region, geometry.basis
     lp_pts = sample_points(region, t.lp_resolution)
-    key = _hash(b"lp", basis.cx, basis.cy, np.array([basis.sigma, e.a_min, e.a_max, t.lp_resolution]),
-                region.vertices, lp_pts, field(lp_pts))
+    key = _hash(
+        b"lp",
+        basis.cx,
+        basis.cy,
+        np.array([basis.sigma, e.a_min, e.a_max, t.lp_resolution]),
+        region.vertices,
+        lp_pts,
+        field(lp_pts),
+    )
     path = cache_dir(t.cache_dir) / f"lp-{key}.npz"
     cached = _load_cache(path)
     if cached is not None:
@@ -156,8 +164,9 @@ def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarr
     return [float(w @ d2) for w in weights]
 
 
-def weighted_kmeans(points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0,
-                    max_iter: int = 300) -> tuple[np.ndarray, float]:
+def weighted_kmeans(
+    points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0, max_iter: int = 300
+) -> tuple[np.ndarray, float]:
     """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost). The
     nearest-centre searches use every core (the answer does not depend on how many)."""
     rng = np.random.default_rng(seed)
@@ -217,8 +226,9 @@ class Truth:
         return self.geometry.grid.cell_area
 
 
-def compute_truth(scenario: Scenario, *, base_dir: Path | None = None, geometry: Geometry | None = None,
-                  with_kmeans: bool = True) -> Truth:
+def compute_truth(
+    scenario: Scenario, *, base_dir: Path | None = None, geometry: Geometry | None = None, with_kmeans: bool = True
+) -> Truth:
     """Everything a run needs to know that the robots do not; ``basis.per_side = "auto"`` is chosen here
     (``world.sim.basis_fit``), and ``resolve_scenario`` then writes the choice into the scenario."""
     if geometry is None:
@@ -237,9 +247,19 @@ def compute_truth(scenario: Scenario, *, base_dir: Path | None = None, geometry:
     centres, kcost = np.zeros((0, 2)), math.nan
     if with_kmeans:
         centres, kcost = cached_kmeans(scenario, points, weights)
-    return Truth(field=field, geometry=geometry, phi_grid=phi_grid, model_grid=model_grid, points=points,
-                 inside=inside, weights=weights, model_weights=model_grid[inside] * grid.cell_area,
-                 optimal=optimal, kmeans_centres=centres, kmeans_cost=kcost)
+    return Truth(
+        field=field,
+        geometry=geometry,
+        phi_grid=phi_grid,
+        model_grid=model_grid,
+        points=points,
+        inside=inside,
+        weights=weights,
+        model_weights=model_grid[inside] * grid.cell_area,
+        optimal=optimal,
+        kmeans_centres=centres,
+        kmeans_cost=kcost,
+    )
 
 
 def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
@@ -290,12 +310,24 @@ def reconstruction_errors(truth: Truth, a_hat: np.ndarray) -> dict[str, float]:
     e_true = phi_hat - truth.phi_grid[truth.inside]
     e_opt = phi_hat - truth.model_grid[truth.inside]
     area = g.cell_area
-    return {"linf": float(np.max(np.abs(e_true))), "l2": float(np.sqrt(np.sum(e_true**2) * area)),
-            "linf_opt": float(np.max(np.abs(e_opt))), "l2_opt": float(np.sqrt(np.sum(e_opt**2) * area))}
+    return {
+        "linf": float(np.max(np.abs(e_true))),
+        "l2": float(np.sqrt(np.sum(e_true**2) * area)),
+        "linf_opt": float(np.max(np.abs(e_opt))),
+        "l2_opt": float(np.sqrt(np.sum(e_opt**2) * area)),
+    }
 
 
-def theorem_bound(lam_max: np.ndarray, lam_min: np.ndarray, beta_norm: np.ndarray, min_eig_sum: float, *,
-                  phi_eps_max: float, lambda0: float, a_max: float) -> float:
+def theorem_bound(
+    lam_max: np.ndarray,
+    lam_min: np.ndarray,
+    beta_norm: np.ndarray,
+    min_eig_sum: float,
+    *,
+    phi_eps_max: float,
+    lambda0: float,
+    a_max: float,
+) -> float:
     """Right side of (17) from each robot's |Lambda^1/2|^2, lambda_min and |Lambda^-1/2 beta| (n,)."""
     numer = np.sum(2.0 * np.sqrt(lam_max) * (beta_norm * phi_eps_max + lambda0 * a_max / np.sqrt(lam_min)))
     return float(numer / min_eig_sum) if min_eig_sum > 0 else math.inf
@@ -323,11 +355,15 @@ def describe_bound(bound: float, error: float, largest: float, min_eig: float | 
 def bound_verdict(bound: float, largest: float) -> str:
     """Whether bound (17) is small, said plainly against ``largest_param_error``."""
     if bound >= largest:
-        return (f"not small: above {largest:.4g}, the largest error any a_hat in [a_min, a_max]^m can have, "
-                "so it certifies nothing")
+        return (
+            f"not small: above {largest:.4g}, the largest error any a_hat in [a_min, a_max]^m can have, "
+            "so it certifies nothing"
+        )
     if bound >= 0.1 * largest:
-        return (f"not small: {bound / largest:.0%} of {largest:.4g}, the largest error any a_hat in "
-                "[a_min, a_max]^m can have, so it says little")
+        return (
+            f"not small: {bound / largest:.0%} of {largest:.4g}, the largest error any a_hat in "
+            "[a_min, a_max]^m can have, so it says little"
+        )
     return f"informative: {bound / largest:.1%} of {largest:.4g}, the largest error the box allows"
 
 
@@ -335,8 +371,17 @@ def run_context(truth: Truth) -> RunContext:
     """What a run's log attaches: the true field and the optimal reconstruction on the integration grid,
     and the basis with the LP's figures."""
     g = truth.geometry
-    basis = BasisInfo(cx=g.basis.cx, cy=g.basis.cy, sigma=g.basis.sigma, scale=g.basis.scale, grid_x=g.grid.xs,
-                      grid_y=g.grid.ys, region=g.region.vertices, a_optimal=truth.optimal.a,
-                      phi_eps_max=truth.optimal.phi_eps_max, optimal_l2=truth.optimal.l2,
-                      kmeans_cost=truth.kmeans_cost if math.isfinite(truth.kmeans_cost) else None)
+    basis = BasisInfo(
+        cx=g.basis.cx,
+        cy=g.basis.cy,
+        sigma=g.basis.sigma,
+        scale=g.basis.scale,
+        grid_x=g.grid.xs,
+        grid_y=g.grid.ys,
+        region=g.region.vertices,
+        a_optimal=truth.optimal.a,
+        phi_eps_max=truth.optimal.phi_eps_max,
+        optimal_l2=truth.optimal.l2,
+        kmeans_cost=truth.kmeans_cost if math.isfinite(truth.kmeans_cost) else None,
+    )
     return RunContext(basis=basis, phi=GridF64.of(truth.phi_grid), phi_optimal=GridF64.of(truth.model_grid))

@@ -62,8 +62,9 @@ def verdict(run: RunLog, name: str) -> Verdict:
 def test_every_checker_holds_on_a_clean_run(clean):
     results = {v.name: v for v in run_checks(replay(clean))}
     assert set(results) == set(CHECKS)
-    assert {n: v.status for n, v in results.items()} == {n: TRUE for n in CHECKS}, \
-        {n: v.detail for n, v in results.items() if v.status != TRUE}
+    assert {n: v.status for n, v in results.items()} == {n: TRUE for n in CHECKS}, {
+        n: v.detail for n, v in results.items() if v.status != TRUE
+    }
     assert exit_status(list(results.values())) == 0
 
 
@@ -76,6 +77,7 @@ def _last_truth_changed(clean, edit: Callable[[TruthMsg], TruthMsg], extra: Call
         if seen["k"] == last:
             return edit(record)
         return extra(topic, record) if extra else record
+
     return replay(clean, change, **kw)
 
 
@@ -109,6 +111,7 @@ def test_stopped_at_tour_fails_when_another_robot_moves(clean):
         if topic == f"/world/obs/{other}" and r.tick == tour.tick + 1:
             return replace(r, position=r.position + 0.01)
         return r
+
     v = verdict(replay(clean, change), "stopped-at-tour")
     assert v.status == FALSE and v.counterexamples[0]["moving"] == other
 
@@ -119,6 +122,7 @@ def test_tours_cover_centres_fails_when_a_centre_is_left_out(clean):
             keep = [k for k, c in enumerate(r.centres) if c != 7]
             return replace(r, centres=tuple(r.centres[k] for k in keep), waypoints=r.waypoints[keep])
         return r
+
     v = verdict(replay(clean, change), "tours-cover-centres")
     assert v.status == FALSE and v.counterexamples == [{"centre": 7}]
 
@@ -128,16 +132,21 @@ def test_modes_forward_fails_on_a_mode_or_tuple_going_back(clean):
     back = lambda topic, r: replace(r, mode=0) if topic == "/robot/0/state" and r.seq == last0 else r  # noqa: E731
     assert verdict(replay(clean, back), "modes-forward").status == FALSE
     last2 = max(r.seq for topic, r, _ in clean[2].records if topic == "/robot/2/flood")
-    tuple_back = (lambda topic, r: replace(r, modes=(0,) * len(r.modes))
-                  if topic == "/robot/2/flood" and r.seq == last2 else r)
+    tuple_back = lambda topic, r: (
+        replace(r, modes=(0,) * len(r.modes)) if topic == "/robot/2/flood" and r.seq == last2 else r
+    )
     assert verdict(replay(clean, tuple_back), "modes-forward").status == FALSE
 
 
 def test_own_slot_fails_on_a_broadcast_outside_its_slot(clean):
     s = clean[0]
     shift = s.control.tdma_period / s.robots.count  # into the next robot's slot
-    v = verdict(replay(clean, lambda topic, r: replace(r, stamp=r.stamp + shift)
-                       if topic == "/robot/1/flood" and r.seq == 5 else r), "own-slot")
+    v = verdict(
+        replay(
+            clean, lambda topic, r: replace(r, stamp=r.stamp + shift) if topic == "/robot/1/flood" and r.seq == 5 else r
+        ),
+        "own-slot",
+    )
     assert v.status == FALSE and len(v.counterexamples) == 1 and v.counterexamples[0]["robot"] == 1
 
 
@@ -151,8 +160,14 @@ def test_flood_latency_fails_when_a_robot_learns_too_late(clean):
 
 def test_convergence_checkers_fail_on_planted_final_values(clean):
     assert verdict(_last_truth_changed(clean, lambda t: replace(t, consensus=0.1)), "consensus").status == FALSE
-    errors = lambda t: replace(t, centroid_error=np.where(np.arange(t.centroid_error.size) == 0, 0.2,  # noqa: E731
-                                                          t.centroid_error))
+    errors = lambda t: replace(
+        t,
+        centroid_error=np.where(
+            np.arange(t.centroid_error.size) == 0,
+            0.2,  # noqa: E731
+            t.centroid_error,
+        ),
+    )
     assert verdict(_last_truth_changed(clean, errors), "centroids").status == FALSE
     assert verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1e-3)), "bound-17").status == FALSE
     informative = verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1.0)), "bound-17")
@@ -165,8 +180,9 @@ def test_convergence_checkers_fail_on_planted_final_values(clean):
 
 
 def test_cost_and_lyapunov_checkers_fail_on_a_rise(clean):
-    covering = [k for k, (topic, r, _) in enumerate(clean[2].records)
-                if topic == "/world/truth" and (r.modes == 2).all()]
+    covering = [
+        k for k, (topic, r, _) in enumerate(clean[2].records) if topic == "/world/truth" and (r.modes == 2).all()
+    ]
     k = covering[len(covering) // 2]
 
     def at(edit):
@@ -175,7 +191,9 @@ def test_cost_and_lyapunov_checkers_fail_on_a_rise(clean):
         def change(topic, r):
             seen["k"] += 1
             return edit(r) if seen["k"] == k else r
+
         return replay(clean, change)
+
     assert verdict(at(lambda t: replace(t, cost=t.cost * 1.01)), "cost-monotone").status == FALSE
     assert verdict(at(lambda t: replace(t, lyapunov=t.lyapunov * 1.001)), "lyapunov").status == FALSE
 
@@ -183,11 +201,21 @@ def test_cost_and_lyapunov_checkers_fail_on_a_rise(clean):
 def test_neighbours_only_fails_when_a_non_neighbour_is_used(clean):
     n = clean[0].robots.count
     told = {(r.robot, r.tick): r.neighbours for topic, r, _ in clean[2].records if topic.startswith("/world/obs/")}
-    target = next((r.robot, r.tick) for topic, r, _ in clean[2].records
-                  if topic.endswith("/state") and len(told[(r.robot, r.tick)]) < n - 1)
+    target = next(
+        (r.robot, r.tick)
+        for topic, r, _ in clean[2].records
+        if topic.endswith("/state") and len(told[(r.robot, r.tick)]) < n - 1
+    )
     outsider = next(j for j in range(n) if j != target[0] and j not in told[target])
-    v = verdict(replay(clean, lambda topic, r: replace(r, used=(*r.used, outsider))
-                       if topic.endswith("/state") and (r.robot, r.tick) == target else r), "neighbours-only")
+    v = verdict(
+        replay(
+            clean,
+            lambda topic, r: (
+                replace(r, used=(*r.used, outsider)) if topic.endswith("/state") and (r.robot, r.tick) == target else r
+            ),
+        ),
+        "neighbours-only",
+    )
     assert v.status == FALSE and v.counterexamples[0]["used"] == [outsider]
 
 
@@ -204,16 +232,25 @@ def test_rac_check_on_a_real_log(real_run):
     # the true cost may rise by a few 1e-3 as the robots settle on centroids of phi_hat, not of phi
     others = [n for n in CHECKS if n != "cost-monotone"]
     assert {n: results[n] for n in others} == {n: TRUE for n in others}
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(path), "--json"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "check", str(path), "--json"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode in (0, 1), proc.stderr
     data = json.loads(proc.stdout)
     assert {v["name"] for v in data["verdicts"]} == set(CHECKS)
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(path) + ".missing"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "check", str(path) + ".missing"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "rac: error:" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(path), "--only", "nothing"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "check", str(path), "--only", "nothing"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "--only: expected names among" in proc.stderr
 
 
@@ -229,19 +266,22 @@ def rewrite_log(src, dst, change) -> None:
         for m in reader.iter_metadata():
             writer.add_metadata(m.name, dict(m.metadata))
         for a in reader.iter_attachments():
-            writer.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name,
-                                  media_type=a.media_type, data=a.data)
+            writer.add_attachment(
+                create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=a.data
+            )
         schemas, channels = {}, {}
         for schema, channel, msg in reader.iter_messages(log_time_order=False):
             if schema.id not in schemas:
                 schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
-                                                               schemas[schema.id])
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id]
+                )
             obj = json.loads(msg.data)
             obj = change(channel.topic, obj)
-            writer.add_message(channels[channel.id], msg.log_time, json.dumps(obj).encode(), msg.publish_time,
-                               msg.sequence)
+            writer.add_message(
+                channels[channel.id], msg.log_time, json.dumps(obj).encode(), msg.publish_time, msg.sequence
+            )
         writer.finish()
 
 
@@ -263,8 +303,9 @@ def test_planted_violations_in_a_real_log_are_found(real_run, tmp_path):
     bad = tmp_path / "planted.mcap"
     rewrite_log(path, bad, change)
     assert planted_at == {"state": True, "flood": True}
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "check", str(bad), "--json"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "check", str(bad), "--json"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 1, proc.stderr
     verdicts = {v["name"]: v for v in json.loads(proc.stdout)["verdicts"]}
     assert verdicts["neighbours-only"]["status"] == "false"

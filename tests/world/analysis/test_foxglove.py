@@ -48,16 +48,21 @@ def foxglove_schemas(tmp_path_factory) -> Path:
     if not (out / "Grid.json").is_file():
         for stale in cache.glob("*.tgz"):
             stale.unlink()
-        packed = subprocess.run([npm, "pack", SCHEMAS_PACKAGE, "--pack-destination", str(cache)],
-                                capture_output=True, text=True, timeout=300)
+        packed = subprocess.run(
+            [npm, "pack", SCHEMAS_PACKAGE, "--pack-destination", str(cache)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert packed.returncode == 0, f"npm pack {SCHEMAS_PACKAGE} failed:\n{packed.stderr[-2000:]}"
         (tarball,) = cache.glob("foxglove-schemas-*.tgz")
         with tarfile.open(tarball) as tar:
             tar.extractall(cache / "unpacked", filter="data")
         out.mkdir(exist_ok=True)
         index = cache / "unpacked" / "package" / "dist" / "jsonschema" / "index.js"
-        dumped = subprocess.run([node, "-e", DUMP_SCHEMAS, str(index), str(out)], capture_output=True, text=True,
-                                timeout=60)
+        dumped = subprocess.run(
+            [node, "-e", DUMP_SCHEMAS, str(index), str(out)], capture_output=True, text=True, timeout=60
+        )
         assert dumped.returncode == 0, dumped.stderr
     return out
 
@@ -95,13 +100,19 @@ def clean(real_run):
 def built_messages() -> dict[str, list[dict]]:
     """The Foxglove messages the world builds, as JSON."""
     region = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
-    scene = foxglove.scene_update(START_NS, np.array([[0.1, 0.2], [0.5, 0.5]]), [0, 2], [region], [region[:2]],
-                                  [True, False], region)
+    scene = foxglove.scene_update(
+        START_NS, np.array([[0.1, 0.2], [0.5, 0.5]]), [0, 2], [region], [region[:2]], [True, False], region
+    )
     grid = foxglove.grid(START_NS, np.random.default_rng(0).random((4, 5)), origin=(0, 0), cell_size=(0.2, 0.25))
-    logs = [foxglove.log_line(START_NS + 999_999_999, level, f"a {level} line", name="world")
-            for level in foxglove.LOG_LEVELS]
-    return {"SceneUpdate": [json.loads(encode(scene))], "Grid": [json.loads(encode(grid))],
-            "Log": [json.loads(encode(line)) for line in logs]}
+    logs = [
+        foxglove.log_line(START_NS + 999_999_999, level, f"a {level} line", name="world")
+        for level in foxglove.LOG_LEVELS
+    ]
+    return {
+        "SceneUpdate": [json.loads(encode(scene))],
+        "Grid": [json.loads(encode(grid))],
+        "Log": [json.loads(encode(line)) for line in logs],
+    }
 
 
 def test_the_schemas_are_the_official_ones(foxglove_schemas):
@@ -132,8 +143,11 @@ def test_every_foxglove_message_in_a_real_log_validates(clean, foxglove_schemas)
             assert not errors, f"{topic} message {k}: {errors[0].message} at {list(errors[0].path)}"
             checked[schema] = checked.get(schema, 0) + 1
     # /world/log holds warnings (missed ticks, lost robots): a smooth run may have none
-    assert {"foxglove.SceneUpdate", "foxglove.Grid"} <= set(checked) <= {"foxglove.SceneUpdate", "foxglove.Grid",
-                                                                          "foxglove.Log"}
+    assert (
+        {"foxglove.SceneUpdate", "foxglove.Grid"}
+        <= set(checked)
+        <= {"foxglove.SceneUpdate", "foxglove.Grid", "foxglove.Log"}
+    )
     assert checked.get("foxglove.Log", 0) == len(clean.json("/world/log"))
     assert checked["foxglove.SceneUpdate"] == len(clean.json("/viz/scene")) > 10
     assert checked["foxglove.Grid"] == len(clean.json("/viz/phi")) + len(clean.json("/viz/phi_hat"))
@@ -211,8 +225,7 @@ def test_the_3d_panel_shows_the_scene_and_the_estimate_of_a_real_log(clean):
 
 @pytest.mark.processes
 def test_the_plot_panels_plot_cost_and_consensus_fields_of_a_real_log(clean):
-    paths = [p["value"] for pid, cfg in layout()["configById"].items() if pid.startswith("Plot!")
-             for p in cfg["paths"]]
+    paths = [p["value"] for pid, cfg in layout()["configById"].items() if pid.startswith("Plot!") for p in cfg["paths"]]
     assert "/world/truth.cost" in paths and "/world/truth.consensus" in paths
     truth = clean.json("/world/truth")
     for path in paths:

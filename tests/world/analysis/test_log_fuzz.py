@@ -16,7 +16,8 @@ from mcap.writer import Writer
 from protocol.errors import LogReadError
 from world.analysis.plots import plot_all
 from world.analysis.runlog import read_run
-from world.analysis.summary import render, summarize
+from world.analysis.summary import summarize
+from world.analysis.summary_text import render
 from world.experiments.runs import lockstep_to_mcap
 from world.sim.truth import compute_truth
 
@@ -27,8 +28,13 @@ PLOTTED = 10
 @pytest.fixture(scope="module")
 def tiny_log(tmp_path_factory) -> bytes:
     """A short, small run's log (tens of kB), so a thousand reads stay quick."""
-    scenario = small_scenario("robots.count=2", "basis.per_side=4", "integration.resolution=30", "run.duration=3",
-                              "truth.metrics_interval=0.5")
+    scenario = small_scenario(
+        "robots.count=2",
+        "basis.per_side=4",
+        "integration.resolution=30",
+        "run.duration=3",
+        "truth.metrics_interval=0.5",
+    )
     path = tmp_path_factory.mktemp("tiny") / "tiny.mcap"
     lockstep_to_mcap(scenario, compute_truth(scenario), path)
     return path.read_bytes()
@@ -68,7 +74,7 @@ def mutants(data: bytes, rng: random.Random, count: int):
         kind = k % 5
         b = bytearray(data)
         if kind == 0:  # cut anywhere
-            yield "truncated", bytes(b[:rng.randrange(len(b))])
+            yield "truncated", bytes(b[: rng.randrange(len(b))])
         elif kind in (1, 2):  # bit flips in one section (every section in turn), or anywhere
             start, end = spans[k % len(spans)] if kind == 1 else (0, len(b))
             for _ in range(rng.randrange(1, 4)):
@@ -111,8 +117,9 @@ def test_a_thousand_damaged_logs_never_give_a_traceback(tiny_log, tmp_path):
     assert all(v.get("read", 0) > 0 for v in outcomes.values()), outcomes  # most damage still reads
 
 
-@pytest.mark.parametrize("payload", [b"5", b"null", b"[1, 2]", b'"x"', b"true", b"{}", b"[" * 10000, b"\xff\xfe",
-                                     b'{"t": NaN}'])
+@pytest.mark.parametrize(
+    "payload", [b"5", b"null", b"[1, 2]", b'"x"', b"true", b"{}", b"[" * 10000, b"\xff\xfe", b'{"t": NaN}']
+)
 def test_non_objects_on_every_topic_are_counted_not_read(tiny_log, tmp_path, payload):
     original = tmp_path / "tiny.mcap"
     original.write_bytes(tiny_log)

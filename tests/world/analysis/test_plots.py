@@ -11,17 +11,9 @@ from test_runlog import START_NS, SYNTHETIC, LogBuilder, _truth, chunk_indexes, 
 
 from protocol.records import FaultBatch, FaultDecision, ProcessFaultMsg, StatusMsg
 from world import cli
-from world.analysis.plots import (
-    FIGURES,
-    _filled,
-    clock_offsets,
-    fault_periods,
-    flood_latency,
-    link_losses,
-    plot_all,
-    sender_losses,
-)
+from world.analysis.plots import FIGURES, _filled, plot_all
 from world.analysis.runlog import read_run
+from world.analysis.series import clock_offsets, fault_periods, flood_latency, link_losses, sender_losses
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -127,16 +119,34 @@ def test_clock_offsets_are_small_without_clock_faults(real_run):
 
 
 def test_configured_and_measured_loss_per_link(tmp_path):
-    b = LogBuilder(tmp_path / "loss.mcap", overrides=(*SYNTHETIC, "faults.loss=bernoulli", "faults.loss_rate=0.2",
-                                                      "faults.scope=flood", "faults.active_until=10.0"))
-    flood = [FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 5 == 0 else "deliver",
-                           () if k % 5 == 0 else (0.0,)) for k in range(50)]
+    b = LogBuilder(
+        tmp_path / "loss.mcap",
+        overrides=(
+            *SYNTHETIC,
+            "faults.loss=bernoulli",
+            "faults.loss_rate=0.2",
+            "faults.scope=flood",
+            "faults.active_until=10.0",
+        ),
+    )
+    flood = [
+        FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 5 == 0 else "deliver", () if k % 5 == 0 else (0.0,))
+        for k in range(50)
+    ]
     states = [FaultDecision(0.1 * k, "state", 0, 1, k, "deliver", (0.0,)) for k in range(50)]  # out of scope
     late = [FaultDecision(11.0 + k, "flood", 0, 1, 100 + k, "deliver", (0.0,)) for k in range(5)]  # after the end
     b.add("/faults/1", FaultBatch(receiver=1, decisions=tuple(flood + states + late)), t=5.0)
-    b.add("/faults/2", FaultBatch(receiver=2, decisions=(FaultDecision(1.0, "flood", 1, 2, 0, "partition", ()),
-                                                         FaultDecision(1.1, "flood", 1, 2, 1, "deliver", (0.0,)))),
-          t=5.0)
+    b.add(
+        "/faults/2",
+        FaultBatch(
+            receiver=2,
+            decisions=(
+                FaultDecision(1.0, "flood", 1, 2, 0, "partition", ()),
+                FaultDecision(1.1, "flood", 1, 2, 1, "deliver", (0.0,)),
+            ),
+        ),
+        t=5.0,
+    )
     links = {(x.sender, x.receiver): x for x in link_losses(read_run(b.close()))}
     assert set(links) == {(0, 1), (1, 2)}
     assert links[(0, 1)].decisions == 50 and links[(0, 1)].measured == pytest.approx(0.2)
@@ -154,8 +164,13 @@ def test_sender_losses_come_from_sequence_gaps(alone):
 
 def test_fault_periods_pair_pauses_with_resumes(tmp_path):
     b = LogBuilder(tmp_path / "p.mcap", with_context=False)
-    for kind, robot, t in (("pause", 1, 2.0), ("resume", 1, 3.5), ("crash", 2, 4.0), ("crash", 0, 1.0),
-                           ("restart", 0, 2.5)):
+    for kind, robot, t in (
+        ("pause", 1, 2.0),
+        ("resume", 1, 3.5),
+        ("crash", 2, 4.0),
+        ("crash", 0, 1.0),
+        ("restart", 0, 2.5),
+    ):
         b.add("/faults/processes", ProcessFaultMsg(kind=kind, robot=robot, t=t), t=t)
     for k in range(12):
         b.add("/world/truth", _truth(3, 0.5 * k, 1.0, alive=[not 2 <= k < 5, True, k < 8]), t=0.5 * k)

@@ -21,7 +21,8 @@ from mcap.writer import CompressionType, Writer
 
 from protocol.config import load_scenario, scenario_to_json, scenario_to_toml
 from protocol.errors import LogReadError
-from protocol.reading import MAGIC, finished_summary, last_log_time
+from protocol.log_end import finished_summary, last_log_time
+from protocol.reading import MAGIC
 from protocol.recording import RunLogWriter
 from protocol.records import ErrorSet, FaultBatch, FaultDecision, ProcessFaultMsg, StartMsg, TruthMsg
 from protocol.wire import Limits, encode
@@ -29,8 +30,14 @@ from world.analysis.runlog import read_run
 from world.sim.truth import compute_truth, run_context
 
 START_NS = 1_800_000_000_000_000_000
-SYNTHETIC = ("robots.count=3", "basis.per_side=3", "integration.resolution=20", "truth.lp_resolution=10",
-             "truth.verify_resolution=20", "truth.kmeans_restarts=1")
+SYNTHETIC = (
+    "robots.count=3",
+    "basis.per_side=3",
+    "integration.resolution=20",
+    "truth.lp_resolution=10",
+    "truth.verify_resolution=20",
+    "truth.kmeans_restarts=1",
+)
 
 
 # ----------------------------------------------------------------------------- helpers shared with other tests
@@ -236,8 +243,9 @@ def test_a_truncated_log_reads_back_its_complete_chunks_and_says_so(lockstep_log
     assert "the file ends inside a chunk record" in run.damage.error
     assert run.recorder_summary is None
     missing = run.missing()
-    assert any("recorder's summary" in m for m in missing) and any("after the last complete chunk" in m
-                                                                   for m in missing)
+    assert any("recorder's summary" in m for m in missing) and any(
+        "after the last complete chunk" in m for m in missing
+    )
     assert finished_summary(path)[1].endswith("has no footer: the recorder never finished it")
     assert last_log_time(path) == max(c.last_ns for c in run.channels.values())
 
@@ -268,8 +276,9 @@ def test_the_crc_is_what_catches_a_corruption_the_decompressor_cannot(tmp_path):
         w = RunLogWriter(f, limits=Limits.of(scenario), compression=CompressionType.NONE)
         w.metadata("scenario", {"toml": scenario_to_toml(scenario, with_docs=False), "json": ""})
         for k in range(3):
-            w.add("/world/truth", _truth(3, float(k), 0.125), log_time=START_NS + k, publish_time=START_NS + k,
-                  sequence=k)
+            w.add(
+                "/world/truth", _truth(3, float(k), 0.125), log_time=START_NS + k, publish_time=START_NS + k, sequence=k
+            )
         w.finish()
     raw = bytearray(path.read_bytes())
     at = raw.index(b"0.125")
@@ -377,12 +386,14 @@ def test_records_that_do_not_decode_are_counted_per_topic_and_said(tmp_path):
         for topic in ("/world/truth", "/robot/1/state", "/world/status", "/control/start"):
             cid = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             for k, payload in enumerate((b"5", b"[1, 2]", b"null", b"[" * 5000, b'{"t": "x"}')):
-                w.add_message(channel_id=cid, log_time=START_NS + k, publish_time=START_NS + k, sequence=k,
-                              data=payload)
+                w.add_message(
+                    channel_id=cid, log_time=START_NS + k, publish_time=START_NS + k, sequence=k, data=payload
+                )
         w.finish()
     run = read_run(tmp_path / "mixed.mcap")
-    assert run.damage.undecodable == {t: 5 for t in ("/world/truth", "/robot/1/state", "/world/status",
-                                                     "/control/start")}
+    assert run.damage.undecodable == {
+        t: 5 for t in ("/world/truth", "/robot/1/state", "/world/status", "/control/start")
+    }
     assert "20 records could not be read (topics /control/start (5)" in run.damage.describe()
     assert run.last_truth is None and run.start is None
 
@@ -392,13 +403,24 @@ def test_records_that_do_not_decode_are_counted_per_topic_and_said(tmp_path):
 
 def test_fault_batches_and_process_faults_become_arrays(tmp_path):
     b = LogBuilder(tmp_path / "faults.mcap")
-    b.add("/faults/1", FaultBatch(receiver=1, decisions=(
-        FaultDecision(0.5, "flood", 0, 1, 3, "loss", ()), FaultDecision(0.6, "state", 2, 1, 4, "deliver", (0.0,)),
-        FaultDecision(0.7, "flood", 2, 1, 5, "duplicate", (0.0, 0.01)))), t=0.5)
-    b.add("/faults/0", FaultBatch(receiver=0, decisions=(FaultDecision(1.5, "flood", 1, 0, 7, "partition", ()),)),
-          t=1.5)
-    b.add("/faults/2", FaultBatch(receiver=2, decisions=(FaultDecision(2.0, "flood", 0, 2, 9, "collision", ()),)),
-          t=2.0)
+    b.add(
+        "/faults/1",
+        FaultBatch(
+            receiver=1,
+            decisions=(
+                FaultDecision(0.5, "flood", 0, 1, 3, "loss", ()),
+                FaultDecision(0.6, "state", 2, 1, 4, "deliver", (0.0,)),
+                FaultDecision(0.7, "flood", 2, 1, 5, "duplicate", (0.0, 0.01)),
+            ),
+        ),
+        t=0.5,
+    )
+    b.add(
+        "/faults/0", FaultBatch(receiver=0, decisions=(FaultDecision(1.5, "flood", 1, 0, 7, "partition", ()),)), t=1.5
+    )
+    b.add(
+        "/faults/2", FaultBatch(receiver=2, decisions=(FaultDecision(2.0, "flood", 0, 2, 9, "collision", ()),)), t=2.0
+    )
     b.add("/faults/processes", ProcessFaultMsg(kind="pause", robot=2, t=3.0, pid=1), t=3.0)
     b.add("/faults/processes", ProcessFaultMsg(kind="resume", robot=2, t=4.5, pid=1), t=4.5)
     run = read_run(b.close())
@@ -416,10 +438,22 @@ def test_fault_batches_and_process_faults_become_arrays(tmp_path):
 def _truth(n: int, t: float, cost: float, *, consensus: float | None = None, alive=None) -> TruthMsg:
     """A ground-truth sample that knows only the cost (and what is given)."""
     nan = np.full(n, np.nan)
-    return TruthMsg(t=t, tick=round(t * 20), positions=np.full((n, 2), 0.5), cost=cost, cost_model=None,
-                    lyapunov=None, centroid_error=nan, consensus=consensus, param_error=nan, bound=None,
-                    min_eig_sum=None, errors=ErrorSet(nan, nan, nan, nan), modes=np.full(n, -1),
-                    alive=np.ones(n, bool) if alive is None else np.array(alive))
+    return TruthMsg(
+        t=t,
+        tick=round(t * 20),
+        positions=np.full((n, 2), 0.5),
+        cost=cost,
+        cost_model=None,
+        lyapunov=None,
+        centroid_error=nan,
+        consensus=consensus,
+        param_error=nan,
+        bound=None,
+        min_eig_sum=None,
+        errors=ErrorSet(nan, nan, nan, nan),
+        modes=np.full(n, -1),
+        alive=np.ones(n, bool) if alive is None else np.array(alive),
+    )
 
 
 def test_a_log_cut_after_a_flush_is_truncated_but_complete(tmp_path):

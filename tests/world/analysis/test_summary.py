@@ -15,7 +15,8 @@ from protocol.records import FaultBatch, FaultDecision, FloodMsg, ProcessFaultMs
 from world.analysis import summary as summary_module
 from world.analysis.checkers import Verdict
 from world.analysis.runlog import read_run
-from world.analysis.summary import Summary, render, summarize
+from world.analysis.summary import Summary, summarize
+from world.analysis.summary_text import render
 from world.experiments.bench import bench_inspect
 
 
@@ -62,8 +63,18 @@ def test_the_json_form_is_the_summary(clean):
     data = json.loads(done.stdout)
     expected = summarize(read_run(clean)).as_json()
     assert data == expected
-    assert set(data) == {"run", "robots", "channels", "sequences", "faults", "timelines", "metrics", "checkers",
-                         "damage", "warnings"}
+    assert set(data) == {
+        "run",
+        "robots",
+        "channels",
+        "sequences",
+        "faults",
+        "timelines",
+        "metrics",
+        "checkers",
+        "damage",
+        "warnings",
+    }
 
 
 def test_the_text_fits_a_terminal_and_says_what_happened(clean):
@@ -168,7 +179,7 @@ def test_bad_input_is_one_error_line_and_status_2(tmp_path, kind):
     expected = {
         "missing": f"rac: error: {path}: expected a readable MCAP file, got No such file or directory\n",
         "not mcap": f"rac: error: {path}: expected an MCAP log of a run, got a file that does not start with "
-                    "MCAP's magic bytes (it starts with b'x,y,valu')\n",
+        "MCAP's magic bytes (it starts with b'x,y,valu')\n",
         "empty": f"rac: error: {path}: expected an MCAP log of a run, got an empty file\n",
     }[kind]
     if kind == "not mcap":
@@ -187,10 +198,14 @@ def test_bad_input_is_one_error_line_and_status_2(tmp_path, kind):
 
 def test_drops_are_counted_per_link_and_fault_kind(tmp_path):
     b = LogBuilder(tmp_path / "faults.mcap", overrides=(*SYNTHETIC, "faults.loss=bernoulli", "faults.loss_rate=0.25"))
-    decisions = [FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 4 == 0 else "deliver",
-                               () if k % 4 == 0 else (0.0,)) for k in range(40)]
-    decisions += [FaultDecision(5.0, "flood", 2, 1, 0, "partition", ()),
-                  FaultDecision(5.1, "flood", 2, 1, 1, "collision", ())]
+    decisions = [
+        FaultDecision(0.1 * k, "flood", 0, 1, k, "loss" if k % 4 == 0 else "deliver", () if k % 4 == 0 else (0.0,))
+        for k in range(40)
+    ]
+    decisions += [
+        FaultDecision(5.0, "flood", 2, 1, 0, "partition", ()),
+        FaultDecision(5.1, "flood", 2, 1, 1, "collision", ()),
+    ]
     b.add("/faults/1", FaultBatch(receiver=1, decisions=tuple(decisions)), t=5.0)
     b.add("/faults/processes", ProcessFaultMsg(kind="crash", robot=2, t=6.0, pid=1), t=6.0)
     s = summarize(read_run(b.close()))
@@ -219,8 +234,10 @@ def test_gaps_are_recomputed_per_sender_when_the_recorder_never_finished(tmp_pat
     s = summarize(read_run(b.close(finish=False)))
     seq = s.sequences
     assert seq["source"] == "recomputed from the records (no recorder summary)"
-    assert seq["per_sender"] == {"robot 1": {"missing": 1, "topics": {"/robot/1/flood": 1}},
-                                 "world": {"missing": 4, "topics": {"/world/truth": 4}}}
+    assert seq["per_sender"] == {
+        "robot 1": {"missing": 1, "topics": {"/robot/1/flood": 1}},
+        "world": {"missing": 4, "topics": {"/world/truth": 4}},
+    }
     assert "  robot 1: 1 missing (flood 1)" in render(s)
 
 
@@ -232,9 +249,11 @@ def test_checker_verdicts_are_shown(clean, monkeypatch):
 
     def run_checks(run):
         seen.append(run.run_id)
-        return [Verdict("reach-cover", "every robot reaches cover", "true", "all 4 covered"),
-                Verdict("own-slot", "broadcasts in slots", "false", "2 outside", [{"robot": 1}, {"robot": 2}]),
-                Verdict("liveness", "liveness in the tail", "unknown", "tail too short")]
+        return [
+            Verdict("reach-cover", "every robot reaches cover", "true", "all 4 covered"),
+            Verdict("own-slot", "broadcasts in slots", "false", "2 outside", [{"robot": 1}, {"robot": 2}]),
+            Verdict("liveness", "liveness in the tail", "unknown", "tail too short"),
+        ]
 
     monkeypatch.setattr(summary_module, "run_checks", run_checks)
     run = read_run(clean)
@@ -263,17 +282,35 @@ def test_a_failing_checker_does_not_hide_the_summary(clean, monkeypatch):
 
 
 def test_many_robots_are_condensed_in_the_terminal():
-    timelines = [{"robot": i, "changes": [[0.0, "partition"], [1.0 + i / 10, "stopped"], [5.0 + i / 10, "cover"]]}
-                 for i in range(30)]
-    robots = [{"robot": i, "mode": "cover" if i < 28 else "explore", "phase": None, "alive": i != 29, "states": 1}
-              for i in range(30)]
-    s = Summary(run={"run_id": "x", "path": "x.mcap", "file_bytes": 10, "messages": 0, "scenario": None,
-                     "log_span_s": 1.0, "run_time_s": None, "outcome": None, "status": None},
-                robots=robots, channels=[], sequences={"source": "recorder summary", "gaps": {}, "per_sender": {},
-                                                       "records_agree": True, "rejected": 0},
-                faults={"injected": False, "configured": "none"}, timelines=timelines, metrics={"t": None},
-                checkers={"available": False, "verdicts": [], "error": None},
-                damage={"description": "intact (1 chunks, CRCs checked)", "missing": []})
+    timelines = [
+        {"robot": i, "changes": [[0.0, "partition"], [1.0 + i / 10, "stopped"], [5.0 + i / 10, "cover"]]}
+        for i in range(30)
+    ]
+    robots = [
+        {"robot": i, "mode": "cover" if i < 28 else "explore", "phase": None, "alive": i != 29, "states": 1}
+        for i in range(30)
+    ]
+    s = Summary(
+        run={
+            "run_id": "x",
+            "path": "x.mcap",
+            "file_bytes": 10,
+            "messages": 0,
+            "scenario": None,
+            "log_span_s": 1.0,
+            "run_time_s": None,
+            "outcome": None,
+            "status": None,
+        },
+        robots=robots,
+        channels=[],
+        sequences={"source": "recorder summary", "gaps": {}, "per_sender": {}, "records_agree": True, "rejected": 0},
+        faults={"injected": False, "configured": "none"},
+        timelines=timelines,
+        metrics={"t": None},
+        checkers={"available": False, "verdicts": [], "error": None},
+        damage={"description": "intact (1 chunks, CRCs checked)", "missing": []},
+    )
     text = render(s)
     assert "robots (30), final modes: 28 cover, 1 explore, 1 explore (dead)" in text
     assert "  stopped    30 robots entered, from 1.00 to 3.90 s (median 2.45)" in text

@@ -10,14 +10,14 @@ from world.analysis.tables import FaultColumns, FloodColumns, ObservationColumns
 
 
 def _obs(robot: int, tick: int, x: float) -> Observation:
-    return Observation(robot=robot, seq=tick, stamp=0.05 * tick, tick=tick, position=(x, 0.5),
-                       samples=((x, 0.5, 1.0),), neighbours=())
+    return Observation(
+        robot=robot, seq=tick, stamp=0.05 * tick, tick=tick, position=(x, 0.5), samples=((x, 0.5, 1.0),), neighbours=()
+    )
 
 
 def test_trajectories_by_tick_with_the_later_of_two_observations_and_only_the_runs_robots():
     columns = ObservationColumns()
-    for robot, tick, x in ((0, 5, 0.1), (1, 5, 0.2), (0, 6, 0.3), (0, 4, 0.4), (1, 6, 0.5), (0, 6, 0.6),
-                           (3, 6, 0.7)):
+    for robot, tick, x in ((0, 5, 0.1), (1, 5, 0.2), (0, 6, 0.3), (0, 4, 0.4), (1, 6, 0.5), (0, 6, 0.6), (3, 6, 0.7)):
         columns.add(_obs(robot, tick, x))
     traj = columns.trajectories(2)
     assert traj.tick.tolist() == [4, 5, 6]
@@ -50,8 +50,15 @@ def test_fault_kinds_and_reasons_come_back_as_names():
     faults = FaultColumns()
     assert faults.table().kind.tolist() == [] and len(faults.table()) == 0
     faults = FaultColumns()
-    faults.add(FaultBatch(receiver=1, decisions=(FaultDecision(0.5, "flood", 0, 1, 3, "loss", ()),
-                                                 FaultDecision(0.6, "state", 2, 1, 4, "deliver", (0.0, 0.1)))))
+    faults.add(
+        FaultBatch(
+            receiver=1,
+            decisions=(
+                FaultDecision(0.5, "flood", 0, 1, 3, "loss", ()),
+                FaultDecision(0.6, "state", 2, 1, 4, "deliver", (0.0, 0.1)),
+            ),
+        )
+    )
     table = faults.table()
     assert table.kind.tolist() == ["flood", "state"] and table.reason.tolist() == ["loss", "deliver"]
     assert table.copies.tolist() == [0, 2] and table.lost.tolist() == [True, False]

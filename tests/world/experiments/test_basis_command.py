@@ -24,6 +24,7 @@ def test_rac_basis_prints_each_size_and_the_auto_choice(tmp_path):
 
 
 def test_rac_basis_refuses_sizes_out_of_range():
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "basis", "--sizes", "0-3"], capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "basis", "--sizes", "0-3"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2 and "expected basis sizes from 1 to 60" in proc.stderr

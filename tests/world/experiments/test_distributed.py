@@ -32,8 +32,10 @@ def test_8_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_work
 
     scenario = small_scenario("run.duration=6.0", "faults.loss=bernoulli")
     local = run_sweep(scenario, AXES, SEEDS, workers=2, show_progress=False)
-    with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         killed: list[int] = []
 
         def kill_a_busy_worker(row: dict) -> None:
@@ -45,8 +47,15 @@ def test_8_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_work
             killed.append(pid)
 
         stats: dict[str, int] = {}
-        remote = run_sweep(scenario, AXES, SEEDS, scheduler=cluster.scheduler_address, stats=stats,
-                           on_row=kill_a_busy_worker, show_progress=False)
+        remote = run_sweep(
+            scenario,
+            AXES,
+            SEEDS,
+            scheduler=cluster.scheduler_address,
+            stats=stats,
+            on_row=kill_a_busy_worker,
+            show_progress=False,
+        )
     assert len(killed) == 1
     assert len(local) == len(remote) == 8 and stats["runs"] == 8
     assert stats["retried"] >= 1  # the killed worker's point(s), run again elsewhere

@@ -19,8 +19,15 @@ from world.analysis.runlog import read_run
 from world.experiments.bench import bench_log_tools, measure
 from world.experiments.large_log import check_continuable, write_large_log
 
-CONTINUED = ("run.duration=30.0", "clocks.drift_ppm_max=200", "clocks.offset_max=0.01", "faults.loss=bernoulli",
-             "faults.loss_rate=0.2", "faults.active_until=10", "faults.scope=robots")
+CONTINUED = (
+    "run.duration=30.0",
+    "clocks.drift_ppm_max=200",
+    "clocks.offset_max=0.01",
+    "faults.loss=bernoulli",
+    "faults.loss_rate=0.2",
+    "faults.active_until=10",
+    "faults.scope=robots",
+)
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +68,17 @@ def test_every_checker_holds_on_the_continued_log(continued):
     assert {v.name: v.status for v in verdicts} == {v.name: "true" for v in verdicts}
 
 
-@pytest.mark.parametrize("overrides, window, message", [
-    ((), 3.0, "a whole number of control.tdma_period"),
-    ((), 0.42, "a whole number of run.dt"),
-    ((), 20.0, "at most half the real run"),
-    (("faults.loss=bernoulli", "faults.loss_rate=0.1"), 4.0, "after the last fault"),
-    (('faults.processes=[{kind="pause", robot=1, at=25.0, duration=2.0}]',), 4.0, "after the last fault"),
-    (('clocks.steps=[{robot=0, at=28.0, jump=0.1}]',), 4.0, "after every clock jump"),
-])
+@pytest.mark.parametrize(
+    "overrides, window, message",
+    [
+        ((), 3.0, "a whole number of control.tdma_period"),
+        ((), 0.42, "a whole number of run.dt"),
+        ((), 20.0, "at most half the real run"),
+        (("faults.loss=bernoulli", "faults.loss_rate=0.1"), 4.0, "after the last fault"),
+        (('faults.processes=[{kind="pause", robot=1, at=25.0, duration=2.0}]',), 4.0, "after the last fault"),
+        (("clocks.steps=[{robot=0, at=28.0, jump=0.1}]",), 4.0, "after every clock jump"),
+    ],
+)
 def test_a_window_that_cannot_be_repeated_faithfully_is_refused(overrides, window, message, tmp_path):
     scenario = small_scenario("run.duration=30.0", *overrides)
     with pytest.raises(ConfigError, match=message):
@@ -102,14 +112,23 @@ def test_the_benchmark_measures_inspect_and_check_on_a_log(continued, tmp_path):
         row = figures[name]
         assert row["exit"] == 0 and row["wall_s"] > 0 and row["cpu_s"] > 0 and row["peak_rss_mb"] > 5, (name, row)
     assert figures["meets_goal"] == {"inspect": False, "check": False}  # a 2.5 MB log is not a 1 GB one
-    out = subprocess.run([sys.executable, "-m", "world.cli", "bench", "large-log", "--log", str(continued[0]),
-                          "--tools", "inspect"], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "world.cli", "bench", "large-log", "--log", str(continued[0]), "--tools", "inspect"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert json.loads(out.stdout)["inspect"]["exit"] == 0
 
 
 def test_the_benchmarks_options_are_checked(tmp_path):
-    for args, message in ((["--gb", "0"], "--gb: expected a positive size"),
-                          (["--tools", "inspect,fly"], "--tools: expected names among")):
-        out = subprocess.run([sys.executable, "-m", "world.cli", "bench", "large-log", "--log",
-                              str(tmp_path / "x.mcap"), *args], capture_output=True, text=True)
+    for args, message in (
+        (["--gb", "0"], "--gb: expected a positive size"),
+        (["--tools", "inspect,fly"], "--tools: expected names among"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "world.cli", "bench", "large-log", "--log", str(tmp_path / "x.mcap"), *args],
+            capture_output=True,
+            text=True,
+        )
         assert out.returncode == 2 and message in out.stderr

@@ -38,8 +38,9 @@ def representable_field(per_side: int = 6, seed: int = 0) -> list[str]:
     [0.3, 1]) and a floor of 1e-6: phi = K^T a up to 1e-6, with a inside [a_min, a_max]^m."""
     basis = make_basis((0, 1, 0, 1), per_side, "auto")
     weights = np.random.default_rng(seed).uniform(0.3, 1.0, basis.m)
-    bumps = ",".join(f"{{mean=[{x},{y}],sigma={basis.sigma},weight={w:.4f}}}" for (x, y), w in zip(basis.centres,
-                                                                                                  weights))
+    bumps = ",".join(
+        f"{{mean=[{x},{y}],sigma={basis.sigma},weight={w:.4f}}}" for (x, y), w in zip(basis.centres, weights)
+    )
     return ["field.kind=mixture", "field.floor=1e-6", f"field.components=[{bumps}]"]
 
 
@@ -133,15 +134,36 @@ def test_the_papers_claims_hold_on_the_default_scenario():
 
 
 def test_rac_compare_writes_figures_table_and_data(tmp_path):
-    args = [sys.executable, "-m", "world.cli", "compare", "--seeds", "0", "--workers", "1", "--out", str(tmp_path),
-            "--estimators", "verbatim,l2"]
+    args = [
+        sys.executable,
+        "-m",
+        "world.cli",
+        "compare",
+        "--seeds",
+        "0",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path),
+        "--estimators",
+        "verbatim,l2",
+    ]
     for override in SMALL:
         args += ["-s", override]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert proc.returncode in (0, 1), proc.stderr  # 1: a claim failed on this toy scenario, still written
-    for name in ("fig3_weighting_functions.png", "fig4_trajectories.png", "fig_bound_eigenvalues.png", "metrics.md",
-                 "metrics.csv", "metrics.json", "estimators.md", "estimators.json", "fig_estimators.png",
-                 "fig_estimators_fields.png"):
+    for name in (
+        "fig3_weighting_functions.png",
+        "fig4_trajectories.png",
+        "fig_bound_eigenvalues.png",
+        "metrics.md",
+        "metrics.csv",
+        "metrics.json",
+        "estimators.md",
+        "estimators.json",
+        "fig_estimators.png",
+        "fig_estimators_fields.png",
+    ):
         assert (tmp_path / name).stat().st_size > 0, name
     assert (tmp_path / "fig3_weighting_functions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = (tmp_path / "metrics.md").read_text()

@@ -51,11 +51,20 @@ def test_the_critical_path_adds_up_to_the_time_to_converge(small_row):
 
 
 def test_a_phase_left_on_the_step_it_began_still_has_its_start():
-    intervals = [(0.0, 1.5, "partition"), (1.5, 1.5, "stopped"), (1.5, 3.5, "wait"), (3.5, 5.0, "tour"),
-                 (5.0, 9.0, "cover")]
+    intervals = [
+        (0.0, 1.5, "partition"),
+        (1.5, 1.5, "stopped"),
+        (1.5, 3.5, "wait"),
+        (3.5, 5.0, "tour"),
+        (5.0, 9.0, "cover"),
+    ]
     assert phase_starts(intervals) == {"partition": 0.0, "stopped": 1.5, "wait": 1.5, "tour": 3.5, "cover": 5.0}
-    path = critical_path([phase_starts(intervals), {"stopped": 2.0, "wait": 2.5, "tour": 4.5, "cover": 6.0}],
-                         n_T=2.0, end=9.0, converged=False)
+    path = critical_path(
+        [phase_starts(intervals), {"stopped": 2.0, "wait": 2.5, "tour": 4.5, "cover": 6.0}],
+        n_T=2.0,
+        end=9.0,
+        converged=False,
+    )
     assert (path["partition"], path["flood"], path["wait"], path["tours"], path["settle"]) == (2.0, 0.5, 2.0, 1.5, 3.0)
     assert math.isnan(path["t_converge"])
     never = critical_path([phase_starts(intervals), {"partition": 0.0}], n_T=2.0, end=9.0, converged=False)
@@ -84,10 +93,22 @@ def test_the_variants_set_only_their_own_keys():
 
 @pytest.mark.slow
 def test_the_study_writes_its_tables_and_figure(tmp_path):
-    rows = run_scale(small_scenario(), robots=[3, 4], seeds=[0], variants=["default", "perimeter"], workers=1,
-                     cap_base=30.0, cap_per_robot=2.0, show_progress=False)
-    assert [(r["n"], r["variant"]) for r in rows] == [(3, "default"), (3, "perimeter"), (4, "default"),
-                                                      (4, "perimeter")]
+    rows = run_scale(
+        small_scenario(),
+        robots=[3, 4],
+        seeds=[0],
+        variants=["default", "perimeter"],
+        workers=1,
+        cap_base=30.0,
+        cap_per_robot=2.0,
+        show_progress=False,
+    )
+    assert [(r["n"], r["variant"]) for r in rows] == [
+        (3, "default"),
+        (3, "perimeter"),
+        (4, "default"),
+        (4, "perimeter"),
+    ]
     assert {r["duration"] for r in rows} == {36.0, 38.0}
     assert {r["consensus_weights"] for r in rows} == {"edge", "perimeter"}
     result = write_scale(tmp_path, rows, minutes=0.5)

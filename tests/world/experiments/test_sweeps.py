@@ -20,7 +20,11 @@ def test_axes_parse_as_toml_values():
     with pytest.raises(ConfigError, match="expected an override of the form key.sub=value"):
         parse_axis("faults.loss_rate")
     assert grid([parse_axis("a=1,2"), parse_axis("b=x,y")]) == [
-        {"a": 1, "b": "x"}, {"a": 1, "b": "y"}, {"a": 2, "b": "x"}, {"a": 2, "b": "y"}]
+        {"a": 1, "b": "x"},
+        {"a": 1, "b": "y"},
+        {"a": 2, "b": "x"},
+        {"a": 2, "b": "y"},
+    ]
 
 
 def test_wilson_interval_brackets_the_proportion_and_narrows_with_trials():
@@ -57,16 +61,18 @@ def test_a_small_sweep_writes_every_output(tmp_path):
     for key in ("csv", "json", "md", "curves"):
         assert result["paths"][key].stat().st_size > 0
     data = json.loads((tmp_path / "loss.json").read_text())
-    assert len(data["runs"]) == 4 and not any(isinstance(v, float) and math.isnan(v)
-                                              for r in data["runs"] for v in r.values())
+    assert len(data["runs"]) == 4 and not any(
+        isinstance(v, float) and math.isnan(v) for r in data["runs"] for v in r.values()
+    )
     assert "| faults.loss_rate | runs |" in result["table"]
 
 
 def test_axes_of_tables_group_and_print(tmp_path):
-    rows = [{"seed": 0, "faults.partitions": (), "check:x": "true"},
-            {"seed": 1, "faults.partitions": ({"kind": "bisection", "start": 1.0, "end": 2.0},), "check:x": "false"}]
+    rows = [
+        {"seed": 0, "faults.partitions": (), "check:x": "true"},
+        {"seed": 1, "faults.partitions": ({"kind": "bisection", "start": 1.0, "end": 2.0},), "check:x": "false"},
+    ]
     summary = summarize(rows, ["faults.partitions"])
-    assert [s["faults.partitions"] for s in summary] == [
-        "none", '[{"end":2.0,"kind":"bisection","start":1.0}]']
+    assert [s["faults.partitions"] for s in summary] == ["none", '[{"end":2.0,"kind":"bisection","start":1.0}]']
     result = write_sweep(tmp_path, "part", rows, ["faults.partitions"])
     assert "bisection" in result["table"]

@@ -29,11 +29,29 @@ def hostile_payloads(rng: random.Random, count: int) -> list[bytes]:
     """Payloads no record accepts: garbage, bombs, non-objects, wrong types, NaN and Infinity, unknown
     fields, missing fields, unicode digits; a few of them 10 MB."""
     huge = b'{"robot": 0, "pad": "' + b"x" * (10 << 20) + b'"}'
-    fixed = [b"", b"\x00\xff\xfe", b"5", b"null", b"true", b"[1, 2]", b'"text"', b"[" * 300_000, b"{" * 100_000,
-             b'{"a":' * 50_000, b'{"robot": NaN}', b'{"robot": Infinity, "seq": -Infinity}', b'{"t": 1e999}',
-             '{"robot": "\u00b2", "seq": 0}'.encode(), b'{"robot": 1, "seq": 0, "stamp": 0, "zz": 1}',
-             b'{"status": "done"}', b'{"reason": 5}', b'{"start_unix_ns": "soon", "speedup": 1}',
-             b'{"receiver": 0, "decisions": [[0, "flood"]]}', b'\xef\xbb\xbf{"robot": 0}', huge]
+    fixed = [
+        b"",
+        b"\x00\xff\xfe",
+        b"5",
+        b"null",
+        b"true",
+        b"[1, 2]",
+        b'"text"',
+        b"[" * 300_000,
+        b"{" * 100_000,
+        b'{"a":' * 50_000,
+        b'{"robot": NaN}',
+        b'{"robot": Infinity, "seq": -Infinity}',
+        b'{"t": 1e999}',
+        '{"robot": "\u00b2", "seq": 0}'.encode(),
+        b'{"robot": 1, "seq": 0, "stamp": 0, "zz": 1}',
+        b'{"status": "done"}',
+        b'{"reason": 5}',
+        b'{"start_unix_ns": "soon", "speedup": 1}',
+        b'{"receiver": 0, "decisions": [[0, "flood"]]}',
+        b'\xef\xbb\xbf{"robot": 0}',
+        huge,
+    ]
     out = list(fixed)
     while len(out) < count:
         kind = rng.randrange(6)
@@ -43,13 +61,27 @@ def hostile_payloads(rng: random.Random, count: int) -> list[bytes]:
             value = rng.choice([None, True, 3, -1.5, "s", [], [[]], {"robot": [1]}, {"seq": {}}])
             out.append(json.dumps(value).encode())
         elif kind == 2:
-            out.append(json.dumps({"robot": rng.randrange(-5, 99), "seq": rng.choice([-1, 1.5, "2", 2**70]),
-                                   "stamp": float("nan")}, allow_nan=True).encode())
+            out.append(
+                json.dumps(
+                    {"robot": rng.randrange(-5, 99), "seq": rng.choice([-1, 1.5, "2", 2**70]), "stamp": float("nan")},
+                    allow_nan=True,
+                ).encode()
+            )
         elif kind == 3:
             out.append(b"[" * rng.randrange(1000, 100_000))
         elif kind == 4:
-            fields = {"robot": 0, "seq": 0, "stamp": 0.0, "tick": 0, "position": [0.5, "x"], "samples": [[0, 0]],
-                      "neighbours": [rng.randrange(-3, 50)], "a_hat": "!!", "modes": [9], "velocity": [1e400]}
+            fields = {
+                "robot": 0,
+                "seq": 0,
+                "stamp": 0.0,
+                "tick": 0,
+                "position": [0.5, "x"],
+                "samples": [[0, 0]],
+                "neighbours": [rng.randrange(-3, 50)],
+                "a_hat": "!!",
+                "modes": [9],
+                "velocity": [1e400],
+            }
             out.append(json.dumps(fields).replace("Infinity", "1e999").encode())
         else:
             out.append(rng.choice(fixed[:-1]) + bytes([rng.randrange(256)]))
@@ -59,19 +91,43 @@ def hostile_payloads(rng: random.Random, count: int) -> list[bytes]:
 def hostile_keys(keys: Keys) -> list[str]:
     """Every key and key pattern of the run, and some that only look like them."""
     robot_keys = [keys.robot(i, kind) for i in (*range(N), 99) for kind in ("state", "flood", "cmd", "event")]
-    robot_keys += [f"{keys.prefix}/robot/{chunk}/{kind}" for chunk in ("\u00b2", "-1", "x", "1.0", "00001")
-                   for kind in ("state", "cmd")]
-    return [*robot_keys, *(keys.observation(i) for i in range(N)), keys.observation(7), keys.world("truth"),
-            keys.world("status"), keys.world("log"), keys.viz("scene"), keys.viz("phi"), keys.viz("phi_hat"),
-            keys.control("start"), keys.control("stop"), keys.control("pause"), keys.faults(0), keys.faults(9),
-            keys.faults("processes"), keys.recorder_status, keys.scenario, keys.context, f"{keys.prefix}/x/y/z",
-            f"{keys.prefix}/_recorder/rejected"]
+    robot_keys += [
+        f"{keys.prefix}/robot/{chunk}/{kind}"
+        for chunk in ("\u00b2", "-1", "x", "1.0", "00001")
+        for kind in ("state", "cmd")
+    ]
+    return [
+        *robot_keys,
+        *(keys.observation(i) for i in range(N)),
+        keys.observation(7),
+        keys.world("truth"),
+        keys.world("status"),
+        keys.world("log"),
+        keys.viz("scene"),
+        keys.viz("phi"),
+        keys.viz("phi_hat"),
+        keys.control("start"),
+        keys.control("stop"),
+        keys.control("pause"),
+        keys.faults(0),
+        keys.faults(9),
+        keys.faults("processes"),
+        keys.recorder_status,
+        keys.scenario,
+        keys.context,
+        f"{keys.prefix}/x/y/z",
+        f"{keys.prefix}/_recorder/rejected",
+    ]
 
 
 def attacker_only_keys(keys: Keys) -> list[str]:
     """Keys of the hostile set no process of the run publishes on."""
-    return [*(keys.robot(99, kind) for kind in ("state", "flood", "cmd", "event")), keys.observation(7),
-            keys.faults(9), f"{keys.prefix}/x/y/z"]
+    return [
+        *(keys.robot(99, kind) for kind in ("state", "flood", "cmd", "event")),
+        keys.observation(7),
+        keys.faults(9),
+        f"{keys.prefix}/x/y/z",
+    ]
 
 
 def rac(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -88,9 +144,11 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
     try:
         with router(spawned, tmp_path) as endpoint:
             attacker = ZenohTransport(endpoint)
-            tokens = [attacker.declare_token(f"{keys.prefix}/alive/robot/\u00b2"),
-                      attacker.declare_token(f"{keys.prefix}/alive/robot/99"),
-                      attacker.declare_token(f"{keys.prefix}/alive/nothing/1/2")]
+            tokens = [
+                attacker.declare_token(f"{keys.prefix}/alive/robot/\u00b2"),
+                attacker.declare_token(f"{keys.prefix}/alive/robot/99"),
+                attacker.declare_token(f"{keys.prefix}/alive/nothing/1/2"),
+            ]
 
             def attack(count: int) -> None:
                 nonlocal sent
@@ -104,8 +162,17 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
                     sent += 1
 
             attack(500)  # before the run exists: nobody is listening yet
-            args = ["-m", "world.cli", "run", "--logs", str(tmp_path), "--run-id", RUN_ID,
-                    "-s", f"network.connect='{endpoint}'"]
+            args = [
+                "-m",
+                "world.cli",
+                "run",
+                "--logs",
+                str(tmp_path),
+                "--run-id",
+                RUN_ID,
+                "-s",
+                f"network.connect='{endpoint}'",
+            ]
             for override in [*REAL_RUN, "network.speedup=1"]:  # real time: the attack's load must not move the run
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")

@@ -46,13 +46,27 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
     def build(loop):
         wall = loop.wall_ns
         nodes["agents"] = [
-            RobotAgent(core.make_params(resolved, i, float(resolved.estimator.phi_eps_max), geometry=truth.geometry),
-                       MemoryTransport(hub, clock_ns=wall), keys, limits=Limits.of(resolved), clock_model=clocks[i],
-                       faults=FaultModel(resolved.faults, resolved.run.seed), wall=wall) for i in range(n)]
+            RobotAgent(
+                core.make_params(resolved, i, float(resolved.estimator.phi_eps_max), geometry=truth.geometry),
+                MemoryTransport(hub, clock_ns=wall),
+                keys,
+                limits=Limits.of(resolved),
+                clock_model=clocks[i],
+                faults=FaultModel(resolved.faults, resolved.run.seed),
+                wall=wall,
+            )
+            for i in range(n)
+        ]
         nodes["world"] = WorldProcess(scenario, truth, MemoryTransport(hub, clock_ns=wall), keys, wall=wall)
-        nodes["recorder"] = RecorderProcess(MemoryTransport(hub, clock_ns=wall), keys, path,
-                                            scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
-                                            context=run_context(truth), flush_interval=0.2, wall=wall)
+        nodes["recorder"] = RecorderProcess(
+            MemoryTransport(hub, clock_ns=wall),
+            keys,
+            path,
+            scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
+            context=run_context(truth),
+            flush_interval=0.2,
+            wall=wall,
+        )
         return main()
 
     async def main():
@@ -60,12 +74,14 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
         tasks = [asyncio.create_task(a.run()) for a in agents]
         recording = asyncio.create_task(recorder.run())
         if stop_robots_at is not None:
+
             async def kill_all():
                 while world.model.t < stop_robots_at:
                     await asyncio.sleep(0.01)  # a poll of the simulated clock, in the test's own loop
                 for task, agent in zip(tasks, agents):
                     task.cancel()  # the agent ends; its transport's close below takes its token away
                     agent.transport.close()
+
             asyncio.create_task(kill_all())
         result = await asyncio.wait_for(world.run(), 120)
         await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 30)

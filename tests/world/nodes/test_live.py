@@ -104,8 +104,12 @@ async def _watch(port: int) -> dict:
             waited_s = (time.time_ns() - subscribed_ns) / 1e9
             late_scene = decode(foxglove.SceneUpdate, payload, LIMITS)
         await first.until_advertised({"/viz/phi", "/viz/phi_hat"}, timeout=30)
-        return {"channels": first.channels, "server": first.server_info, "decoded": decoded,
-                "late": (topic, log_time, subscribed_ns, waited_s, late_scene)}
+        return {
+            "channels": first.channels,
+            "server": first.server_info,
+            "decoded": decoded,
+            "late": (topic, log_time, subscribed_ns, waited_s, late_scene),
+        }
 
 
 def test_a_foxglove_client_watches_the_run_live_and_a_late_one_gets_the_latest_scene(tmp_path):
@@ -168,6 +172,7 @@ def test_a_bad_live_port_is_refused():
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "world.cli", "run", "--live", "70000"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "world.cli", "run", "--live", "70000"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2 and "rac: error: --live: expected a port in 0-65535, got 70000" in proc.stderr

@@ -25,8 +25,10 @@ from world.experiments.multihost import LOCAL, MultiHost, spread
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
-pytestmark = [pytest.mark.processes, pytest.mark.skipif(cannot_make_hosts() is not None,
-                                                         reason=str(cannot_make_hosts()))]
+pytestmark = [
+    pytest.mark.processes,
+    pytest.mark.skipif(cannot_make_hosts() is not None, reason=str(cannot_make_hosts())),
+]
 
 # SMALL with 10 robots, its dead zone off and a stronger consensus gain: with the dead zone, SMALL's
 # coarse basis leaves a wide band in which each run's estimate settles wherever its path took it (two
@@ -34,8 +36,14 @@ pytestmark = [pytest.mark.processes, pytest.mark.skipif(cannot_make_hosts() is n
 # to the optimum (lockstep: 1.0005 of it at 25.7 s). Convergence is asked for at a consensus spread of
 # 0.01 (not 0.005, which needs over 40 s here). At real time: at speed-up 2 on this loaded 2-core machine
 # the cost ratio measured 1.006, 1.015 and once beyond 2%; at 1, 1.0004 with a load average of 11.
-MULTIHOST = [*SMALL, "robots.count=10", "network.speedup=1", "estimator.dead_zone=off", "estimator.zeta=15",
-             "run.convergence.consensus_tol=0.01"]
+MULTIHOST = [
+    *SMALL,
+    "robots.count=10",
+    "network.speedup=1",
+    "estimator.dead_zone=off",
+    "estimator.zeta=15",
+    "run.convergence.consensus_tol=0.01",
+]
 USER, PASSWORD = "lab", "c0verage"
 
 
@@ -62,8 +70,14 @@ def lab(tmp_path_factory):
         client = tmp / "client.json"
         client.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": USER, "password": PASSWORD}}}}))
         spawn = lambda name, args, ns, env: spawned.start(args, log=tmp / f"{name}.log", env=env, netns=ns)  # noqa: E731
-        mh = MultiHost(hosts, spawn, tmp, link="tls", router_extra=tuple(extras),
-                       client_env={"RAC_ZENOH_CLIENT_EXTRA": str(client)})
+        mh = MultiHost(
+            hosts,
+            spawn,
+            tmp,
+            link="tls",
+            router_extra=tuple(extras),
+            client_env={"RAC_ZENOH_CLIENT_EXTRA": str(client)},
+        )
         mh.start_routers()
         yield mh, spawned, tmp, ca, other, users
     finally:
@@ -94,8 +108,10 @@ def test_a_router_with_a_wrong_password_is_refused(lab):
     mh, _, _, ca, _, users = lab
     cert, key = ca.issue("guesser", [mh.hosts.address(2)])
     out = _refused(lab, "wrong-password", tls_extra(ca.path, cert, key, user=USER, password="guess", users=users))
-    assert f"{mh.link_endpoint} accepted the TLS handshake and this router's certificate but refused the Zenoh " \
-           "session: wrong user or password (transport.auth.usrpwd)" in out
+    assert (
+        f"{mh.link_endpoint} accepted the TLS handshake and this router's certificate but refused the Zenoh "
+        "session: wrong user or password (transport.auth.usrpwd)" in out
+    )
 
 
 def test_ten_robots_on_three_hosts_converge_with_the_one_host_cost(lab):
@@ -122,8 +138,9 @@ def test_ten_robots_on_three_hosts_converge_with_the_one_host_cost(lab):
     cost = float(run.truth.cost[-1])
     assert cost == pytest.approx(one_host["cost"], rel=0.02)
     (tmp / "figures.json").write_text(json.dumps({"multihost_cost": cost, "one_host_cost": one_host["cost"]}))
-    print(f"\nmulti-host cost {cost:.6f}, one-host (lockstep) {one_host['cost']:.6f}, "
-          f"ratio {cost / one_host['cost']:.4f}")
+    print(
+        f"\nmulti-host cost {cost:.6f}, one-host (lockstep) {one_host['cost']:.6f}, ratio {cost / one_host['cost']:.4f}"
+    )
 
 
 def test_the_namespaces_are_gone_after_the_hosts_are_removed(tmp_path):
@@ -133,9 +150,20 @@ def test_the_namespaces_are_gone_after_the_hosts_are_removed(tmp_path):
     with hosts:
         names = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split())
         assert set(hosts.names) | {hosts.hub} <= names
-        proc = subprocess.run(["ip", "netns", "exec", hosts.names[1], "python3", "-c",
-                               f"import socket; socket.create_connection(('{hosts.address(0)}', 9), 1)"],
-                              capture_output=True, text=True, timeout=30)
+        proc = subprocess.run(
+            [
+                "ip",
+                "netns",
+                "exec",
+                hosts.names[1],
+                "python3",
+                "-c",
+                f"import socket; socket.create_connection(('{hosts.address(0)}', 9), 1)",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert "Connection refused" in proc.stderr  # host 1 reaches host 0's stack (nothing listens on 9)
     names = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split())
     assert not (set(hosts.names) | {hosts.hub}) & names

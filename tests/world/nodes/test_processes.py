@@ -36,8 +36,9 @@ RUN = REAL_RUN
 LIMITS = Limits(n=4, m=36)
 
 
-def rac_run(spawned: Spawned, tmp: Path, run_id: str, *extra: str, endpoint: str | None = None,
-            logs: Path | None = None) -> subprocess.Popen:
+def rac_run(
+    spawned: Spawned, tmp: Path, run_id: str, *extra: str, endpoint: str | None = None, logs: Path | None = None
+) -> subprocess.Popen:
     args = ["-m", "world.cli", "run", "--logs", str(logs or tmp), "--run-id", run_id]
     for override in [*RUN, *extra]:
         args += ["-s", override]
@@ -78,10 +79,22 @@ def test_the_log_has_a_channel_per_key_with_counts_that_add_up(clean_run):
     _, _, _, (s, meta, attachments, messages), _ = clean_run
     topics = {c.topic for c in s.channels.values()}
     for i in range(4):
-        assert {f"/robot/{i}/state", f"/robot/{i}/cmd", f"/robot/{i}/flood", f"/robot/{i}/event",
-                f"/world/obs/{i}"} <= topics
-    assert {"/world/truth", "/world/status", "/viz/scene", "/viz/phi", "/viz/phi_hat", "/control/start",
-            "/control/stop"} <= topics
+        assert {
+            f"/robot/{i}/state",
+            f"/robot/{i}/cmd",
+            f"/robot/{i}/flood",
+            f"/robot/{i}/event",
+            f"/world/obs/{i}",
+        } <= topics
+    assert {
+        "/world/truth",
+        "/world/status",
+        "/viz/scene",
+        "/viz/phi",
+        "/viz/phi_hat",
+        "/control/start",
+        "/control/stop",
+    } <= topics
     schemas = {c.topic: s.schemas[c.schema_id].name for c in s.channels.values()}
     assert schemas["/viz/scene"] == "foxglove.SceneUpdate" and schemas["/viz/phi"] == "foxglove.Grid"
     assert schemas["/robot/0/state"] == "rac.RobotState"
@@ -124,8 +137,11 @@ def test_scenario_metadata_and_truth_attachments(clean_run):
 
 def test_no_robot_used_a_non_neighbour_and_strays_were_dropped(clean_run):
     _, tmp, _, (_, _, _, messages), _ = clean_run
-    neighbours = {(obj["robot"], obj["tick"]): set(obj["neighbours"]) for topic, _, obj in messages
-                  if topic.startswith("/world/obs/")}
+    neighbours = {
+        (obj["robot"], obj["tick"]): set(obj["neighbours"])
+        for topic, _, obj in messages
+        if topic.startswith("/world/obs/")
+    }
     checked = 0
     for topic, _, obj in messages:
         if topic.endswith("/state"):
@@ -156,11 +172,19 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     restarted: the run converges, the log shows every fault, the checkers say what held."""
     spawned = Spawned()
     try:
-        proc = rac_run(spawned, tmp_path, "faulty", "faults.loss=gilbert", "faults.loss_rate=0.3",
-                       "faults.burst_length=3", "faults.active_until=12", "clocks.offset_max=0.02",
-                       "clocks.drift_ppm_max=100", "run.duration=40",
-                       "faults.processes=[{kind='crash',robot=1,at=5.0,duration=2.0},"
-                       "{kind='pause',robot=2,at=3.0,duration=2.5}]")
+        proc = rac_run(
+            spawned,
+            tmp_path,
+            "faulty",
+            "faults.loss=gilbert",
+            "faults.loss_rate=0.3",
+            "faults.burst_length=3",
+            "faults.active_until=12",
+            "clocks.offset_max=0.02",
+            "clocks.drift_ppm_max=100",
+            "run.duration=40",
+            "faults.processes=[{kind='crash',robot=1,at=5.0,duration=2.0},{kind='pause',robot=2,at=3.0,duration=2.5}]",
+        )
         code = proc.wait(timeout=300)
         pids = pids_of(tmp_path / "faulty.d")
     finally:
@@ -173,8 +197,12 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     lost = floods & (f.reason == "burst-loss")
     assert floods.sum() > 100 and 0.15 < lost.sum() / floods.sum() < 0.45
     assert ((f.t < 12.0) | (f.reason == "deliver")).all()
-    assert [(p.kind, p.robot) for p in run.process_faults] == [("pause", 2), ("crash", 1), ("resume", 2),
-                                                               ("restart", 1)]
+    assert [(p.kind, p.robot) for p in run.process_faults] == [
+        ("pause", 2),
+        ("crash", 1),
+        ("resume", 2),
+        ("restart", 1),
+    ]
     messages = [line.message for line in run.world_log]
     assert any("robot 1's process is gone" in m for m in messages)
     assert any("robot 1's process is back" in m for m in messages)
@@ -301,8 +329,7 @@ def test_a_full_disk_stops_the_run_and_names_the_cause(tmp_path):
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(full)], check=True)
     spawned = Spawned()
     try:
-        launcher = rac_run(spawned, tmp_path, "disk", "run.duration=120", "run.stop_on_convergence=false",
-                           logs=full)
+        launcher = rac_run(spawned, tmp_path, "disk", "run.duration=120", "run.stop_on_convergence=false", logs=full)
         code = launcher.wait(timeout=240)
     finally:
         spawned.reap()
@@ -317,8 +344,9 @@ def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path)
     spawned = Spawned()
     try:
         with router(spawned, tmp_path) as endpoint:
-            launcher = rac_run(spawned, tmp_path, "term", "run.duration=200", "run.stop_on_convergence=false",
-                               endpoint=endpoint)
+            launcher = rac_run(
+                spawned, tmp_path, "term", "run.duration=200", "run.stop_on_convergence=false", endpoint=endpoint
+            )
             watch = Watcher(endpoint, "term", LIMITS)
             try:
                 watch.wait_for(watch.keys.world("truth"), lambda t: t.t >= 2.0, timeout=120)

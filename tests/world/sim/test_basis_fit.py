@@ -59,8 +59,12 @@ def test_the_warning_says_what_a_poor_fit_does_to_the_dead_zone_and_what_to_try(
     rough = small_scenario("field.kind=rough")
     truth = compute_truth(rough, with_kmeans=False)
     assert "the 6 x 6 basis cannot represent this field" in start_warning(rough, truth)
-    assert start_warning(small_scenario("basis.per_side=12"), compute_truth(small_scenario("basis.per_side=12"),
-                                                                            with_kmeans=False)) is None
+    assert (
+        start_warning(
+            small_scenario("basis.per_side=12"), compute_truth(small_scenario("basis.per_side=12"), with_kmeans=False)
+        )
+        is None
+    )
 
 
 def test_the_step_timer_drives_the_real_core_along_a_tour():

@@ -24,9 +24,17 @@ def test_partition_members_come_from_the_start_graph():
 
 
 def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
-    s = small_scenario("faults.loss=gilbert", "faults.loss_rate=0.3", "faults.burst_length=3",
-                       "faults.delay=uniform", "faults.delay_mean=0.02", "faults.delay_jitter=0.01",
-                       "faults.scope=robots", "clocks.offset_max=0.02", "run.duration=15")
+    s = small_scenario(
+        "faults.loss=gilbert",
+        "faults.loss_rate=0.3",
+        "faults.burst_length=3",
+        "faults.delay=uniform",
+        "faults.delay_mean=0.02",
+        "faults.delay_jitter=0.01",
+        "faults.scope=robots",
+        "clocks.offset_max=0.02",
+        "run.duration=15",
+    )
     truth = compute_truth(s)
     (a, run_a), (b, run_b) = lockstep_run(s, truth), lockstep_run(s, truth)
     assert np.array_equal(run_a.faults.reason, run_b.faults.reason) and np.array_equal(a.trajectory, b.trajectory)

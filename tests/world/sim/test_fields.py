@@ -54,8 +54,13 @@ def test_raster_from_csv_npy_and_npz_rescaled_onto_q(tmp_path):
         # the grid's corners land on Q's corners; the maximum (2 * 3 = 6) at the top right
         assert phi(np.array([[2.0, 1.0]]))[0] == pytest.approx(1.0)
         assert phi(np.array([[0.0, 0.0]]))[0] == pytest.approx(0.05 + 0.95 / 6)
-    phi = field_of("field.kind=raster", f"field.path='{tmp_path / 'g.npz'}'", "field.npz_key=v",
-                   "field.npz_x_key=xc", "field.npz_y_key=yc")
+    phi = field_of(
+        "field.kind=raster",
+        f"field.path='{tmp_path / 'g.npz'}'",
+        "field.npz_key=v",
+        "field.npz_x_key=xc",
+        "field.npz_y_key=yc",
+    )
     # uneven x coordinates: x = 0.2 of Q is data x = 2, the third column, whose bottom value is 7/3
     assert phi(np.array([[0.2, 0.0]]))[0] == pytest.approx(0.05 + 0.95 * (7 / 3) / 6)
 
@@ -74,19 +79,25 @@ def test_samples_csv_with_filters(tmp_path):
     assert phi(np.array([[0.0, 0.0]]))[0] == pytest.approx(0.05 + 0.95 / 4)
 
 
-@pytest.mark.parametrize("content, overrides, message", [
-    (None, ["field.kind=raster"], "field.path: expected an existing file"),
-    ("a,b\nc,d\n", ["field.kind=raster"], "could not read g.csv as a numeric grid"),
-    ("1,2\n3,nan\n", ["field.kind=raster"], "expected finite values, got 1 NaN or infinite"),
-    ("1,2,3\n", ["field.kind=raster"], "expected a 2-D grid of at least 2 x 2, got shape (1, 3)"),
-    ("0,0\n0,0\n", ["field.kind=raster"], "expected some positive values over Q"),
-    ("x,y,value\n0,0,1\n1,1,2\n", ["field.kind=samples"], "expected at least 3 sample rows in g.csv, got 2"),
-    ("x,y\n0,0\n", ["field.kind=samples"], "expected a column 'value' in g.csv, got columns x, y"),
-    ("x,y,value\n0,0,1\n1,0,two\n0,1,3\n", ["field.kind=samples"], "g.csv line 3: expected numbers in x, y, value"),
-    ("x,y,value\n0,0,1\n0,0,2\n0,0,3\n", ["field.kind=samples"], "span no area"),
-    ("x,y,value,k\n0,0,1,a\n1,0,2,a\n0,1,3,a\n", ["field.kind=samples", "field.select=['k=b']"],
-     "expected at least 3 sample rows"),
-])
+@pytest.mark.parametrize(
+    "content, overrides, message",
+    [
+        (None, ["field.kind=raster"], "field.path: expected an existing file"),
+        ("a,b\nc,d\n", ["field.kind=raster"], "could not read g.csv as a numeric grid"),
+        ("1,2\n3,nan\n", ["field.kind=raster"], "expected finite values, got 1 NaN or infinite"),
+        ("1,2,3\n", ["field.kind=raster"], "expected a 2-D grid of at least 2 x 2, got shape (1, 3)"),
+        ("0,0\n0,0\n", ["field.kind=raster"], "expected some positive values over Q"),
+        ("x,y,value\n0,0,1\n1,1,2\n", ["field.kind=samples"], "expected at least 3 sample rows in g.csv, got 2"),
+        ("x,y\n0,0\n", ["field.kind=samples"], "expected a column 'value' in g.csv, got columns x, y"),
+        ("x,y,value\n0,0,1\n1,0,two\n0,1,3\n", ["field.kind=samples"], "g.csv line 3: expected numbers in x, y, value"),
+        ("x,y,value\n0,0,1\n0,0,2\n0,0,3\n", ["field.kind=samples"], "span no area"),
+        (
+            "x,y,value,k\n0,0,1,a\n1,0,2,a\n0,1,3,a\n",
+            ["field.kind=samples", "field.select=['k=b']"],
+            "expected at least 3 sample rows",
+        ),
+    ],
+)
 def test_bad_field_files_get_clear_errors(tmp_path, content, overrides, message):
     path = tmp_path / "g.csv"
     if content is not None:
@@ -112,11 +123,19 @@ def test_bad_npz_keys_and_binary_files(tmp_path):
 
 def test_the_measured_chamber_light_map_loads_as_raster_and_as_samples(shared_data):
     folder = shared_data / "chamber_par_palmstudio"
-    raster = field_of("field.kind=raster", f"field.path='{folder / 'par_empty_chamber_grids.npz'}'",
-                      "field.npz_key=noFelt_z21cm", "field.npz_x_key=x_cm", "field.npz_y_key=y_cm")
-    samples = field_of("field.kind=samples", f"field.path='{folder / 'par_empty_chamber_long.csv'}'",
-                       "field.columns=['x_cm','y_cm','par_umol_m2_s']",
-                       "field.select=['condition=noFelt','dist_from_lamp_cm=21']")
+    raster = field_of(
+        "field.kind=raster",
+        f"field.path='{folder / 'par_empty_chamber_grids.npz'}'",
+        "field.npz_key=noFelt_z21cm",
+        "field.npz_x_key=x_cm",
+        "field.npz_y_key=y_cm",
+    )
+    samples = field_of(
+        "field.kind=samples",
+        f"field.path='{folder / 'par_empty_chamber_long.csv'}'",
+        "field.columns=['x_cm','y_cm','par_umol_m2_s']",
+        "field.select=['condition=noFelt','dist_from_lamp_cm=21']",
+    )
     xs = np.linspace(0, 1, 41)
     a, b = raster.on_grid(xs, xs), samples.on_grid(xs, xs)
     assert a.min() > 0.05 and a.max() == pytest.approx(1.0, abs=0.05)
@@ -139,10 +158,12 @@ def test_the_rough_field_is_seeded_and_rough_at_every_scale():
     phi = field_of("field.kind=rough")
     grid = phi.on_grid(np.linspace(0, 1, 101), np.linspace(0, 1, 101))
     assert grid.min() >= 0.05 - 1e-12 and grid.max() == pytest.approx(1.0, abs=0.02)
-    assert not np.allclose(grid, field_of("field.kind=rough", "field.rough.seed=1").on_grid(
-        np.linspace(0, 1, 101), np.linspace(0, 1, 101)))
-    assert field_of("field.kind=rough", "run.seed=7").on_grid(np.linspace(0, 1, 101), np.linspace(0, 1, 101)) \
-        == pytest.approx(grid)  # the run's seed leaves the field alone
+    assert not np.allclose(
+        grid, field_of("field.kind=rough", "field.rough.seed=1").on_grid(np.linspace(0, 1, 101), np.linspace(0, 1, 101))
+    )
+    assert field_of("field.kind=rough", "run.seed=7").on_grid(
+        np.linspace(0, 1, 101), np.linspace(0, 1, 101)
+    ) == pytest.approx(grid)  # the run's seed leaves the field alone
 
 
 def test_no_affordable_basis_represents_the_rough_field():

@@ -24,8 +24,9 @@ def test_world_graph_is_the_shared_edge_graph(pts):
 
 
 @given(positions(n_min=4, n_max=60), st.integers(0, 2**32 - 1), st.sampled_from([UNIT, PENTAGON]))
-@example(pts=np.array([[1.7, 0.05], [2.05, 0.4], [1.65, 0.0], [2.0, 0.35], [1.6, 0.05]]) / 2.5, seed=0,
-         region=UNIT)  # nearly collinear: Qhull puts a ridge's vertex at 1e13
+@example(
+    pts=np.array([[1.7, 0.05], [2.05, 0.4], [1.65, 0.0], [2.0, 0.35], [1.6, 0.05]]) / 2.5, seed=0, region=UNIT
+)  # nearly collinear: Qhull puts a ridge's vertex at 1e13
 def test_the_ridge_graph_equals_the_clipped_cell_graph(pts, seed, region):
     """The world's fast graph (Voronoi ridges clipped to Q) against the cells clipped bisector by bisector."""
     pts = pts * np.array(region.bounds[1::2]) if region is PENTAGON else pts
@@ -34,4 +35,3 @@ def test_the_ridge_graph_equals_the_clipped_cell_graph(pts, seed, region):
     lattice = np.round(pts * 10) / 10  # co-circular and collinear robots
     for p in (pts, lattice):
         assert voronoi_neighbours(region, p, alive) == voronoi_graph(region, p, alive)[0]
-

@@ -43,6 +43,7 @@ def test_lp_optimum_is_no_worse_than_any_perturbed_solution(lp):
 
 def test_sample_points_include_the_boundary_of_q():
     from agents.geometry import make_region
+
     tri = make_region([(0, 0), (1, 0), (0, 1)])
     pts = sample_points(tri, 10)
     assert tri.contains(pts, tol=1e-9).all()
@@ -73,8 +74,9 @@ def test_weighted_kmeans_beats_random_placements_and_its_centres_are_centroids()
 
 
 def test_theorem_bound_formula():
-    value = theorem_bound(np.array([4.0, 9.0]), np.array([1.0, 4.0]), np.array([1.0, 2.0]), 2.0,
-                          phi_eps_max=0.1, lambda0=0.5, a_max=1.0)
+    value = theorem_bound(
+        np.array([4.0, 9.0]), np.array([1.0, 4.0]), np.array([1.0, 2.0]), 2.0, phi_eps_max=0.1, lambda0=0.5, a_max=1.0
+    )
     expected = (2 * 2 * (0.1 + 0.5) + 2 * 3 * (0.2 + 0.25)) / 2.0
     assert value == pytest.approx(expected)
     assert theorem_bound(np.ones(2), np.ones(2), np.ones(2), 0.0, phi_eps_max=0.1, lambda0=1, a_max=1) == math.inf
