@@ -26,6 +26,9 @@ NODES = {
 }
 
 
+STRICT_HELP = "decode every field of every record (a robot state's a_hat and an observation's samples too): slower"
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from protocol.config import scenario_to_toml
 
@@ -178,22 +181,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
     p.add_argument("--json", action="store_true", help="the same summary as JSON")
     p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
-    p.add_argument(
-        "--strict",
-        action="store_true",
-        help="decode every field of every record (a robot state's a_hat and an observation's samples too): slower",
-    )
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 2)")
     p.add_argument("log", help="a run's MCAP file")
     p.add_argument("--json", action="store_true", help="verdicts as JSON")
     p.add_argument("--only", help="comma-separated checker names")
-    p.add_argument(
-        "--strict",
-        action="store_true",
-        help="decode every field of every record (a robot state's a_hat and an observation's samples too): slower",
-    )
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")

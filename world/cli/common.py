@@ -10,15 +10,11 @@ from pathlib import Path
 
 def scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", help="scenario TOML file (default: the built-in defaults)")
-    p.add_argument(
-        "-s",
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario key, e.g. -s robots.count=25 (repeatable)",
-    )
+    override_arg(p, "override a scenario key, e.g. -s robots.count=25 (repeatable)")
+
+
+def override_arg(p: argparse.ArgumentParser, text: str) -> None:
+    p.add_argument("-s", "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=text)
 
 
 def scheduler(text: str) -> str:

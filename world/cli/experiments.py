@@ -12,6 +12,7 @@ from protocol.lifecycle import ExitStatus
 from world.cli.common import (
     base_dir,
     load,
+    override_arg,
     parse_seeds,
     print_figures,
     scenario_args,
@@ -337,13 +338,5 @@ def add_experiment_parsers(sub) -> None:
     )
     p.add_argument("--cap-base", type=float, default=60.0, help="scale: each run's time limit is this ...")
     p.add_argument("--cap-per-robot", type=float, default=6.0, help="scale: ... plus this times n (simulated s)")
-    p.add_argument(
-        "-s",
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="scale: override a key of the study's scenario (repeatable)",
-    )
+    override_arg(p, "scale: override a key of the study's scenario (repeatable)")
     p.set_defaults(func=cmd_study)

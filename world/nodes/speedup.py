@@ -21,16 +21,21 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-RUNTIME_MS_PER_TICK = 1.4
-"""A robot process's CPU per tick beyond its control step: taking in ~6 messages, publishing 2, its loop
-(rac bench processes, 10 robots: 3.2 ms per tick against a 1.8 ms mean step)."""
+RUNTIME_MS_PER_TICK = 2.0
+"""A robot process's CPU per tick beyond its calibrated control step: taking in ~6 messages, publishing 2,
+its loop, and the step's own slowdown among busy neighbours (rac bench processes, 10 to 100 robots:
+2.8-3.4 ms per tick against a calibrated cover step of about 1.0 ms)."""
 IDLE_CORES_PER_ROBOT = 0.003
 """A connected robot process's CPU per wall second between ticks (its Zenoh session, timers)."""
 MESSAGE_MS = 0.05
 """CPU per message of the run beyond the robots and the world: the router's forwarding and the recorder's
 decoding and writing (10 robots: router and recorder about 1 CPU s each per 4000 messages)."""
-UTILISATION = 0.8
-"""The share of the cores a run may plan to use; the rest absorbs bursts (every robot steps at once)."""
+CALIBRATION_VERSION = 2
+"""Part of the cache key: a change to what the calibration measures is measured again."""
+UTILISATION = 0.65
+"""The share of the cores a run may plan to use; the rest absorbs bursts (every robot steps at once).
+Measured (rac bench processes, 2 cores): at 80% the world missed 4-6% of its ticks at 25 and 50 robots;
+at 67%, 0.9% at 100."""
 
 
 @dataclass(frozen=True)
@@ -98,5 +103,6 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
 
 def calibration_cache(scenario_toml: str, cache_dir: Path) -> Path:
     """Where the costs of this scenario (its resolved TOML) on this machine are kept."""
-    key = hashlib.sha256(f"{platform.node()}|{os.cpu_count()}|{scenario_toml}".encode()).hexdigest()[:20]
+    key = f"{CALIBRATION_VERSION}|{platform.node()}|{os.cpu_count()}|{scenario_toml}"
+    key = hashlib.sha256(key.encode()).hexdigest()[:20]
     return cache_dir / f"calibration-{key}.json"

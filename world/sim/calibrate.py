@@ -19,17 +19,31 @@ from world.sim.truth import compute_truth
 CALIBRATION_TICKS = 30
 
 
-def calibrate(scenario_toml: Path) -> dict[str, Any]:
-    """A short lockstep run of the scenario: its median control step and the rest of a tick's time (ms),
-    with the team size, the usable cores and dt (the fields of ``world.nodes.speedup.Costs``)."""
-    scenario = load_scenario(scenario_toml)
-    truth = compute_truth(scenario, base_dir=scenario_toml.parent)
+def _timed(scenario, truth) -> tuple[float, float]:
+    """(median control step, the rest of a tick) in ms, over a short lockstep run."""
     short = replace_in(scenario, **{"run.duration": CALIBRATION_TICKS * scenario.run.dt})
     steps: list[float] = []
     started = time.perf_counter()  # the clock of the step times
     result = run_lockstep(short, truth, step_times=steps)
     total = time.perf_counter() - started
     ticks = max(1, len(result.trajectory))
+    step = float(np.median(steps)) if steps else 0.0
+    return step * 1e3, max(0.0, (total - float(np.sum(steps))) / ticks * 1e3)
+
+
+def calibrate(scenario_toml: Path) -> dict[str, Any]:
+    """Short lockstep runs of the scenario: its median control step and the rest of a tick's time (ms),
+    with the team size, the usable cores and dt (the fields of ``world.nodes.speedup.Costs``).
+
+    A run's first ticks are partition steps, cheaper than cover's cell integrals, so the cover step is
+    timed too, on the same team from t = 0 (``run.algorithm = standard``: the same integrals), and the
+    dearer of the two is the step."""
+    scenario = load_scenario(scenario_toml)
+    truth = compute_truth(scenario, base_dir=scenario_toml.parent)
+    step_ms, world_ms = _timed(scenario, truth)
+    if scenario.run.algorithm == "robust":
+        cover_ms, _ = _timed(replace_in(scenario, **{"run.algorithm": "standard"}), truth)
+        step_ms = max(step_ms, cover_ms)
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -38,8 +52,8 @@ def calibrate(scenario_toml: Path) -> dict[str, Any]:
         "robots": scenario.robots.count,
         "cores": cores,
         "dt": scenario.run.dt,
-        "step_ms": float(np.median(steps)) * 1e3 if steps else 0.0,
-        "world_ms": max(0.0, (total - float(np.sum(steps))) / ticks * 1e3),
+        "step_ms": step_ms,
+        "world_ms": world_ms,
     }
 
 

@@ -356,30 +356,14 @@ class Lockstep:
         self.stamps.world("/world/status", StatusMsg(status="done", t=t, reason=outcome, summary=summary), t)
 
 
-def run_lockstep(
-    scenario: Scenario,
-    truth: Truth,
-    *,
-    clocks: list[ClockModel] | None = None,
-    sample_interval: float | None = None,
-    sink: LogSink | None = None,
-    on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
-    step_times: list[float] | None = None,
-) -> RunResult:
-    """Run a scenario to its time limit or to convergence, with its clocks and faults.
+def run_lockstep(scenario: Scenario, truth: Truth, **options) -> RunResult:
+    """Run a scenario to its time limit or to convergence, with its clocks and faults; ``options`` are
+    :class:`Lockstep`'s (clocks, sample_interval, sink, on_tick, step_times).
 
     ``sink`` receives every message as a log record; ``on_tick`` sees the world after each tick;
     ``step_times``, if given, receives the duration in seconds of every robot control step.
     """
-    return Lockstep(
-        scenario,
-        truth,
-        clocks=clocks,
-        sample_interval=sample_interval,
-        sink=sink,
-        on_tick=on_tick,
-        step_times=step_times,
-    ).run()
+    return Lockstep(scenario, truth, **options).run()
 
 
 def summary(result: RunResult, truth: Truth) -> dict[str, float]:
