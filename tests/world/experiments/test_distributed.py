@@ -1,4 +1,4 @@
-"""Sweeps on a Dask distributed cluster (a LocalCluster of worker processes on 127.0.0.1): 8 lockstep
+"""Sweeps on a Dask distributed cluster (a LocalCluster of worker processes on 127.0.0.1): 24 lockstep
 points equal to the local backend's, byte for byte per point, while a worker is killed mid-sweep (its
 points are run again, and counted); and the process backend running points at once, each on its own
 router with its own run id."""
@@ -17,8 +17,8 @@ from protocol.zenoh_transport import free_loopback_endpoint
 from world.experiments.distributed import check_scheduler, dask_client
 from world.experiments.sweeps import Axis, points_at_once, run_sweep
 
-AXES = [Axis("faults.loss_rate", (0.0, 0.3))]
-SEEDS = list(range(4))
+AXES = [Axis("faults.loss_rate", (0.0, 0.1, 0.2, 0.3))]
+SEEDS = list(range(6))
 
 
 def _same_outcome(row: dict) -> str:
@@ -27,10 +27,10 @@ def _same_outcome(row: dict) -> str:
 
 
 @pytest.mark.processes
-def test_8_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_worker():
+def test_24_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_worker():
     from distributed import Client, LocalCluster
 
-    scenario = small_scenario("run.duration=6.0", "faults.loss=bernoulli")
+    scenario = small_scenario("run.duration=2.0", "faults.loss=bernoulli")
     local = run_sweep(scenario, AXES, SEEDS, workers=2, show_progress=False)
     with (
         LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster,
@@ -57,7 +57,7 @@ def test_8_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_work
             show_progress=False,
         )
     assert len(killed) == 1
-    assert len(local) == len(remote) == 8 and stats["runs"] == 8
+    assert len(local) == len(remote) == 24 and stats["runs"] == 24
     assert stats["retried"] >= 1  # the killed worker's point(s), run again elsewhere
     assert len({r["digest"] for r in local}) >= len(SEEDS)  # different runs ...
     assert [_same_outcome(r) for r in remote] == [_same_outcome(r) for r in local]  # ... and the same on Dask
