@@ -108,7 +108,7 @@ class FieldConfig(Section):
     columns: doc(tuple[str, str, str], "sample CSV columns for x, y and value") = ("x", "y", "value")
     select: doc(tuple[str, ...], "sample CSV row filters, each 'column=value'") = ()
     extent: doc(tuple[float, ...], "data extent (xmin, xmax, ymin, ymax); empty = from the data") = ()
-    rough: doc(RoughFieldConfig, "the rough field (kind = rough)") = section(RoughFieldConfig)
+    rough: doc(RoughFieldConfig, "the rough field (kind = rough)", opt_in=True) = section(RoughFieldConfig)
 
 
 class BasisConfig(Section):
@@ -119,11 +119,14 @@ class BasisConfig(Section):
         "(rac basis shows the choice)",
     ) = 15
     sigma: doc(float | Literal["auto"], "Gaussian width; auto = half the centre spacing") = "auto"
-    auto_target: doc(float, "per_side = auto: phi_eps_max at most this fraction of phi's range over Q", gt=0, lt=1) = (
-        0.1
-    )
+    auto_target: doc(
+        float, "per_side = auto: phi_eps_max at most this fraction of phi's range over Q", opt_in=True, gt=0, lt=1
+    ) = 0.1
     auto_step_budget: doc(
-        float, "per_side = auto: a robot's control step (median, measured here) at most this many seconds", gt=0
+        float,
+        "per_side = auto: a robot's control step (median, measured here) at most this many seconds",
+        opt_in=True,
+        gt=0,
     ) = 0.01
 
 
@@ -149,7 +152,9 @@ class EstimatorConfig(Section):
         "leakage (no dead zone, sigma-modification towards a_min); off (B(x) = x, projection alone). "
         "docs/dead-zone.md",
     ) = "verbatim"
-    leakage: doc(float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", ge=0) = 0.005
+    leakage: doc(
+        float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", opt_in=True, ge=0
+    ) = 0.005
     phi_eps_max: doc(
         float | Literal["auto"], "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid"
     ) = "auto"

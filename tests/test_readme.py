@@ -56,7 +56,7 @@ def covered(command: str) -> str:
         return "hosts"
     if words[0] != "rac":
         return ""
-    if words[1] in ("router", "world", "recorder", "robot") or "--robots" in words:
+    if words[1] in ("router", "world", "recorder", "robot") or (words[1] == "run" and "--robots" in words):
         return "hosts"
     return words[1] if words[1] in RUNNERS else ""
 
@@ -189,6 +189,21 @@ def test_the_sweep_commands(workspace):
         )
 
 
+def test_the_study_commands(workspace):
+    commands = by("study")
+    assert commands
+    for command in commands:  # each at n = 4 and one seed, 3 simulated s per run
+        command = re.sub(r"--robots \S+", "--robots 4", command)
+        command = re.sub(r"--seeds \S+", "--seeds 0", command)
+        command = re.sub(r"--(cap-per-robot|workers) \S+", "", command)
+        out = workspace / "scale"
+        done = run(
+            command, workspace, *small(), "--cap-base", "3", "--cap-per-robot", "0", "--workers", "1", "--out", str(out)
+        )
+        assert_clean(done, (0,))
+        assert (out / "scale.md").read_text().startswith("# Scale study: 2 lockstep runs")
+
+
 def test_the_lockstep_commands(workspace):
     commands = by("lockstep")
     assert commands
@@ -256,4 +271,5 @@ RUNNERS = {
     "compare": test_the_compare_commands,
     "sweep": test_the_sweep_commands,
     "lockstep": test_the_lockstep_commands,
+    "study": test_the_study_commands,
 }
