@@ -207,7 +207,8 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     assert any("robot 1's process is gone" in m for m in messages)
     assert any("robot 1's process is back" in m for m in messages)
     gone = next(m for m in messages if "robot 2's process is gone" in m)
-    assert 3.0 < float(gone.split("t = ")[1].split(" s")[0]) < 5.0  # SIGSTOP at 3 s: the 1 s lease ran out
+    # SIGSTOP at 3 s for 2.5 s: noticed once the 1 s lease (and Zenoh's keep-alive round) ran out, before it resumed
+    assert 3.0 < float(gone.split("t = ")[1].split(" s")[0]) < 5.5
     assert any("robot 2's process is back" in m for m in messages)
     assert run.truth.alive[-1].all()
     verdicts = {v.name: v for v in run_checks(run)}
