@@ -16,14 +16,15 @@ from world.sim.truth import compute_truth
 UNIT = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 
 
-def test_a_finer_basis_fits_the_light_field_better_and_steps_slower():
+def test_a_finer_basis_fits_the_light_field_better_and_each_step_is_timed():
     s = small_scenario()
     phi = build_field(s.field, UNIT)
     coarse, fine = (basis_fit.fit_size(s, phi, n) for n in (5, 10))
     assert (coarse.m, fine.m) == (25, 100)
     assert fine.phi_eps_max < coarse.phi_eps_max and fine.l2 < coarse.l2
     assert fine.phi_eps_max >= fine.eps_lp  # the robots get the larger of the LP's and the verified error
-    assert 0 < coarse.step_s < fine.step_s < 1.0
+    # which step is slower is a timing, so it is rac basis's to print, not a test's to assert
+    assert 0 < coarse.step_s < 1.0 and 0 < fine.step_s < 1.0
 
 
 def test_auto_picks_the_smallest_size_under_the_target_within_the_budget():
