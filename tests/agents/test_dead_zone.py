@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from strategies import estimator_params
 
 from agents import estimator as est
 from agents.basis import make_basis
@@ -28,22 +29,7 @@ M = BASIS.m
 NARROW = make_basis((0, 1, 0, 1), 6, 0.03)
 
 
-def params(**changes) -> est.EstimatorParams:
-    base = dict(
-        a_min=1e-3,
-        a_max=1.0,
-        lambda0=1e-6,
-        gamma=5.0,
-        zeta=5.0,
-        gain=3.0,
-        adaptation_gain=1.0,
-        dead_zone="verbatim",
-        phi_eps_max=0.05,
-        courant=0.5,
-        max_substeps=64,
-    )
-    base.update(changes)
-    return est.EstimatorParams(**base)
+params = estimator_params
 
 
 def tour_path(seed: int, centres: int = 8, step: float = 0.01) -> np.ndarray:
