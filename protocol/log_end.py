@@ -7,7 +7,7 @@ import struct
 import zlib
 from pathlib import Path
 
-from protocol.errors import LogReadError
+from protocol.errors import LogReadError, WireError
 from protocol.reading import (
     _FOOTER,
     _METADATA,
@@ -20,6 +20,8 @@ from protocol.reading import (
     _string_map,
     scan_log,
 )
+from protocol.records import RecorderSummary
+from protocol.wire import decode
 
 _METADATA_INDEX = 0x0D
 _FOOTER_BYTES = 9 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
@@ -85,3 +87,14 @@ def last_log_time(path: str | Path) -> int | None:
     except LogReadError:
         return None
     return last[0] if last else None
+
+
+def recorder_summary(path: str | Path) -> tuple[RecorderSummary | None, str | None]:
+    """The recorder's summary of a finished log, strictly decoded, or why there is none."""
+    values, problem = finished_summary(path)
+    if values is None:
+        return None, problem
+    try:
+        return decode(RecorderSummary, values.get("summary", "").encode(), None), None
+    except WireError as exc:
+        return None, f"the log's recorder summary does not decode ({exc})"

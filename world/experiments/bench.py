@@ -219,14 +219,12 @@ def _with_rates(row: dict[str, Any], gb: float, bare: dict[str, Any] | None) -> 
 def bench_log_tools(log: Path, *, tools: tuple[str, ...] = ("inspect", "check", "plot")) -> dict[str, Any]:
     """Each log tool on ``log`` in its own process, with the reader's bare pass as the reference measured in
     the same run (the machine is shared: ratios to it say more than seconds)."""
-    from protocol.log_end import finished_summary
+    from protocol.log_end import recorder_summary
 
     size = log.stat().st_size
     gb = size / 1e9
-    recorder, _problem = finished_summary(log)
-    messages = None
-    if recorder is not None and "summary" in recorder:
-        messages = json.loads(recorder["summary"]).get("messages")
+    recorder, _problem = recorder_summary(log)
+    messages = recorder.messages if recorder is not None else None
     out: dict[str, Any] = {
         "log": str(log),
         "file_bytes": size,

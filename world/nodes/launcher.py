@@ -24,14 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol.config import replace_in, scenario_to_toml
-from protocol.errors import ConfigError, RuntimeFailure, WireError
+from protocol.errors import ConfigError, RuntimeFailure
 from protocol.keys import Keys
 from protocol.lifecycle import LEASE_ENV, ExitStatus, lease_for
-from protocol.log_end import finished_summary, last_log_time
+from protocol.log_end import last_log_time, recorder_summary
 from protocol.records import RecorderSummary, StopMsg, WorldSummary
 from protocol.scenario import Scenario
 from protocol.transport import wall_ns
-from protocol.wire import decode, encode
+from protocol.wire import encode
 from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
 from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
@@ -331,13 +331,7 @@ class Launcher:
         said = monitor.recorder_summary if monitor is not None else None
         if not self.mcap_path.exists():
             return said, f"no log at {self.mcap_path}"
-        values, problem = finished_summary(self.mcap_path)
-        summary = None
-        if values is not None:
-            try:
-                summary = decode(RecorderSummary, values.get("summary", "").encode(), None)
-            except WireError as exc:
-                problem = f"the log's recorder summary does not decode ({exc})"
+        summary, problem = recorder_summary(self.mcap_path)
         if problem is not None or summary is None:
             failure = watched.recorder_failure or said
             covered = failure.flushed_until_ns if failure is not None else last_log_time(self.mcap_path)

@@ -19,6 +19,9 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from protocol.errors import WireError
+from protocol.wire import decode
+
 log = logging.getLogger(__name__)
 
 RUNTIME_MS_PER_TICK = 2.0
@@ -77,11 +80,9 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
     from protocol.errors import RuntimeFailure
     from protocol.lifecycle import child_env
 
-    if cache is not None:
-        try:
-            return Costs(**json.loads(cache.read_text())), True
-        except (OSError, ValueError, TypeError):
-            pass
+    cached = read_cached(cache) if cache is not None else None
+    if cached is not None:
+        return cached, True
     proc = subprocess.run(
         [sys.executable, "-m", "world.sim.calibrate", str(scenario_toml)],
         capture_output=True,
@@ -91,7 +92,10 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
     )
     if proc.returncode != 0:
         raise RuntimeFailure(f"network.speedup auto: the calibration failed: {proc.stderr.strip()[-500:]}")
-    costs = Costs(**json.loads(proc.stdout))
+    try:
+        costs = decode(Costs, proc.stdout.encode())
+    except WireError as exc:
+        raise RuntimeFailure(f"network.speedup auto: the calibration printed no costs: {exc}") from None
     if cache is not None:
         try:
             cache.parent.mkdir(parents=True, exist_ok=True)
@@ -99,6 +103,14 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
         except OSError as exc:
             log.warning("could not cache the calibration in %s: %s", cache, exc)
     return costs, False
+
+
+def read_cached(cache: Path) -> Costs | None:
+    """The costs kept in ``cache``, or None when it is missing or damaged (then they are measured again)."""
+    try:
+        return decode(Costs, cache.read_bytes())
+    except (OSError, WireError):
+        return None
 
 
 def calibration_cache(scenario_toml: str, cache_dir: Path) -> Path:

@@ -72,3 +72,14 @@ def test_the_calibration_runs_once_and_a_damaged_cache_entry_is_measured_again(t
     again, cached = measure_costs(scenario, cache=cache)
     assert cached and again == measured
     assert calibration_cache(toml + "# another scenario\n", tmp_path) != cache
+
+
+@pytest.mark.parametrize(
+    "content", [b"", b"5", b"[" * 100_000, b'{"robots": "many"}', b"\xff\xfe", b'{"robots": 4}', b"null"]
+)
+def test_a_damaged_cache_entry_reads_as_none(tmp_path, content):
+    from world.nodes.speedup import read_cached
+
+    (tmp_path / "c.json").write_bytes(content)
+    assert read_cached(tmp_path / "c.json") is None
+    assert read_cached(tmp_path / "missing.json") is None
