@@ -111,7 +111,8 @@ def accumulate_path(info: Information, basis: GaussianBasis, points: np.ndarray,
         return info
     K = basis.evaluate(points)  # (k, m)
     Kw = K * w[:, None]
-    Lambda = info.Lambda + K.T @ Kw
+    Lambda = K.T @ Kw
+    Lambda += info.Lambda  # in place: one (m, m) array made per step, not two (the same sums)
     lam = info.lam + Kw.T @ values
     beta = info.beta + Kw.sum(axis=0)
     return _refresh(

@@ -41,12 +41,33 @@ SMALL = [
 ]
 
 
-def pytest_collection_modifyitems(items) -> None:
-    """Tests that start real processes share one xdist worker, in order: two runs at once on two cores would
-    each miss ticks, and a timed run would then say little."""
+def is_realtime(item: pytest.Item) -> bool:
+    """Its robots run against the wall clock: marked so, or it reads the session's real run."""
+    return item.get_closest_marker("realtime") is not None or "real_run" in getattr(item, "fixturenames", ())
+
+
+def shares_a_module_fixture(item: pytest.Item) -> bool:
+    info = getattr(item, "_fixtureinfo", None)
+    return info is not None and any(d[-1].scope == "module" for d in info.name2fixturedefs.values() if d)
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects: the markers added here count
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """How xdist shares the tests out (pyproject: --dist loadgroup, no reordering):
+
+    - real-time tests share one worker, in order: two runs at once on two cores would each miss ticks, and a
+      timed run would then say little. Other tests that start processes (lockstep workers, log tools) run on
+      any worker;
+    - the tests of a module that share a module-scoped fixture run on one worker, so it is built once;
+    - the real-time tests go first, then the slow ones, so that no worker starts a long one near the end.
+    """
     for item in items:
-        if item.get_closest_marker("processes") is not None:
-            item.add_marker(pytest.mark.xdist_group("processes"))
+        if is_realtime(item):
+            item.add_marker(pytest.mark.processes)
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+        elif shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    items.sort(key=lambda item: 0 if is_realtime(item) else 1 if item.get_closest_marker("slow") else 2)
 
 
 def small_scenario(*overrides: str) -> Scenario:
@@ -56,9 +77,13 @@ def small_scenario(*overrides: str) -> Scenario:
 
 @pytest.fixture(autouse=True, scope="session")
 def _truth_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """LP and k-means results go to this session's temporary folder, never to ~/.cache (child
-    processes inherit it)."""
-    os.environ["RAC_CACHE_DIR"] = str(tmp_path_factory.mktemp("rac-truth"))
+    """LP and k-means results go to this session's temporary folder, never to ~/.cache (child processes
+    inherit it). Under xdist the workers share one, so that each scenario's are solved once (the cache's
+    writes are atomic renames)."""
+    base = tmp_path_factory.getbasetemp()
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "rac-truth"
+    folder.mkdir(exist_ok=True)
+    os.environ["RAC_CACHE_DIR"] = str(folder)
 
 
 @pytest.fixture

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator, RegularGridInterpolator
 
 from agents.geometry import Region
 from protocol.errors import FieldDataError
@@ -74,6 +73,8 @@ def _rough(config: FieldConfig, region: Region) -> Callable[[np.ndarray], np.nda
     surface = fractal_surface(r.resolution, r.hurst, r.seed)  # rows = y, columns = x, over Q's box
     xmin, xmax, ymin, ymax = region.bounds
     xs, ys = np.linspace(xmin, xmax, r.resolution), np.linspace(ymin, ymax, r.resolution)
+    from scipy.interpolate import RegularGridInterpolator  # imported when used: it costs a process 0.4 s
+
     interp = RegularGridInterpolator((ys, xs), surface, method="linear", bounds_error=False, fill_value=None)
     return lambda q: interp(q[:, ::-1])
 
@@ -191,6 +192,8 @@ def _raster(config: FieldConfig, path: Path, region: Region) -> Callable[[np.nda
         ex = region.bounds
     xs = np.linspace(ex[0], ex[1], grid.shape[1]) if xs is None else xs
     ys = np.linspace(ex[2], ex[3], grid.shape[0]) if ys is None else ys
+    from scipy.interpolate import RegularGridInterpolator
+
     interp = RegularGridInterpolator((ys, xs), grid, method="linear", bounds_error=False, fill_value=None)
     extent = (ex[0], ex[1], ex[2], ex[3])
     return lambda q: interp(_to_data(q, region, extent)[:, ::-1])
@@ -245,6 +248,8 @@ def _samples(config: FieldConfig, path: Path, region: Region) -> Callable[[np.nd
     ex = config.extent or (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max()))
     if ex[0] >= ex[1] or ex[2] >= ex[3]:
         raise FieldDataError(f"field.path: samples in {path.name} span no area (extent {ex})")
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
     linear = LinearNDInterpolator(xy, v)
     nearest = NearestNDInterpolator(xy, v)
     extent = (ex[0], ex[1], ex[2], ex[3])

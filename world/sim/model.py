@@ -19,6 +19,7 @@ from world.sim.topology import voronoi_cells, voronoi_neighbours
 from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
+_PENDING_TICKS_MAX = 64  # ticks of paths held for the world's Lambda_j before they are added
 
 
 def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
@@ -60,7 +61,8 @@ class WorldModel:
         self.obs_seq = np.zeros(n, dtype=int)
         self.latest: dict[int, RobotStateMsg] = {}
         # the world's own copy of each Lambda_j, integrated as the robots do, for the bound (17)
-        self.lambdas = np.repeat(scenario.estimator.lambda0 * np.eye(self.basis.m)[None], n, axis=0)
+        self._lambdas = np.repeat(scenario.estimator.lambda0 * np.eye(self.basis.m)[None], n, axis=0)
+        self._pending_paths: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (ids, points, weights)
         self.last_state_seq = np.full(n, -1)
         self.rejoined = np.zeros(n, dtype=bool)
         self._update_topology()
@@ -70,6 +72,23 @@ class WorldModel:
     @property
     def t(self) -> float:
         return self.tick * self.dt
+
+    @property
+    def lambdas(self) -> np.ndarray:
+        """The world's own copy of each Lambda_j (n, m, m), integrated the way the robots do (for bound 17).
+        The paths of the ticks since the last read are added now, one product per robot: the truth is read
+        every few ticks, and one product of many points costs about what one of a tick's few points does."""
+        if self._pending_paths:
+            ids = np.concatenate([p[0] for p in self._pending_paths])
+            points = np.concatenate([p[1] for p in self._pending_paths])  # (rows, k + 1, 2)
+            weights = np.concatenate([p[2] for p in self._pending_paths])  # (rows, k + 1)
+            self._pending_paths.clear()
+            K = self.basis.evaluate(points.reshape(-1, 2)).reshape(*weights.shape, self.basis.m)
+            for i in np.unique(ids):
+                rows = ids == i
+                Ki = K[rows].reshape(-1, self.basis.m)
+                self._lambdas[i] += Ki.T @ (Ki * weights[rows].reshape(-1, 1))
+        return self._lambdas
 
     # -- inputs
 
@@ -87,7 +106,7 @@ class WorldModel:
         if self.rejoined[i]:  # its first state since it came back: a restart numbers from zero again
             self.rejoined[i] = False
             if msg.seq < self.last_state_seq[i]:
-                self.lambdas[i] = self.scenario.estimator.lambda0 * np.eye(self.basis.m)
+                self.lambdas[i] = self.scenario.estimator.lambda0 * np.eye(self.basis.m)  # after what is pending
         previous = self.latest.get(i)
         if previous is None or msg.seq > previous.seq:
             self.latest[i] = msg
@@ -162,18 +181,17 @@ class WorldModel:
         return np.column_stack([points, self._read_sensors(points[None], np.array([robot]))[0]])
 
     def _accumulate(self, ids: np.ndarray, paths: np.ndarray) -> None:
-        """The world's own copy of each Lambda_j, integrated the way the robots do (for bound 17):
-        paths (r, k + 1, 2) of the robots ``ids``."""
+        """This tick's paths (r, k + 1, 2) of the robots ``ids``, with their trapezoid weights, for ``lambdas``."""
         r, points, _ = paths.shape
         seg = np.hypot(paths[:, 1:, 0] - paths[:, :-1, 0], paths[:, 1:, 1] - paths[:, :-1, 1])  # (r, k)
         w = np.zeros((r, points))
         w[:, :-1] += seg / 2
         w[:, 1:] += seg / 2
         moving = np.any(w > 0, axis=1)
-        if not moving.any():
-            return
-        K = self.basis.evaluate(paths[moving].reshape(-1, 2)).reshape(int(moving.sum()), points, self.basis.m)
-        self.lambdas[ids[moving]] += np.matmul(K.transpose(0, 2, 1), K * w[moving][:, :, None])
+        if moving.any():
+            self._pending_paths.append((ids[moving], paths[moving], w[moving]))
+        if len(self._pending_paths) >= _PENDING_TICKS_MAX:  # bounded memory if the truth is seldom read
+            _ = self.lambdas
 
     def observations(self) -> list[Observation]:
         out = []

@@ -18,7 +18,7 @@ from protocol.keys import Keys
 from protocol.wire import Limits
 from protocol.zenoh_transport import ZenohTransport
 
-pytestmark = pytest.mark.processes
+pytestmark = pytest.mark.realtime
 
 RUN_ID = "fuzz"
 N = 4
@@ -173,7 +173,7 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
                 "-s",
                 f"network.connect='{endpoint}'",
             ]
-            for override in [*REAL_RUN, "network.speedup=1"]:  # real time: the attack's load must not move the run
+            for override in REAL_RUN:
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")
             watch = Watcher(endpoint, RUN_ID, Limits(n=N, m=36))

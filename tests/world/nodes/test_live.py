@@ -25,7 +25,7 @@ from protocol.records import TruthMsg
 from protocol.wire import Limits, decode
 from world.experiments.multihost import wait_for_output
 
-pytestmark = pytest.mark.processes
+pytestmark = pytest.mark.realtime
 
 LAYOUT = Path(__file__).resolve().parents[3] / "world" / "foxglove" / "layout.json"
 LIMITS = Limits(n=4, m=36)

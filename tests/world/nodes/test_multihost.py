@@ -26,7 +26,7 @@ from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
 pytestmark = [
-    pytest.mark.processes,
+    pytest.mark.realtime,
     pytest.mark.skipif(cannot_make_hosts() is not None, reason=str(cannot_make_hosts())),
 ]
 

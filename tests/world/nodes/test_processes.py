@@ -30,7 +30,7 @@ from world.analysis.runlog import read_run
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
-pytestmark = pytest.mark.processes
+pytestmark = pytest.mark.realtime
 
 RUN = REAL_RUN
 LIMITS = Limits(n=4, m=36)
