@@ -275,3 +275,17 @@ RUNNERS = {
     "lockstep": test_the_lockstep_commands,
     "study": test_the_study_commands,
 }
+
+
+def readme_python_blocks() -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+
+
+def test_the_readme_python_runs_on_a_log(lockstep_log):
+    """The notebook lines, on a lockstep run's log: every name they use exists and reads it."""
+    blocks = readme_python_blocks()
+    assert blocks
+    for code in blocks:
+        namespace: dict = {}
+        exec(code.replace("logs/<run-id>.mcap", str(lockstep_log)), namespace)  # noqa: S102 (the README's own code)
+        assert "run" in namespace
