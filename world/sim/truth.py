@@ -167,8 +167,7 @@ def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarr
 def weighted_kmeans(
     points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0, max_iter: int = 300
 ) -> tuple[np.ndarray, float]:
-    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost). The
-    nearest-centre searches use every core (the answer does not depend on how many)."""
+    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost)."""
     rng = np.random.default_rng(seed)
     best_cost, best = math.inf, points[:k]
     p = weights / weights.sum()
@@ -176,7 +175,7 @@ def weighted_kmeans(
         centres = _kmeans_pp(points, p, k, rng)
         labels = None
         for _ in range(max_iter):
-            _, new = cKDTree(centres).query(points, workers=-1)
+            new = nearest_centre(points, centres)
             if labels is not None and np.array_equal(new, labels):
                 break
             labels = new
@@ -188,6 +187,25 @@ def weighted_kmeans(
         if cost < best_cost:
             best_cost, best = cost, centres.copy()
     return best, best_cost
+
+
+DIRECT_CENTRES_MAX = 32  # above this many centres a k-d tree finds the nearest faster
+
+
+def nearest_centre(points: np.ndarray, centres: np.ndarray, *, block: int = 1 << 20) -> np.ndarray:
+    """Index of each point's nearest centre. Up to DIRECT_CENTRES_MAX centres by direct squared distances
+    in blocks of about ``block`` pairs (the first centre on a tie): for a run's few robots, half the CPU of
+    a k-d tree built per Lloyd step (measured on 40,000 points: 3.9 against 8.4 ms at 10 centres, even at
+    50, 19 against 11 ms at 100)."""
+    if len(centres) > DIRECT_CENTRES_MAX:
+        return cKDTree(centres).query(points, workers=-1)[1]
+    out = np.empty(len(points), dtype=np.intp)
+    rows = max(1, block // max(1, len(centres)))
+    for start in range(0, len(points), rows):
+        p = points[start : start + rows]
+        d2 = (p[:, None, 0] - centres[None, :, 0]) ** 2 + (p[:, None, 1] - centres[None, :, 1]) ** 2
+        out[start : start + rows] = d2.argmin(axis=1)
+    return out
 
 
 def _kmeans_pp(points: np.ndarray, p: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

@@ -7,10 +7,20 @@ import math
 import numpy as np
 import pytest
 from conftest import small_scenario
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from agents.core import make_geometry
 from world.sim.fields import build_field
-from world.sim.truth import coverage_cost, sample_points, solve_linf_lp, theorem_bound, weighted_kmeans
+from world.sim.truth import (
+    coverage_cost,
+    nearest_centre,
+    sample_points,
+    solve_linf_lp,
+    theorem_bound,
+    weighted_kmeans,
+)
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +66,28 @@ def test_coverage_cost_matches_brute_force():
     pts, w, robots = rng.uniform(0, 1, (500, 2)), rng.uniform(0, 1, 500), rng.uniform(0, 1, (6, 2))
     d2 = ((pts[:, None, :] - robots[None, :, :]) ** 2).sum(axis=2).min(axis=1)
     assert coverage_cost(robots, pts, w) == pytest.approx(0.5 * float(w @ d2), rel=1e-12)
+
+
+unit = st.floats(0.0, 1.0, allow_nan=False, width=64)
+
+
+@given(
+    points=arrays(np.float64, st.tuples(st.integers(1, 60), st.just(2)), elements=unit),
+    centres=arrays(np.float64, st.tuples(st.integers(1, 12), st.just(2)), elements=unit),
+    block=st.integers(1, 50),
+)
+def test_nearest_centre_is_the_first_of_the_nearest_in_any_blocks(points, centres, block):
+    d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+    got = nearest_centre(points, centres, block=block)
+    assert np.array_equal(got, d2.argmin(axis=1))  # argmin: the first index on a tie
+
+
+def test_nearest_centre_of_many_centres_is_at_the_least_distance():
+    rng = np.random.default_rng(3)
+    points, centres = rng.random((500, 2)), rng.random((100, 2))
+    d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+    got = nearest_centre(points, centres)
+    assert np.allclose(d2[np.arange(500), got], d2.min(axis=1), rtol=0, atol=1e-15)
 
 
 def test_weighted_kmeans_beats_random_placements_and_its_centres_are_centroids():
