@@ -23,7 +23,7 @@ pytestmark = pytest.mark.processes
 README = Path(__file__).resolve().parents[1] / "README.md"
 PROMPT = re.compile(r"^(?:[\w-]+)?\$ ")  # "$ rac ..." and "host-a$ rac ..."
 ENV_PREFIX = re.compile(r"^(?:[A-Z_][A-Z0-9_]*=\S+ )+")  # "RAC_ZENOH_CLIENT_EXTRA=client.json rac ..."
-QUICK = ["-s", "run.duration=10", "-s", "network.speedup=2"]
+QUICK = ["-s", "run.duration=10", "-s", "network.speedup=4"]  # each command runs clean; nothing here is timed
 COMMANDS = ("rac ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
 
 

@@ -120,11 +120,19 @@ def run_comparison(
     else:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(run_one, table, a, s, v) for a, s, v in jobs]
-            done = [f.result() for f in futures]
+            # the longest first, so that no worker starts one as the others finish; results in job order
+            order = sorted(range(len(jobs)), key=lambda i: _expected_cost(jobs[i]))
+            futures = {i: pool.submit(run_one, table, *jobs[i]) for i in order}
+            done = [futures[i].result() for i in range(len(jobs))]
     if own in estimators:
         done += [replace(o, variant=own) for o in done if o.algorithm == "robust" and not o.variant]
     return truth, done
+
+
+def _expected_cost(job: tuple[str, int, str]) -> int:
+    """Longest first: the standard algorithm (seed 0 of the default: 60 simulated s and 17.8 CPU s, against
+    32.6 s and 9.1 CPU s robust), then the robust runs, then the clairvoyant (a few simulated seconds)."""
+    return {"standard": 0, "robust": 1}.get(job[0], 2)
 
 
 def paper_runs(outcomes: list[RunOutcome]) -> list[RunOutcome]:
