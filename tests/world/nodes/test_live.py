@@ -31,6 +31,7 @@ LAYOUT = Path(__file__).resolve().parents[3] / "world" / "foxglove" / "layout.js
 LIMITS = Limits(n=4, m=36)
 SUBPROTOCOL = "foxglove.sdk.v1"
 VIZ_WALL_S = 1.0  # network.viz_interval = 2 simulated s at speed-up 2
+ADVERTISE_LAG_NS = 1_000_000_000  # a topic's first message reaches the live client within this (wall)
 
 
 def _free_port() -> int:
@@ -105,6 +106,7 @@ async def _watch(port: int) -> dict:
             late_scene = decode(foxglove.SceneUpdate, payload, LIMITS)
         await first.until_advertised({"/viz/phi", "/viz/phi_hat"}, timeout=30)
         return {
+            "watched_until_ns": time.time_ns(),
             "channels": first.channels,
             "server": first.server_info,
             "decoded": decoded,
@@ -147,9 +149,25 @@ def test_a_foxglove_client_watches_the_run_live_and_a_late_one_gets_the_latest_s
     assert all(topic_of(t) is not None for t in layout_topics)  # every one a topic of a run
     shown = {"/viz/scene", "/viz/phi", "/viz/phi_hat", "/world/truth"}  # /world/log only has warnings, if any
     assert shown <= layout_topics & set(in_log) & set(seen["channels"])
-    assert layout_topics & set(in_log) <= set(seen["channels"])
+    # every other topic of the layout that had a message while the client watched (/world/log only has
+    # warnings, which a loaded machine may give at any time) was advertised to it
+    first_seen = first_log_times(tmp_path / "live.mcap", layout_topics & set(in_log))
+    before = seen["watched_until_ns"] - ADVERTISE_LAG_NS
+    assert {t for t, ns in first_seen.items() if ns < before} <= set(seen["channels"])
     out = (tmp_path / "live.d" / "live.log").read_text()
     assert "messages forwarded" in out and "0 rejected" in out
+
+
+def first_log_times(path: Path, topics: set[str]) -> dict[str, int]:
+    """The log time of each topic's first message in the log at ``path``."""
+    out: dict[str, int] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        for topic in topics:
+            for _, _, message in reader.iter_messages(topics=[topic], log_time_order=True):
+                out[topic] = message.log_time
+                break
+    return out
 
 
 def _layout_topics(node) -> set[str]:
