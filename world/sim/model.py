@@ -19,7 +19,7 @@ from world.sim.topology import voronoi_cells, voronoi_neighbours
 from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
-_PENDING_TICKS_MAX = 64  # ticks of paths held for the world's Lambda_j before they are added
+_PENDING_POINTS_MAX = 4096  # path points held for the world's Lambda_j before they are added (K: 7 MB at m = 225)
 
 
 def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
@@ -190,7 +190,7 @@ class WorldModel:
         moving = np.any(w > 0, axis=1)
         if moving.any():
             self._pending_paths.append((ids[moving], paths[moving], w[moving]))
-        if len(self._pending_paths) >= _PENDING_TICKS_MAX:  # bounded memory if the truth is seldom read
+        if sum(p[2].size for p in self._pending_paths) >= _PENDING_POINTS_MAX:  # bounded, however seldom read
             _ = self.lambdas
 
     def observations(self) -> list[Observation]:
