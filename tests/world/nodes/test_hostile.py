@@ -173,7 +173,7 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
                 "-s",
                 f"network.connect='{endpoint}'",
             ]
-            for override in REAL_RUN:
+            for override in [*REAL_RUN, "network.speedup=1"]:  # real time: the attack's load must not move the run
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")
             watch = Watcher(endpoint, RUN_ID, Limits(n=N, m=36))
