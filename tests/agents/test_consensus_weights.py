@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from strategies import estimator_params
 
 from agents import core
 from agents import estimator as est
@@ -20,22 +21,7 @@ SQUARE = make_region([(0, 0), (1, 0), (1, 1), (0, 1)])
 
 def law(weights: str, **changes) -> est.EstimatorParams:
     """Consensus alone: no dead-zone term (gamma = 0) and no F term (no cell moments)."""
-    base = dict(
-        a_min=1e-3,
-        a_max=1.0,
-        lambda0=1e-6,
-        gamma=0.0,
-        zeta=5.0,
-        gain=3.0,
-        adaptation_gain=1.0,
-        dead_zone=True,
-        phi_eps_max=0.05,
-        courant=0.5,
-        max_substeps=64,
-        consensus_weights=weights,
-    )
-    base.update(changes)
-    return est.EstimatorParams(**base)
+    return estimator_params(gamma=0.0, dead_zone="off", consensus_weights=weights, **changes)
 
 
 NO_MOMENTS = CellMoments(mass=0.0, centroid=np.zeros(2), wx=np.zeros(M), wy=np.zeros(M))
