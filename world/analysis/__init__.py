@@ -1,9 +1,34 @@
 """Reading a recorded run: the RunLog and its tables, the checkers, the summary of ``rac inspect``, and
-the figures of ``rac plot``."""
+the figures of ``rac plot``.
 
-from world.analysis.checkers import CHECKS, Verdict, run_checks
-from world.analysis.runlog import RunLog, RunLogBuilder, read_run
-from world.analysis.summary import summarize
-from world.analysis.summary_text import render
+The names below are imported when first used, so that a tool needing one module of this package does not
+import them all (the checkers alone cost a process 0.4 s)."""
 
-__all__ = ["CHECKS", "RunLog", "RunLogBuilder", "Verdict", "read_run", "render", "run_checks", "summarize"]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "CHECKS": "world.analysis.checkers",
+    "Verdict": "world.analysis.checkers",
+    "run_checks": "world.analysis.checkers",
+    "RunLog": "world.analysis.runlog",
+    "RunLogBuilder": "world.analysis.runlog",
+    "read_run": "world.analysis.runlog",
+    "summarize": "world.analysis.summary",
+    "render": "world.analysis.summary_text",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})

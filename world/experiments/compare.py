@@ -20,7 +20,6 @@ import numpy as np
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import Scenario
 from protocol.wire import dumps
-from world.analysis import figures
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.topology import voronoi_graph
 from world.sim.truth import Truth, bound_verdict, compute_truth, largest_param_error
@@ -275,6 +274,8 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
 
 def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict[str, Path]:
     """Figures 3 and 4, the spectrum behind bound (17), and metrics.md/.csv/.json, of the paper's runs."""
+    from world.analysis import figures  # matplotlib: not for the pool's workers, which only run
+
     outcomes = paper_runs(outcomes)
     out_dir.mkdir(parents=True, exist_ok=True)
     g = truth.geometry

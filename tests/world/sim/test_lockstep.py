@@ -26,8 +26,14 @@ def run_with_log(*overrides: str):
     return scenario, truth, result, log
 
 
-def test_the_same_seed_gives_bit_identical_runs():
-    _, _, a = run("run.seed=3")
+@pytest.fixture(scope="module")
+def robust_runs():
+    """Seeds 0-3 of the small scenario with their logs, run once for the tests of this module that read them."""
+    return {seed: run_with_log(f"run.seed={seed}") for seed in range(4)}
+
+
+def test_the_same_seed_gives_bit_identical_runs(robust_runs):
+    a = robust_runs[3][2]
     _, _, b = run("run.seed=3")
     assert np.array_equal(a.trajectory, b.trajectory)
     assert [s.cost for s in a.samples] == [s.cost for s in b.samples]
@@ -37,8 +43,8 @@ def test_the_same_seed_gives_bit_identical_runs():
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
-    scenario, truth, result, log = run_with_log(f"run.seed={seed}")
+def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(robust_runs, seed):
+    scenario, truth, result, log = robust_runs[seed]
     assert result.converged
     toured = {c for ids in result.tours.values() for c in ids}
     assert toured == set(range(truth.geometry.basis.m))
@@ -54,12 +60,12 @@ def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(seed):
     assert set(last_mode.values()) == {Mode.COVER}
 
 
-def test_every_robot_is_stopped_when_any_robot_plans_its_tour():
+def test_every_robot_is_stopped_when_any_robot_plans_its_tour(robust_runs):
     """By true positions: between the tick a tour is planned and the next, no other robot moves."""
     from world.analysis.checkers import check_stopped_at_tour
 
     for seed in (1, 2):
-        _, _, _, log = run_with_log(f"run.seed={seed}")
+        _, _, _, log = robust_runs[seed]
         verdict = check_stopped_at_tour(log)
         assert verdict.status == "true" and verdict.stats["checked"] == 4, verdict.detail
 

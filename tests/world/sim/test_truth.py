@@ -19,6 +19,7 @@ from world.sim.truth import (
     sample_points,
     solve_linf_lp,
     theorem_bound,
+    unique_rows,
     weighted_kmeans,
 )
 
@@ -80,6 +81,16 @@ def test_nearest_centre_is_the_first_of_the_nearest_in_any_blocks(points, centre
     d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
     got = nearest_centre(points, centres, block=block)
     assert np.array_equal(got, d2.argmin(axis=1))  # argmin: the first index on a tie
+
+
+@given(
+    rows=arrays(np.float64, st.tuples(st.integers(1, 80), st.just(2)), elements=st.sampled_from([0.0, -0.0, 0.5, 1.0])),
+    repeat=st.integers(0, 20),
+)
+def test_unique_rows_are_numpys_unique_rows(rows, repeat):
+    """The same rows in the same order as np.unique(axis=0): repeated rows once, 0.0 and -0.0 as equal."""
+    rows = np.vstack([rows, rows[:repeat]])
+    assert np.array_equal(unique_rows(rows), np.unique(rows, axis=0))
 
 
 def test_nearest_centre_of_many_centres_is_at_the_least_distance():
