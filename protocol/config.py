@@ -22,7 +22,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 
 from protocol.errors import ConfigError, Described, WireError
-from protocol.scenario import Scenario, Section, Vec2
+from protocol.scenario import DRIFT_PPM_MAX, SIGMA_WIDTHS, Scenario, Section, Vec2
 
 # ----------------------------------------------------------------------------- loading
 
@@ -169,8 +169,14 @@ def _polygon_is_convex_ccw(vertices: tuple[Vec2, ...]) -> bool:
     return area2 > 0
 
 
+COORDINATE_MAX = 1e6  # |x|, |y| of Q's vertices: squares of larger ones overflow in the geometry and the fields
+
+
 def validate_relations(s: Scenario) -> None:
     """Checks that involve more than one key."""
+    for i, vertex in enumerate(s.region.vertices):
+        if any(abs(c) > COORDINATE_MAX for c in vertex):
+            raise ConfigError(f"region.vertices[{i}]", f"coordinates within +-{COORDINATE_MAX:g}", list(vertex))
     if len(s.region.vertices) < 3 or not _polygon_is_convex_ccw(s.region.vertices):
         raise ConfigError(
             "region.vertices",
@@ -183,6 +189,17 @@ def validate_relations(s: Scenario) -> None:
         raise ConfigError("basis.per_side", "'auto' or an integer from 1 to 60", s.basis.per_side)
     if isinstance(s.basis.sigma, float) and s.basis.sigma <= 0:
         raise ConfigError("basis.sigma", "'auto' or a positive number", s.basis.sigma)
+    if isinstance(s.basis.sigma, float):
+        xs, ys = zip(*s.region.vertices)
+        width = max(max(xs) - min(xs), max(ys) - min(ys))
+        low, high = (k * width for k in SIGMA_WIDTHS)
+        if not low <= s.basis.sigma <= high:
+            raise ConfigError(
+                "basis.sigma",
+                f"'auto' or a number from {low:g} to {high:g} "
+                f"({SIGMA_WIDTHS[0]:g} to {SIGMA_WIDTHS[1]:g} times Q's width)",
+                s.basis.sigma,
+            )
     if isinstance(s.estimator.phi_eps_max, float) and s.estimator.phi_eps_max < 0:
         raise ConfigError("estimator.phi_eps_max", "'auto' or a number at least 0", s.estimator.phi_eps_max)
     if s.robots.initial == "positions" and len(s.robots.positions) != s.robots.count:
@@ -204,6 +221,9 @@ def validate_relations(s: Scenario) -> None:
     for name, values in (("clocks.offsets", s.clocks.offsets), ("clocks.drifts_ppm", s.clocks.drifts_ppm)):
         if values and len(values) != n:
             raise ConfigError(name, f"empty or {n} values (robots.count)", len(values))
+    for i, drift in enumerate(s.clocks.drifts_ppm):
+        if abs(drift) > DRIFT_PPM_MAX:
+            raise ConfigError(f"clocks.drifts_ppm[{i}]", f"a drift within +-{DRIFT_PPM_MAX:g} ppm", drift)
     for key, items in (
         ("clocks.steps", s.clocks.steps),
         ("faults.partitions", s.faults.partitions),
@@ -217,6 +237,9 @@ def validate_relations(s: Scenario) -> None:
             raise ConfigError(f"faults.partitions[{i}].end", f"a time after its start ({part.start})", part.end)
     if s.faults.loss != "none" and s.faults.loss_rate >= 1.0 and s.faults.loss == "gilbert":
         raise ConfigError("faults.loss_rate", "below 1 for the gilbert model", s.faults.loss_rate)
+    if s.control.tdma_period < s.run.dt:  # shorter, and a robot broadcasts more often than it steps: at 1e-12 s
+        # the runners' timers never let the clock advance
+        raise ConfigError("control.tdma_period", f"a period at least run.dt = {s.run.dt}", s.control.tdma_period)
     if s.run.dt > s.run.duration:
         raise ConfigError("run.dt", f"a tick no longer than run.duration = {s.run.duration}", s.run.dt)
 

@@ -10,6 +10,8 @@ from typing import Annotated, Any, Literal
 import msgspec
 
 Vec2 = tuple[float, float]
+DRIFT_PPM_MAX = 1e5  # a clock 10% fast or slow; past -1e6 ppm it would stop or run backward
+SIGMA_WIDTHS = (1e-3, 10.0)  # basis.sigma within these multiples of Q's width: outside, the basis under- or overflows
 
 
 def doc(tp: Any, text: str, *, opt_in: bool = False, **bounds: float) -> Any:
@@ -49,7 +51,7 @@ class RunConfig(Section):
         "robust (this paper), standard (Schwager et al. 2009) or clairvoyant (true phi)",
     ) = "robust"
     duration: doc(float, "time limit in simulated seconds", gt=0) = 60.0
-    dt: doc(float, "control and world tick in simulated seconds", gt=0, le=1) = 0.05
+    dt: doc(float, "control and world tick in simulated seconds (1 ms to 1 s)", ge=1e-3, le=1) = 0.05
     stop_on_convergence: doc(bool, "end the run early once it has converged") = True
     convergence: doc(ConvergenceConfig, "when a run counts as converged") = section(ConvergenceConfig)
 
@@ -187,7 +189,7 @@ class ControlConfig(Section):
 
 
 class SensorConfig(Section):
-    noise_std: doc(float, "standard deviation of additive sensor noise", ge=0) = 0.0
+    noise_std: doc(float, "standard deviation of additive sensor noise (phi is at most 1)", ge=0, le=1e3) = 0.0
     samples_per_tick: doc(int, "sensor readings along each tick's path segment", ge=1, le=16) = 1
 
 
@@ -227,10 +229,12 @@ class ClockStepConfig(Section):
 
 class ClocksConfig(Section):
     offset_max: doc(float, "each robot's clock offset is drawn uniformly in [0, offset_max] s", ge=0) = 0.0
-    drift_ppm_max: doc(float, "each robot's drift is drawn uniformly in [-d, d] ppm", ge=0) = 0.0
+    drift_ppm_max: doc(
+        float, "each robot's drift is drawn uniformly in [-d, d] ppm (at most 1e5: 10%)", ge=0, le=DRIFT_PPM_MAX
+    ) = 0.0
     jitter: doc(float, "standard deviation of each clock reading's noise (s)", ge=0) = 0.0
     offsets: doc(tuple[float, ...], "explicit offsets per robot (s), instead of drawn ones") = ()
-    drifts_ppm: doc(tuple[float, ...], "explicit drifts per robot (ppm), instead of drawn ones") = ()
+    drifts_ppm: doc(tuple[float, ...], "explicit drifts per robot (ppm, within +-1e5), instead of drawn ones") = ()
     steps: doc(tuple[ClockStepConfig, ...], "scheduled clock jumps") = ()
 
 

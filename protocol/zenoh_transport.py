@@ -46,12 +46,15 @@ from protocol.transport import (
 
 log = logging.getLogger(__name__)
 
-_LOOPBACK = re.compile(r"^(tcp|tls|quic|udp)/127\.0\.0\.1:\d{1,5}$|^unixsock-stream/\S+$")
+_LOOPBACK = re.compile(r"^(?:tcp|tls|quic|udp)/127\.0\.0\.1:(\d{1,5})$|^unixsock-stream/\S+$")
 
 
 def check_endpoint(endpoint: str, *, what: str = "endpoint") -> str:
-    if not _LOOPBACK.match(endpoint):
+    m = _LOOPBACK.match(endpoint)
+    if not m:
         raise ConfigError(what, "tcp/127.0.0.1:PORT or unixsock-stream/PATH (loopback only)", endpoint)
+    if m.group(1) is not None and not 1 <= int(m.group(1)) <= 65535:
+        raise ConfigError(what, "tcp/127.0.0.1:PORT with a port in 1-65535", endpoint)
     return endpoint
 
 

@@ -147,6 +147,13 @@ def test_key_matching_follows_zenoh_wildcards():
         Keys("a/b")
 
 
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:0", "tcp/127.0.0.1:65536", "tcp/127.0.0.1:99999"])
+def test_a_loopback_endpoint_needs_a_port_in_range(endpoint):
+    with pytest.raises(ConfigError, match="a port in 1-65535"):
+        check_endpoint(endpoint)
+    assert check_endpoint("tcp/127.0.0.1:65535") == "tcp/127.0.0.1:65535"
+
+
 @pytest.mark.parametrize(
     "endpoint",
     ["tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "tcp/[::]:7447", "tcp/localhost:7447", "udp/10.0.0.1:1", ""],

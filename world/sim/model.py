@@ -31,7 +31,7 @@ def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
             if not region.contains(p[None, :])[0]:
                 from protocol.errors import ConfigError
 
-                raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", list(p))
+                raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", [float(c) for c in p])
         return pts
     rng = np.random.default_rng([scenario.run.seed, 1])
     xmin, xmax, ymin, ymax = region.bounds
