@@ -169,6 +169,7 @@ def _polygon_is_convex_ccw(vertices: tuple[Vec2, ...]) -> bool:
     return area2 > 0
 
 
+SCENARIO_BYTES_MAX = 1 << 20  # a scenario file, and a served scenario on the wire
 COORDINATE_MAX = 1e6  # |x|, |y| of Q's vertices: squares of larger ones overflow in the geometry and the fields
 
 
@@ -284,7 +285,7 @@ def scenario_from_dict(table: dict[str, Any]) -> Scenario:
 
 def decode_scenario(payload: bytes) -> Scenario:
     """The resolved scenario a world serves (TOML text), from untrusted bytes; raises WireError."""
-    if len(payload) > 1 << 20:
+    if len(payload) > SCENARIO_BYTES_MAX:
         raise WireError(f"scenario: {len(payload)} bytes exceeds the limit of 1 MiB")
     try:
         return scenario_from_dict(tomllib.loads(payload.decode("utf-8")))
@@ -304,9 +305,16 @@ def load_scenario(path: str | Path | None, overrides: typing.Sequence[str] = ())
     if path is not None:
         p = Path(path)
         try:
-            text = p.read_text(encoding="utf-8")
+            with p.open("rb") as f:
+                raw = f.read(SCENARIO_BYTES_MAX + 1)  # not all of /dev/zero
         except OSError as exc:
             raise ConfigError(str(p), "a readable scenario file", Described(exc.strerror or str(exc))) from None
+        if len(raw) > SCENARIO_BYTES_MAX:
+            raise ConfigError(str(p), "a scenario file of at most 1 MiB (what a world can serve)", Described("more"))
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(str(p), "a UTF-8 TOML file", Described(f"byte {exc.start} is not UTF-8")) from None
         try:
             table = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

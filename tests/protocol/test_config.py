@@ -124,6 +124,16 @@ def test_bad_files(tmp_path):
     unknown.write_text("[robots]\ncount = 3\nspeed = 2\n")
     with pytest.raises(ConfigError, match="robots.speed: expected one of the keys"):
         load_scenario(unknown)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"[run]\nname = '\xd0('\n")
+    with pytest.raises(ConfigError, match=r"expected a UTF-8 TOML file, got byte 14 is not UTF-8"):
+        load_scenario(binary)
+    with pytest.raises(ConfigError, match=r"expected a scenario file of at most 1 MiB \(what a world can serve\)"):
+        load_scenario("/dev/zero")  # endless: read no further than the limit
+    large = tmp_path / "large.toml"
+    large.write_text("# " + "x" * (1 << 20) + "\n")
+    with pytest.raises(ConfigError, match="at most 1 MiB"):
+        load_scenario(large)
 
 
 def test_the_cli_reports_bad_input_with_status_2_and_no_traceback():

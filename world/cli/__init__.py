@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
-from world.cli.common import base_dir, load, parse_seeds, scenario_args, warn_at_start, write_out
+from world.cli.common import base_dir, load, output_folder, parse_seeds, scenario_args, warn_at_start, write_out
 from world.cli.experiments import add_bench_parser, add_experiment_parsers
 
 NODES = {
@@ -123,7 +123,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from world.analysis.runlog import read_run
 
     run = read_run(args.log)
-    out = Path(args.out) if args.out else Path(args.log).with_suffix("").with_name(Path(args.log).stem + "-plots")
+    out = output_folder(args.out or Path(args.log).with_name(Path(args.log).stem + "-plots"))
     if not run.damage.ok:
         print(f"note: {run.damage.describe()}", file=sys.stderr)
     for figure in plot_all(run, out, robot=args.robot):

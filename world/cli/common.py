@@ -63,6 +63,22 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
+def output_folder(path: str | Path, *, what: str = "--out") -> Path:
+    """The folder a command writes to, made and probed before its work starts: a compare of many minutes
+    must not end on an unwritable --out. Raises ConfigError (status 2) naming ``what``."""
+    from protocol.errors import ConfigError, Described
+
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".rac-write-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(what, "a folder this user can write", Described(f"{folder}: {exc.strerror or exc}")) from None
+    return folder
+
+
 def write_out(text: str) -> None:
     """Print, quietly accepting a reader that has gone (``rac inspect LOG | head``)."""
     try:

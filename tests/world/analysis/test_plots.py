@@ -52,6 +52,18 @@ def test_the_default_folder_is_beside_the_log(alone, tmp_path):
     assert sorted(p.name for p in (tmp_path / "x-plots").iterdir()) == sorted(f"{n}.png" for n in FIGURES)
 
 
+def test_an_unwritable_out_is_one_error_line_and_status_2(alone, tmp_path, capsys):
+    """A file where the folder should go, and a folder this user cannot create: the log is left as it was."""
+    before = alone.read_bytes()
+    for out in (alone, tmp_path / "file" / "figures", "/proc/rac-figures"):
+        (tmp_path / "file").write_text("not a folder")
+        assert cli.main(["plot", str(alone), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"rac: error: --out: expected a folder this user can write, got {out}: "), err
+        assert err.count("\n") == 1
+    assert alone.read_bytes() == before
+
+
 def test_a_truncated_log_still_plots_and_says_so(alone, tmp_path, capsys):
     chunks = chunk_indexes(alone)
     path = copy_log(alone, tmp_path, "cut.mcap")

@@ -133,6 +133,16 @@ def test_the_papers_claims_hold_on_the_default_scenario():
     assert not failed, failed
 
 
+def test_rac_compare_refuses_an_unwritable_out_before_it_runs(tmp_path, capsys):
+    from world import cli
+
+    (tmp_path / "file").write_text("not a folder")
+    assert cli.main(["compare", "--seeds", "0", "--out", str(tmp_path / "file" / "compare")]) == 2
+    printed = capsys.readouterr()
+    assert printed.err.startswith("rac: error: --out: expected a folder this user can write, got "), printed.err
+    assert printed.out == ""  # no run was made
+
+
 def test_rac_compare_writes_figures_table_and_data(tmp_path):
     args = [
         sys.executable,
