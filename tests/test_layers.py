@@ -49,7 +49,14 @@ def imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found.add(node.module)
             found |= {f"{node.module}.{alias.name}" for alias in node.names}  # from world.sim import lockstep
+        elif isinstance(node, ast.Assign) and isinstance(node.value, ast.Dict) and _names_exports(node):
+            found |= {v.value for v in node.value.values if isinstance(v, ast.Constant) and isinstance(v.value, str)}
     return {name for name in found if name.split(".")[0] in OURS}
+
+
+def _names_exports(node: ast.Assign) -> bool:
+    """``_EXPORTS = {name: module}``: a package's lazy names (protocol.lazy_exports), imported when first used."""
+    return any(isinstance(t, ast.Name) and t.id == "_EXPORTS" for t in node.targets)
 
 
 def room_of(module: str) -> str | None:
@@ -97,9 +104,10 @@ def test_the_checker_fails_on_planted_wrong_way_imports(tmp_path):
     planted.write_text(
         "import world.sim.truth\nfrom agents.runtime import RobotAgent\nfrom world import cli\n"
         "def f():\n    from world.nodes.launcher import Launcher\n"
+        '_EXPORTS = {"Lockstep": "world.sim.lockstep"}\n'
     )
     found = imports(planted)
-    assert {"world.sim.truth", "agents.runtime", "world.cli", "world.nodes.launcher"} <= found
+    assert {"world.sim.truth", "agents.runtime", "world.cli", "world.nodes.launcher", "world.sim.lockstep"} <= found
     assert violations("protocol.x", {"world.sim.truth"}) == [
         "protocol.x imports world.sim.truth (outside protocol's layers: protocol)"
     ]

@@ -6,8 +6,7 @@ import them all (the checkers alone cost a process 0.4 s)."""
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from protocol.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "CHECKS": "world.analysis.checkers",
@@ -20,15 +19,4 @@ _EXPORTS = {
     "render": "world.analysis.summary_text",
 }
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_EXPORTS})
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

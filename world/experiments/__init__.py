@@ -7,8 +7,7 @@ imports before."""
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from protocol.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "claims": "world.experiments.compare",
@@ -18,15 +17,4 @@ _EXPORTS = {
     "run_sweep": "world.experiments.sweeps",
 }
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_EXPORTS})
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
