@@ -10,6 +10,7 @@ import pytest
 LAZY = {"world.analysis": "world.analysis.checkers", "world.experiments": "world.experiments.compare"}
 
 
+@pytest.mark.processes  # a fresh interpreter: this one has imported everything
 @pytest.mark.parametrize("package, module", LAZY.items())
 def test_a_package_imports_a_module_only_when_one_of_its_names_is_used(package, module):
     name = "run_checks" if package == "world.analysis" else "claims"

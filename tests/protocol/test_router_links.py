@@ -131,6 +131,7 @@ def _spoke(pki, link: str, *, ca: Authority | None = None, signer: Authority | N
     return open_router(f"tcp/127.0.0.1:{_free('127.0.0.1')}", link_connect=(link,), link_timeout_s=1.0, extra=extra)
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_a_router_with_the_right_certificate_and_password_links(pki, hub):
     _, link = hub
     spoke = _spoke(pki, link)
@@ -140,6 +141,7 @@ def test_a_router_with_the_right_certificate_and_password_links(pki, hub):
         spoke.close()
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_a_certificate_from_another_ca_is_refused_with_the_reason(pki, hub):
     _, link = hub
     with pytest.raises(RuntimeFailure, match="refused this router's certificate") as found:
@@ -148,24 +150,28 @@ def test_a_certificate_from_another_ca_is_refused_with_the_reason(pki, hub):
     assert "transport.link.tls.connect_certificate must be signed by a CA that router trusts" in str(found.value)
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_a_peer_certificate_our_ca_did_not_sign_is_refused_with_the_reason(pki, hub):
     _, link = hub
     with pytest.raises(RuntimeFailure, match=f"the certificate of {link} is not trusted"):
         _spoke(pki, link, ca=pki[2])
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_a_wrong_password_is_refused_with_the_reason(pki, hub):
     _, link = hub
     with pytest.raises(RuntimeFailure, match="refused the Zenoh session: wrong user or password"):
         _spoke(pki, link, password="guess")
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_nothing_listening_is_said_so(pki):
     link = f"tls/127.0.0.2:{_free('127.0.0.2')}"
     with pytest.raises(RuntimeFailure, match="cannot reach .*is a router listening there"):
         _spoke(pki, link)
 
 
+@pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_clients_of_a_router_with_a_password_need_it_too(pki, hub, tmp_path, monkeypatch):
     from protocol.zenoh_transport import ZenohTransport
 

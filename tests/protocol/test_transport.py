@@ -25,7 +25,7 @@ def zenoh_endpoint(tmp_path_factory):
         spawned.reap()
 
 
-@pytest.fixture(params=["memory", "zenoh"])
+@pytest.fixture(params=["memory", pytest.param("zenoh", marks=pytest.mark.processes)])  # a router process
 def pair(request):
     """Two transports on one medium."""
     if request.param == "memory":
@@ -180,6 +180,7 @@ def test_configs_disable_scouting_and_never_listen_by_default():
         router_config("tcp/127.0.0.1:7447", extra={"listen": {"endpoints": ["tcp/0.0.0.0:1"]}})
 
 
+@pytest.mark.processes
 def test_no_router_is_a_clear_error_not_a_traceback():
     import subprocess
     import sys
