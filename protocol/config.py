@@ -188,9 +188,9 @@ def validate_relations(s: Scenario) -> None:
         raise ConfigError("estimator.a_max", f"a value above estimator.a_min = {s.estimator.a_min}", s.estimator.a_max)
     if isinstance(s.basis.per_side, int) and not 1 <= s.basis.per_side <= 60:
         raise ConfigError("basis.per_side", "'auto' or an integer from 1 to 60", s.basis.per_side)
-    if isinstance(s.basis.sigma, float) and s.basis.sigma <= 0:
-        raise ConfigError("basis.sigma", "'auto' or a positive number", s.basis.sigma)
     if isinstance(s.basis.sigma, float):
+        if s.basis.sigma <= 0:
+            raise ConfigError("basis.sigma", "'auto' or a positive number", s.basis.sigma)
         xs, ys = zip(*s.region.vertices)
         width = max(max(xs) - min(xs), max(ys) - min(ys))
         low, high = (k * width for k in SIGMA_WIDTHS)
@@ -238,8 +238,7 @@ def validate_relations(s: Scenario) -> None:
             raise ConfigError(f"faults.partitions[{i}].end", f"a time after its start ({part.start})", part.end)
     if s.faults.loss != "none" and s.faults.loss_rate >= 1.0 and s.faults.loss == "gilbert":
         raise ConfigError("faults.loss_rate", "below 1 for the gilbert model", s.faults.loss_rate)
-    if s.control.tdma_period < s.run.dt:  # shorter, and a robot broadcasts more often than it steps: at 1e-12 s
-        # the runners' timers never let the clock advance
+    if s.control.tdma_period < s.run.dt:  # a robot would broadcast more often than it steps (1e-12 s hung a run)
         raise ConfigError("control.tdma_period", f"a period at least run.dt = {s.run.dt}", s.control.tdma_period)
     if s.run.dt > s.run.duration:
         raise ConfigError("run.dt", f"a tick no longer than run.duration = {s.run.duration}", s.run.dt)

@@ -7,13 +7,15 @@ import sys
 
 import pytest
 
-LAZY = {"world.analysis": "world.analysis.checkers", "world.experiments": "world.experiments.compare"}
+LAZY = [  # package, a module behind one of its names, that name
+    ("world.analysis", "world.analysis.checkers", "run_checks"),
+    ("world.experiments", "world.experiments.compare", "claims"),
+]
 
 
 @pytest.mark.processes  # a fresh interpreter: this one has imported everything
-@pytest.mark.parametrize("package, module", LAZY.items())
-def test_a_package_imports_a_module_only_when_one_of_its_names_is_used(package, module):
-    name = "run_checks" if package == "world.analysis" else "claims"
+@pytest.mark.parametrize("package, module, name", LAZY)
+def test_a_package_imports_a_module_only_when_one_of_its_names_is_used(package, module, name):
     probe = (
         f"import sys, {package} as p; before = {module!r} in sys.modules; f = p.{name}; "
         f"print(before, {module!r} in sys.modules, f is sys.modules[{module!r}].{name}, {name!r} in dir(p))"

@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
+
+from protocol.errors import ConfigError, Described
 
 
 def scenario_args(p: argparse.ArgumentParser) -> None:
@@ -63,12 +66,11 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def output_folder(path: str | Path, *, what: str = "--out") -> Path:
-    """The folder a command writes to, made and probed before its work starts: a compare of many minutes
-    must not end on an unwritable --out. Raises ConfigError (status 2) naming ``what``."""
-    from protocol.errors import ConfigError, Described
-
-    folder = Path(path)
+def output_folder(path: str | Path | None, *, kind: str = "", what: str = "--out") -> Path:
+    """The folder a command writes to (``path``, or logs/<kind>-<time> when it is None), made and probed
+    before its work starts: a compare of many minutes must not end on an unwritable --out. Raises
+    ConfigError (status 2) naming ``what``."""
+    folder = Path(path) if path else Path(f"logs/{kind}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         probe = folder / f".rac-write-probe-{os.getpid()}"

@@ -30,7 +30,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     scenario = load(args)
     estimators = parse_estimators(args.estimators) if args.estimators else ()
-    out = output_folder(args.out or f"logs/compare-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = output_folder(args.out, kind="compare")
     started = time.perf_counter()
     truth = compute_truth(scenario)
     warn_at_start(scenario, truth)
@@ -56,7 +56,7 @@ def cmd_basis(args: argparse.Namespace) -> int:
     from world.experiments.basis import run_basis
 
     scenario = load(args)
-    out = output_folder(args.out or f"logs/basis-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = output_folder(args.out, kind="basis")
     result = run_basis(scenario, args.sizes, out, base_dir=base_dir(args))
     print(result["table"])
     print(f"\nbasis.per_side = auto picks {result['why']}")
@@ -79,7 +79,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     scenario = load(args)
     axes = [parse_axis(text) for text in args.param]
-    out = output_folder(args.out or f"logs/sweep-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = output_folder(args.out, kind="sweep")
     stats: dict[str, int] = {}
     rows = run_sweep(
         scenario,
@@ -104,7 +104,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         return cmd_study_scale(args)
     from world.experiments.study import run_study
 
-    out = output_folder(args.out or f"logs/study-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = output_folder(args.out, kind="study")
     result = run_study(out, seeds=args.seeds or list(range(12)), workers=args.workers, scheduler=args.scheduler)
     retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
     print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures")
@@ -124,7 +124,7 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
         print(f"rac: error: --robots: expected counts like 10,25,50,100, got {args.robots!r}", file=sys.stderr)
         return ExitStatus.USAGE
     scenario = load_scenario(None, [*SCALE_SCENARIO, *args.overrides])
-    out = output_folder(args.out or f"logs/scale-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = output_folder(args.out, kind="scale")
     started = time.perf_counter()
     try:
         rows = run_scale(
