@@ -3,7 +3,10 @@ Hypothesis profiles, and the one small real run that the tests reading a log sha
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -81,6 +84,21 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 def small_scenario(*overrides: str) -> Scenario:
     """Four robots, a 6 x 6 basis and a coarse grid: a whole robust run takes a few seconds."""
     return load_scenario(None, [*SMALL, *overrides])
+
+
+def rac_in_process(*args: str) -> subprocess.CompletedProcess:
+    """``rac ARGS`` run by the CLI's own ``main`` in this process, its status and output given as
+    ``subprocess.run`` gives them. For quick commands, which in a child would spend most of their CPU importing
+    (about 0.7 s each); the README's commands and the real runs keep their own processes."""
+    from world import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = cli.main(list(args))
+        except SystemExit as exc:  # argparse's usage errors end this way
+            status = exc.code if isinstance(exc.code, int) else 2
+    return subprocess.CompletedProcess(["rac", *args], int(status), out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import rac_in_process
 
 from protocol.config import load_scenario, replace_in, scenario_to_toml
 from protocol.errors import ConfigError
@@ -137,30 +136,15 @@ def test_bad_files(tmp_path):
 
 
 def test_the_cli_reports_bad_input_with_status_2_and_no_traceback():
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "config", "-s", "robots.count=0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = rac_in_process("config", "-s", "robots.count=0")
     assert proc.returncode == 2
     assert proc.stderr.strip() == "rac: error: robots.count: expected a value at least 1, got 0"
     assert "Traceback" not in proc.stderr
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "config", "/nonexistent/scenario.toml"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = rac_in_process("config", "/nonexistent/scenario.toml")
     assert proc.returncode == 2 and "expected a readable scenario file" in proc.stderr
 
 
 def test_the_cli_prints_the_resolved_scenario():
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "config", "--bare", "-s", "robots.count=4"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = rac_in_process("config", "--bare", "-s", "robots.count=4")
     assert proc.returncode == 0
     assert "count = 4" in proc.stdout and "#" not in proc.stdout

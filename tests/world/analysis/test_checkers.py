@@ -6,14 +6,12 @@ takes, so a checker that passes here reads what the runtimes write."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
-from conftest import small_scenario
+from conftest import rac_in_process, small_scenario
 from msgspec.structs import replace
 
 from protocol.config import replace_in
@@ -232,25 +230,13 @@ def test_rac_check_on_a_real_log(real_run):
     # the true cost may rise by a few 1e-3 as the robots settle on centroids of phi_hat, not of phi
     others = [n for n in CHECKS if n != "cost-monotone"]
     assert {n: results[n] for n in others} == {n: TRUE for n in others}
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "check", str(path), "--json"], capture_output=True, text=True, timeout=120
-    )
+    proc = rac_in_process("check", str(path), "--json")
     assert proc.returncode in (0, 1), proc.stderr
     data = json.loads(proc.stdout)
     assert {v["name"] for v in data["verdicts"]} == set(CHECKS)
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "check", str(path) + ".missing"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = rac_in_process("check", str(path) + ".missing")
     assert proc.returncode == 2 and "rac: error:" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "check", str(path), "--only", "nothing"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = rac_in_process("check", str(path), "--only", "nothing")
     assert proc.returncode == 2 and "--only: expected names among" in proc.stderr
 
 
@@ -303,9 +289,7 @@ def test_planted_violations_in_a_real_log_are_found(real_run, tmp_path):
     bad = tmp_path / "planted.mcap"
     rewrite_log(path, bad, change)
     assert planted_at == {"state": True, "flood": True}
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "check", str(bad), "--json"], capture_output=True, text=True, timeout=120
-    )
+    proc = rac_in_process("check", str(bad), "--json")
     assert proc.returncode == 1, proc.stderr
     verdicts = {v["name"]: v for v in json.loads(proc.stdout)["verdicts"]}
     assert verdicts["neighbours-only"]["status"] == "false"

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from collections import Counter
 
 import numpy as np
 import pytest
+from conftest import rac_in_process as rac
 from test_runlog import SYNTHETIC, LogBuilder, _truth, chunk_indexes, copy_log, library_counts, stream_count
 
 from protocol.records import FaultBatch, FaultDecision, FloodMsg, ProcessFaultMsg
@@ -18,10 +17,6 @@ from world.analysis.runlog import read_run
 from world.analysis.summary import Summary, summarize
 from world.analysis.summary_text import render
 from world.experiments.bench import bench_inspect
-
-
-def rac(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "world.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

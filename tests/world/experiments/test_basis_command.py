@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
-from conftest import SMALL
+from conftest import SMALL, rac_in_process
 
 
 def test_rac_basis_prints_each_size_and_the_auto_choice(tmp_path):
-    args = [sys.executable, "-m", "world.cli", "basis", "--sizes", "4,6", "--out", str(tmp_path)]
+    args = ["basis", "--sizes", "4,6", "--out", str(tmp_path)]
     for override in SMALL:
         args += ["-s", override]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    proc = rac_in_process(*args)
     assert proc.returncode == 0, proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| 4 |") or line.startswith("| 6 |")]
     assert [r.split("|")[2].strip() for r in rows] == ["16", "36"]
@@ -24,7 +21,5 @@ def test_rac_basis_prints_each_size_and_the_auto_choice(tmp_path):
 
 
 def test_rac_basis_refuses_sizes_out_of_range():
-    proc = subprocess.run(
-        [sys.executable, "-m", "world.cli", "basis", "--sizes", "0-3"], capture_output=True, text=True, timeout=60
-    )
+    proc = rac_in_process("basis", "--sizes", "0-3")
     assert proc.returncode == 2 and "expected basis sizes from 1 to 60" in proc.stderr

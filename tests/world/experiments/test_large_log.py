@@ -5,12 +5,11 @@ faithfully are refused; and the benchmark measures each tool in a process of its
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
-from conftest import small_scenario
+from conftest import rac_in_process, small_scenario
 
 from protocol.config import replace_in
 from protocol.errors import ConfigError
@@ -112,12 +111,8 @@ def test_the_benchmark_measures_inspect_and_check_on_a_log(continued, tmp_path):
         row = figures[name]
         assert row["exit"] == 0 and row["wall_s"] > 0 and row["cpu_s"] > 0 and row["peak_rss_mb"] > 5, (name, row)
     assert figures["meets_goal"] == {"inspect": False, "check": False}  # a 2.5 MB log is not a 1 GB one
-    out = subprocess.run(
-        [sys.executable, "-m", "world.cli", "bench", "large-log", "--log", str(continued[0]), "--tools", "inspect"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    out = rac_in_process("bench", "large-log", "--log", str(continued[0]), "--tools", "inspect")
+    assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["inspect"]["exit"] == 0
 
 
@@ -126,9 +121,5 @@ def test_the_benchmarks_options_are_checked(tmp_path):
         (["--gb", "0"], "--gb: expected a positive size"),
         (["--tools", "inspect,fly"], "--tools: expected names among"),
     ):
-        out = subprocess.run(
-            [sys.executable, "-m", "world.cli", "bench", "large-log", "--log", str(tmp_path / "x.mcap"), *args],
-            capture_output=True,
-            text=True,
-        )
+        out = rac_in_process("bench", "large-log", "--log", str(tmp_path / "x.mcap"), *args)
         assert out.returncode == 2 and message in out.stderr

@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import json
 import random
-import subprocess
-import sys
 import time
 
 import pytest
-from conftest import REAL_RUN
+from conftest import REAL_RUN, rac_in_process
 from procs import Spawned, Watcher, router
 
 from protocol.keys import Keys
@@ -130,10 +128,6 @@ def attacker_only_keys(keys: Keys) -> list[str]:
     ]
 
 
-def rac(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "world.cli", *args], capture_output=True, text=True, timeout=timeout)
-
-
 def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path):
     rng = random.Random(2026)
     keys = Keys(RUN_ID)
@@ -199,15 +193,15 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
         assert "Traceback" not in text, f"{log.name}:\n{text[-3000:]}"
     assert "Traceback" not in output
     mcap = tmp_path / f"{RUN_ID}.mcap"
-    inspect = rac("inspect", str(mcap))
+    inspect = rac_in_process("inspect", str(mcap))
     assert inspect.returncode == 0 and "Traceback" not in inspect.stderr, inspect.stderr[-2000:]
     assert "rejected payloads:" in inspect.stdout
-    check = rac("check", str(mcap))
+    check = rac_in_process("check", str(mcap))
     assert check.returncode in (0, 1) and "Traceback" not in check.stderr, check.stderr[-2000:]
-    plot = rac("plot", str(mcap), "--out", str(tmp_path / "plots"))
+    plot = rac_in_process("plot", str(mcap), "--out", str(tmp_path / "plots"))
     assert plot.returncode == 0 and "Traceback" not in plot.stderr, plot.stderr[-2000:]
     assert len(list((tmp_path / "plots").glob("*.png"))) == 8
-    result = json.loads(rac("inspect", str(mcap), "--json").stdout)
+    result = json.loads(rac_in_process("inspect", str(mcap), "--json").stdout)
     assert result["sequences"]["rejected"] > 1000  # the recorder kept what it could not record as such
     assert result["metrics"]["converged"] is True
     keys_only_the_attacker_uses = {keys.topic(k) for k in attacker_only_keys(keys)}

@@ -80,21 +80,18 @@ def test_the_step_timer_drives_the_real_core_along_a_tour():
 
 
 def test_rac_run_and_rac_lockstep_print_the_warning_at_their_start(tmp_path):
-    import subprocess
-    import sys
-
-    from conftest import SMALL
+    from conftest import SMALL, rac_in_process
 
     from world.nodes.launcher import Launcher
 
     lines: list[str] = []
     Launcher(small_scenario("field.kind=rough"), logs_dir=tmp_path, progress=lines.append).prepare()
     assert sum(line.startswith("warning: phi_eps_max") for line in lines) == 1, lines
-    args = [sys.executable, "-m", "world.cli", "lockstep", "-s", "field.kind=rough", "-s", "run.duration=0.1"]
+    args = ["lockstep", "-s", "field.kind=rough", "-s", "run.duration=0.1"]
     for override in SMALL:
         if not override.startswith("run.duration"):
             args += ["-s", override]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    proc = rac_in_process(*args)
     assert proc.returncode in (0, 3), proc.stderr
     warnings = [line for line in proc.stderr.splitlines() if "warning: phi_eps_max" in line]
     assert len(warnings) == 1 and warnings[0].startswith("rac: warning: phi_eps_max = ")
