@@ -160,6 +160,9 @@ def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reco
 # ----------------------------------------------------------------------------- cost and k-means
 
 
+DIRECT_CENTRES_MAX = 32  # above this many centres a k-d tree finds the nearest faster
+
+
 def coverage_cost(positions: np.ndarray, points: np.ndarray, weights: np.ndarray) -> float:
     """H(P) of eq 2 by the midpoint rule: sum_q 1/2 |q - p_nearest|^2 phi(q) dA (weights = phi dA)."""
     return coverage_costs(positions, points, weights)[0]
@@ -167,8 +170,11 @@ def coverage_cost(positions: np.ndarray, points: np.ndarray, weights: np.ndarray
 
 def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarray) -> list[float]:
     """H(P) under several densities at once (one nearest-robot search)."""
-    d, _ = cKDTree(positions).query(points)
-    d2 = 0.5 * d**2
+    if len(positions) > DIRECT_CENTRES_MAX:
+        d, _ = cKDTree(positions).query(points)
+        d2 = 0.5 * d**2
+    else:
+        d2 = 0.5 * _running_nearest(points, positions)[1]
     return [float(w @ d2) for w in weights]
 
 
@@ -179,6 +185,7 @@ def weighted_kmeans(
     rng = np.random.default_rng(seed)
     best_cost, best = math.inf, points[:k]
     p = weights / weights.sum()
+    weighted = (weights * points[:, 0], weights * points[:, 1])
     for _ in range(restarts):
         centres = _kmeans_pp(points, p, k, rng)
         labels = None
@@ -189,7 +196,7 @@ def weighted_kmeans(
             labels = new
             mass = np.bincount(labels, weights=weights, minlength=k)
             for axis in range(2):
-                moment = np.bincount(labels, weights=weights * points[:, axis], minlength=k)
+                moment = np.bincount(labels, weights=weighted[axis], minlength=k)
                 centres[:, axis] = np.where(mass > 0, moment / np.maximum(mass, 1e-300), centres[:, axis])
         cost = coverage_cost(centres, points, weights)
         if cost < best_cost:
@@ -197,23 +204,34 @@ def weighted_kmeans(
     return best, best_cost
 
 
-DIRECT_CENTRES_MAX = 32  # above this many centres a k-d tree finds the nearest faster
-
-
-def nearest_centre(points: np.ndarray, centres: np.ndarray, *, block: int = 1 << 20) -> np.ndarray:
-    """Index of each point's nearest centre. Up to DIRECT_CENTRES_MAX centres by direct squared distances
-    in blocks of about ``block`` pairs (the first centre on a tie): for a run's few robots, half the CPU of
-    a k-d tree built per Lloyd step (measured on 40,000 points: 3.9 against 8.4 ms at 10 centres, even at
-    50, 19 against 11 ms at 100)."""
+def nearest_centre(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Index of each point's nearest centre (the first on a tie)."""
     if len(centres) > DIRECT_CENTRES_MAX:
         return cKDTree(centres).query(points, workers=-1)[1]
-    out = np.empty(len(points), dtype=np.intp)
-    rows = max(1, block // max(1, len(centres)))
-    for start in range(0, len(points), rows):
-        p = points[start : start + rows]
-        d2 = (p[:, None, 0] - centres[None, :, 0]) ** 2 + (p[:, None, 1] - centres[None, :, 1]) ** 2
-        out[start : start + rows] = d2.argmin(axis=1)
-    return out
+    return _running_nearest(points, centres)[0]
+
+
+def _running_nearest(points: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest centre's index, squared distance to it) of each point, by a running minimum over the centres
+    in preallocated arrays, the first centre on a tie. For a run's few robots this beats a k-d tree built per
+    call (measured on 40,000 points at 10 centres: 2.6 ms, against 6.5 ms for all the distances at once in
+    blocks and 7 to 8 ms for the tree)."""
+    x, y = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
+    best, d, dy = np.empty(len(x)), np.empty(len(x)), np.empty(len(x))
+    closer = np.empty(len(x), dtype=bool)
+    labels = np.zeros(len(x), dtype=np.intp)
+    for j, (cx, cy) in enumerate(centres.tolist()):
+        out = best if j == 0 else d
+        np.subtract(x, cx, out=out)
+        np.multiply(out, out, out=out)
+        np.subtract(y, cy, out=dy)
+        np.multiply(dy, dy, out=dy)
+        np.add(out, dy, out=out)
+        if j:
+            np.less(d, best, out=closer)  # strictly: a tie keeps the earlier centre
+            np.copyto(best, d, where=closer)
+            labels[closer] = j
+    return labels, best
 
 
 def _kmeans_pp(points: np.ndarray, p: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

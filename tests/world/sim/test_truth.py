@@ -72,14 +72,16 @@ def test_coverage_cost_matches_brute_force():
 unit = st.floats(0.0, 1.0, allow_nan=False, width=64)
 
 
+on_a_lattice = st.sampled_from([0.0, 0.25, 0.5, 0.75, 1.0])  # equidistant centres: ties
+
+
 @given(
-    points=arrays(np.float64, st.tuples(st.integers(1, 60), st.just(2)), elements=unit),
-    centres=arrays(np.float64, st.tuples(st.integers(1, 12), st.just(2)), elements=unit),
-    block=st.integers(1, 50),
+    points=arrays(np.float64, st.tuples(st.integers(1, 60), st.just(2)), elements=unit | on_a_lattice),
+    centres=arrays(np.float64, st.tuples(st.integers(1, 32), st.just(2)), elements=unit | on_a_lattice),
 )
-def test_nearest_centre_is_the_first_of_the_nearest_in_any_blocks(points, centres, block):
+def test_nearest_centre_is_the_first_of_the_nearest(points, centres):
     d2 = ((points[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
-    got = nearest_centre(points, centres, block=block)
+    got = nearest_centre(points, centres)
     assert np.array_equal(got, d2.argmin(axis=1))  # argmin: the first index on a tie
 
 
