@@ -34,7 +34,6 @@ from protocol.config import parse_override, replace_in, scenario_from_dict, scen
 from protocol.errors import ConfigError
 from protocol.scenario import Scenario
 from protocol.wire import dumps
-from world.experiments.sweep_figures import sweep_figures
 
 
 @dataclass(frozen=True)
@@ -314,5 +313,7 @@ def write_sweep(out: Path, name: str, rows: list[dict], keys: list[str], *, n_pe
     table = markdown(summary, keys)
     (out / f"{name}.md").write_text(f"# {name}\n\n{table}\n")
     paths = {"csv": out / f"{name}.csv", "json": out / f"{name}.json", "md": out / f"{name}.md"}
+    from world.experiments.sweep_figures import sweep_figures  # matplotlib and scipy.stats: not for point workers
+
     paths.update(sweep_figures(out, name, rows, summary, keys, n_periods=n_periods))
     return {"summary": summary, "table": table, "paths": paths}

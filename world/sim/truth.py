@@ -15,8 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import linprog
 from scipy.spatial import cKDTree
 
 from agents.basis import GaussianBasis
@@ -108,6 +106,9 @@ def solve_linf_lp(
     basis: GaussianBasis, field: Field, region: Region, *, a_min: float, a_max: float, resolution: int
 ) -> tuple[np.ndarray, float]:
     """min_a max_q |K(q)^T a - phi(q)| over the grid, a in [a_min, a_max]^m, with HiGHS."""
+    import scipy.sparse as sp  # here: most processes find the solution cached and need no solver
+    from scipy.optimize import linprog
+
     pts = sample_points(region, resolution)
     K = basis.evaluate(pts)
     K[K < _LP_TRUNCATE * basis.scale] = 0.0
