@@ -20,17 +20,14 @@ from typing import Literal
 import numpy as np
 
 from agents import estimator as est
-from agents.basis import GaussianBasis, make_basis
 from agents.geometry import (
     Cell,
     CellMoments,
     CellWindow,
-    IntegrationGrid,
-    Region,
+    Geometry,
     estimated_moments,
     field_moments,
-    make_grid,
-    make_region,
+    make_geometry,
     voronoi_cell,
 )
 from agents.tour import plan_tour
@@ -67,21 +64,6 @@ PHASE_MODE = {
     "tour": Mode.EXPLORE,
     "cover": Mode.COVER,
 }
-
-
-@dataclass(frozen=True, eq=False)
-class Geometry:
-    """What every robot of a scenario shares: Q, the basis and the integration grid."""
-
-    region: Region
-    basis: GaussianBasis
-    grid: IntegrationGrid
-
-
-def make_geometry(scenario: Scenario) -> Geometry:
-    region = make_region(scenario.region.vertices)
-    basis = make_basis(region.bounds, scenario.basis.per_side, scenario.basis.sigma)
-    return Geometry(region=region, basis=basis, grid=make_grid(region, basis, scenario.integration.resolution))
 
 
 @dataclass(frozen=True, eq=False)

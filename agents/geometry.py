@@ -11,10 +11,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.basis import GaussianBasis
+from agents.basis import GaussianBasis, make_basis
+
+if TYPE_CHECKING:
+    from protocol.scenario import Scenario
 
 BOUNDARY = -1
 """Edge label of an edge that lies on the boundary of Q."""
@@ -263,6 +267,21 @@ def make_grid(region: Region, basis: GaussianBasis, resolution: int) -> Integrat
         gy=basis.factor_y(ys),
         basis=basis,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """What every robot of a scenario shares: Q, the basis and the integration grid."""
+
+    region: Region
+    basis: GaussianBasis
+    grid: IntegrationGrid
+
+
+def make_geometry(scenario: Scenario) -> Geometry:
+    region = make_region(scenario.region.vertices)
+    basis = make_basis(region.bounds, scenario.basis.per_side, scenario.basis.sigma)
+    return Geometry(region=region, basis=basis, grid=make_grid(region, basis, scenario.integration.resolution))
 
 
 @dataclass(frozen=True)

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.core import make_geometry
+from agents.geometry import make_geometry
 from protocol.faults import network_fault_end
 from protocol.flooding import Mode
 from protocol.records import ModeEvent, TourEvent
 from world.analysis.runlog import RunLog
-from world.sim.truth import largest_param_error
+from world.sim.bound import largest_param_error
 
 TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness

@@ -19,7 +19,7 @@ import numpy as np
 from protocol.wire import MODE_NAMES, to_builtins
 from world.analysis.checkers import run_checks
 from world.analysis.runlog import RunLog, sender_of
-from world.sim.truth import largest_param_error
+from world.sim.bound import largest_param_error
 
 CONDENSE_ABOVE = 12  # robots: above this, timelines and robot lists are condensed unless asked for all
 TOP_LINKS = 8  # links shown in the terminal's fault table

@@ -8,7 +8,7 @@ import textwrap
 from typing import Any
 
 from world.analysis.summary import CONDENSE_ABOVE, LAYOUT, TOP_LINKS, Summary, channel_group
-from world.sim.truth import describe_bound
+from world.sim.bound import describe_bound
 
 WIDTH = 100  # longer lines are wrapped
 

@@ -20,9 +20,10 @@ import numpy as np
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import Scenario
 from protocol.wire import dumps
+from world.sim.bound import bound_verdict, largest_param_error
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.topology import voronoi_graph
-from world.sim.truth import Truth, bound_verdict, compute_truth, largest_param_error
+from world.sim.truth import Truth, compute_truth
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agents import core
-from agents.core import Geometry, make_geometry
-from agents.geometry import Region, make_region, voronoi_cell
+from agents.geometry import Geometry, Region, make_geometry, make_region, voronoi_cell
 from agents.tour import plan_tour
 from protocol.config import replace_in
 from protocol.records import CommandMsg, Observation, RobotStateMsg

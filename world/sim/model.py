@@ -15,8 +15,9 @@ from agents.core import PHASE_MODE
 from agents.geometry import Cell
 from protocol.records import CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
 from protocol.scenario import Scenario
+from world.sim.bound import theorem_bound
 from world.sim.topology import voronoi_cells, voronoi_neighbours
-from world.sim.truth import Truth, coverage_costs, reconstruction_errors, theorem_bound
+from world.sim.truth import Truth, coverage_costs, reconstruction_errors
 
 ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
 _PENDING_POINTS_MAX = 4096  # path points held for the world's Lambda_j before they are added (K: 7 MB at m = 225)

@@ -124,7 +124,7 @@ def test_bound_17_is_shown_beside_the_true_error_and_called_vacuous_when_it_is(c
     assert f"bound (17) {m['bound']:.4g} against the true max |a_hat - a| {m['max_param_error']:.4g}" in text
     assert f"({ratio:.0f}x the true error)" in text
     assert ("not small" in text) == (m["bound"] >= m["largest_param_error"])
-    from world.sim.truth import describe_bound
+    from world.sim.bound import describe_bound
 
     assert "informative" in describe_bound(0.1, 0.01, 6.0) and "certifies nothing" in describe_bound(7, 0.1, 6.0)
     assert "says little" in describe_bound(3.0, 0.1, 6.0)

@@ -70,7 +70,7 @@ def test_the_warning_says_what_a_poor_fit_does_to_the_dead_zone_and_what_to_try(
 
 def test_the_step_timer_drives_the_real_core_along_a_tour():
     s = small_scenario()
-    from agents.core import make_geometry
+    from agents.geometry import make_geometry
 
     g = make_geometry(s)
     seconds = basis_fit.control_step_seconds(s, g, build_field(s.field, g.region), phi_eps_max=0.05, steps=5)

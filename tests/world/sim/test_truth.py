@@ -11,14 +11,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from agents.core import make_geometry
+from agents.geometry import make_geometry
+from world.sim.bound import theorem_bound
 from world.sim.fields import build_field
 from world.sim.truth import (
     coverage_cost,
     nearest_centre,
     sample_points,
     solve_linf_lp,
-    theorem_bound,
     unique_rows,
     weighted_kmeans,
 )
