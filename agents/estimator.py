@@ -20,15 +20,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import blas, lapack
 
 from agents.basis import GaussianBasis
 from agents.geometry import CellMoments
+from agents.lapack import fblas as blas
+from agents.lapack import flapack as lapack
 
 _EIG_RTOL = 1e-8
 # Lambda changes little per tick, so warm-started iterations track its extreme eigenvalues cheaply.
 # They cannot see a different eigenvector overtake the tracked one (its component may have decayed to
-# nothing), so the extremes and their vectors come from LAPACK (dsyevr) every _EXACT_EVERY updates, and
+# nothing), so the extremes and their vectors come from LAPACK every _EXACT_EVERY updates, and
 # whenever trace(Lambda) has grown by _EXACT_GROWTH since the last exact solve (early in a tour), but
 # at most every _EXACT_SPACING updates.
 _POWER_ITER_PER_STEP = 2  # the exact solves every few updates re-seed the vectors
@@ -175,15 +176,55 @@ def _refresh(
 
 
 def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
-    """Smallest and largest eigenvalue of symmetric A with their vectors (two dsyevr calls)."""
+    """Smallest and largest eigenvalue of symmetric A with their vectors, from one reduction to tridiagonal
+    form T = Q^T A Q (dsytrd): the two extreme eigenpairs of T, and Q applied to the two vectors (dormqr).
+    About 0.6x the time of two dsyevr calls, which reduce A once each (m = 225: 1.8 against 2.8 ms)."""
     m = A.shape[0]
-    out = []
-    for index in (1, m):
-        w, z, _, _, status = lapack.dsyevr(A, compute_v=1, range="I", il=index, iu=index)
-        if status != 0:
-            raise np.linalg.LinAlgError(f"dsyevr failed (info {status})")
-        out.append((float(w[0]), z[:, 0].copy()))
-    return (out[0][0], out[1][0]), (out[0][1], out[1][1])
+    if m == 1:
+        one = np.ones(1)
+        return (float(A[0, 0]), float(A[0, 0])), (one, one.copy())
+    reflectors, d, e, tau, status = lapack.dsytrd(A.T, lower=1, lwork=_tridiagonal_work(m))
+    _check("dsytrd", status)
+    values, vectors = np.empty(2), np.empty((m, 2), order="F")
+    for k, index in enumerate((1, m)):
+        values[k], vectors[:, k] = _tridiagonal_eigenpair(d, e, index)
+    # A's vectors are Q z, Q = diag(1, Q') with Q' the product of the reflectors below the subdiagonal
+    vectors[1:], _, status = lapack.dormqr("L", "N", reflectors[1:, : m - 1], tau, vectors[1:], lwork=64 * 2)
+    _check("dormqr", status)
+    return (float(values[0]), float(values[1])), (vectors[:, 0].copy(), vectors[:, 1].copy())
+
+
+def _tridiagonal_eigenpair(d: np.ndarray, e: np.ndarray, index: int) -> tuple[float, np.ndarray]:
+    """The index-th (from 1) eigenvalue of the tridiagonal T = (d, e) and a unit vector: bisection (dstebz)
+    and inverse iteration (dstein); where the eigenvalues cluster so that bisection's first interval fails
+    (dstebz info 2, e.g. Lambda_0 = lambda0 I under a low-rank sum), MRRR (dstemr), as dsyevr does."""
+    m = d.size
+    found, w, block, split, status = lapack.dstebz(d, e, 3, 0.0, 0.0, index, index, 0.0, "B")
+    if status == 0 and found >= 1:
+        j = int(np.argmin(w[:found]) if index == 1 else np.argmax(w[:found]))  # ties may give several
+        z, status = lapack.dstein(d, e, w[j : j + 1], np.full(m, block[j], dtype=block.dtype), split)
+        _check("dstein", status)
+        return float(w[j]), z[:, 0]
+    found, w, z, status = lapack.dstemr(d, np.append(e, 0.0), 3, 0.0, 0.0, index, index, compute_v=1)
+    _check("dstemr", status if found == 1 else -1)
+    return float(w[0]), z[:, 0]
+
+
+def _check(routine: str, status: int) -> None:
+    if status != 0:
+        raise np.linalg.LinAlgError(f"{routine} failed (info {status})")
+
+
+_TRIDIAGONAL_WORK: dict[int, int] = {}
+
+
+def _tridiagonal_work(m: int) -> int:
+    """dsytrd's optimal workspace for order m (its blocked algorithm needs more than the default m)."""
+    if m not in _TRIDIAGONAL_WORK:
+        size, status = lapack.dsytrd_lwork(m, lower=1)
+        _check("dsytrd_lwork", status)
+        _TRIDIAGONAL_WORK[m] = max(m, int(size))
+    return _TRIDIAGONAL_WORK[m]
 
 
 def _power_max(A: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray]:

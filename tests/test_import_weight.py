@@ -1,6 +1,6 @@
 """What each kind of process imports: none loads a heavy library its role never calls. Many processes start
 per run and per sweep (robots, pool and Dask workers, one per ``rac`` command), so an import that is not needed
-is paid many times: scipy alone is about 0.3 CPU s, matplotlib and scipy.stats about 1 s together."""
+is paid many times: scipy.linalg alone is about 0.2 CPU s, matplotlib and scipy.stats about 1 s together."""
 
 from __future__ import annotations
 
@@ -13,7 +13,12 @@ ROLES = [  # what the role imports, the packages it must not load
     ("log tools", ["world.cli", "world.analysis.summary", "world.analysis.summary_text"], ["scipy", "matplotlib"]),
     ("sweep point worker", ["world.experiments.sweeps"], ["matplotlib", "scipy.stats", "scipy.optimize"]),
     ("world and lockstep", ["world.nodes.world_process", "world.sim.lockstep"], ["matplotlib", "scipy.optimize"]),
-    ("robot", ["agents.runtime", "protocol.zenoh_transport"], ["matplotlib", "scipy.spatial", "shapely"]),
+    # a robot's LAPACK comes from scipy's compiled modules alone (agents/lapack.py), not the scipy.linalg package
+    (
+        "robot",
+        ["agents.runtime", "protocol.zenoh_transport"],
+        ["matplotlib", "scipy.spatial", "shapely", "scipy.linalg", "scipy._lib"],
+    ),
 ]
 
 

@@ -80,6 +80,56 @@ def test_extreme_eigenvalues_are_exact_periodically_and_bracketed_in_between():
     assert info.beta_norm == pytest.approx(float(np.linalg.norm(np.linalg.solve(chol, info.beta))), rel=1e-10)
 
 
+@st.composite
+def symmetric_matrices(draw) -> np.ndarray:
+    """Dense, low-rank plus a ridge, diagonal (T splits into 1 x 1 blocks), block diagonal, or repeated
+    eigenvalues: the cases where bisection and inverse iteration on T must each handle the blocks of T."""
+    m = draw(st.integers(1, 40))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    kind = draw(st.sampled_from(["dense", "low rank", "diagonal", "blocks", "two clusters", "one cluster"]))
+    if kind == "dense":
+        x = rng.normal(size=(m, m))
+        return x + x.T
+    if kind == "low rank":
+        x = rng.normal(size=(m, max(1, m // 4)))
+        return x @ x.T + 1e-6 * np.eye(m)
+    if kind == "diagonal":
+        return np.diag(rng.uniform(-1, 1, m))
+    if kind == "blocks":
+        a = np.zeros((m, m))
+        for lo in range(0, m, 3):
+            x = rng.normal(size=(min(3, m - lo),) * 2)
+            a[lo : lo + 3, lo : lo + 3] = x + x.T
+        return a
+    q, _ = np.linalg.qr(rng.normal(size=(m, m)))
+    values = np.where(np.arange(m) < m // 2, 1.0, 2.0) if kind == "two clusters" else np.ones(m)
+    return (q * values) @ q.T
+
+
+@given(symmetric_matrices())
+def test_exact_extremes_are_the_extreme_eigenpairs(a):
+    (low, high), (v_low, v_high) = est.exact_extremes(a)
+    eig = np.linalg.eigvalsh(a)
+    scale = max(1.0, float(np.abs(eig).max()))
+    tol = 1e-12 * scale * a.shape[0]
+    assert abs(low - eig[0]) <= tol and abs(high - eig[-1]) <= tol
+    for value, v in ((low, v_low), (high, v_high)):
+        assert abs(float(v @ v) - 1.0) <= 1e-12
+        assert np.linalg.norm(a @ v - value * v) <= 1e-10 * scale
+
+
+def test_exact_extremes_where_bisection_gives_up_on_a_cluster():
+    """Q I Q^T rounded: bisection's first interval is too small for the top eigenvalue (dstebz info 2),
+    and MRRR takes over."""
+    q, _ = np.linalg.qr(np.random.default_rng(2).normal(size=(23, 23)))
+    a = q @ q.T
+    _, d, e, _, _ = est.lapack.dsytrd(a.T, lower=1, lwork=est._tridiagonal_work(23))
+    assert est.lapack.dstebz(d, e, 3, 0.0, 0.0, 23, 23, 0.0, "B")[-1] == 2  # the case this test is about
+    (low, high), (v_low, v_high) = est.exact_extremes(a)
+    assert abs(low - 1.0) < 1e-13 and abs(high - 1.0) < 1e-13
+    assert np.allclose(a @ v_high, v_high, atol=1e-13) and abs(float(v_high @ v_high) - 1.0) < 1e-13
+
+
 def test_cholesky_refuses_a_matrix_that_is_not_positive_definite():
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
         est.cholesky(-np.eye(3))

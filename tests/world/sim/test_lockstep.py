@@ -10,6 +10,7 @@ from protocol.flooding import Mode
 from protocol.records import ModeEvent
 from world.experiments.runs import lockstep_run
 from world.sim.lockstep import run_lockstep, summary
+from world.sim.model import initial_positions
 from world.sim.truth import compute_truth
 
 
@@ -38,8 +39,9 @@ def test_the_same_seed_gives_bit_identical_runs(robust_runs):
     assert np.array_equal(a.trajectory, b.trajectory)
     assert [s.cost for s in a.samples] == [s.cost for s in b.samples]
     assert all(np.array_equal(x.a_hat, y.a_hat) for x, y in zip(a.final_states, b.final_states))
-    _, _, c = run("run.seed=4")
-    assert not np.array_equal(a.trajectory[0], c.trajectory[0])
+    assert np.array_equal(a.trajectory[0], initial_positions(robust_runs[3][0], robust_runs[3][1]))
+    other = small_scenario("run.seed=4")  # and another seed starts elsewhere
+    assert not np.array_equal(a.trajectory[0], initial_positions(other, compute_truth(other)))
 
 
 @pytest.mark.parametrize("seed", range(4))
