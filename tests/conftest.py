@@ -57,6 +57,14 @@ def is_realtime(item: pytest.Item) -> bool:
     return item.get_closest_marker("realtime") is not None or "real_run" in getattr(item, "fixturenames", ())
 
 
+def realtime_group(item: pytest.Item) -> str:
+    """The real-time worker's group, or with ``@pytest.mark.realtime("lifecycle")`` a second one: tests of how
+    processes start, die and stop, whose assertions (exit statuses, messages, what the log holds) do not
+    depend on the run keeping time, so that they can share the machine with a timed run."""
+    marker = item.get_closest_marker("realtime")
+    return "realtime" if marker is None or not marker.args else f"realtime-{marker.args[0]}"
+
+
 def shares_a_module_fixture(item: pytest.Item) -> bool:
     info = getattr(item, "_fixtureinfo", None)
     return info is not None and any(d[-1].scope == "module" for d in info.name2fixturedefs.values() if d)
@@ -67,15 +75,16 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """How xdist shares the tests out (pyproject: --dist loadgroup, no reordering):
 
     - real-time tests share one worker, in order: two runs at once on two cores would each miss ticks, and a
-      timed run would then say little. Other tests that start processes (lockstep workers, log tools) run on
-      any worker;
+      timed run would then say little. The lifecycle tests (``realtime("lifecycle")``: signals, deaths, a full
+      disk, the README's launch recipes) share a second worker; other tests that start processes (lockstep
+      workers, log tools) run on any worker;
     - the tests of a module that share a module-scoped fixture run on one worker, so it is built once;
     - the real-time tests go first, then the slow ones, so that no worker starts a long one near the end.
     """
     for item in items:
         if is_realtime(item):
             item.add_marker(pytest.mark.processes)
-            item.add_marker(pytest.mark.xdist_group("realtime"))
+            item.add_marker(pytest.mark.xdist_group(realtime_group(item)))
         elif shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     items.sort(key=lambda item: 0 if is_realtime(item) else 1 if item.get_closest_marker("slow") else 2)

@@ -133,7 +133,7 @@ def test_the_config_commands(workspace):
             assert_clean(done, (0,))
 
 
-@pytest.mark.realtime
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_the_run_commands(workspace):
     for command in by("run"):
         if command == "rac run":
@@ -233,7 +233,7 @@ def on_loopback(command: str, ports: dict[str, str]) -> list[str]:
     return out
 
 
-@pytest.mark.realtime
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
     """The README's two routers, linked, with the run's world, recorder and robots 0-3 on the first and
     the other robots joining through the second."""

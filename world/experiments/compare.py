@@ -62,13 +62,26 @@ class _Spectrum:
         return None if w is None else np.linalg.eigvalsh(w.lambdas[w.alive].sum(axis=0))
 
 
+_TRUTHS: dict[str, Truth] = {}
+
+
+def _worker_truth(table: dict, scenario: Scenario) -> Truth:
+    """The comparison's truth, built once per worker process: its runs differ only in run.seed, run.algorithm
+    and estimator.dead_zone, which the truth does not read (built again from the cache, 0.33 CPU s a run)."""
+    key = dumps(table)
+    if key not in _TRUTHS:
+        _TRUTHS.clear()
+        _TRUTHS[key] = compute_truth(scenario)
+    return _TRUTHS[key]
+
+
 def run_one(table: dict, algorithm: str, seed: int, variant: str = "") -> RunOutcome:
     """One lockstep run (in a worker process); ``variant``: this estimator.dead_zone instead of the table's."""
     changes: dict = {"run.algorithm": algorithm, "run.seed": seed}
     if variant:
         changes["estimator.dead_zone"] = variant
     scenario = replace_in(scenario_from_dict(table), **changes)
-    truth = compute_truth(scenario)
+    truth = _worker_truth(table, scenario)
     spectrum = _Spectrum()
     result = run_lockstep(scenario, truth, on_tick=spectrum)
     m = truth.geometry.basis.m

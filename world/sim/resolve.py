@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import msgspec
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import PartitionConfig, Scenario
@@ -22,21 +20,36 @@ from world.sim.truth import Truth
 
 def articulation_points(adj: list[tuple[int, ...]]) -> list[int]:
     """Cut vertices of an undirected graph, sorted: the vertices whose removal adds a connected component
-    (scipy's components, once per vertex; the graphs here have at most a few hundred vertices)."""
+    (the components counted again without each vertex; the graphs here have at most a few hundred)."""
     n = len(adj)
     if n < 3:
         return []
-    rows = [v for v in range(n) for _ in adj[v]]
-    cols = [w for v in range(n) for w in adj[v]]
-    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    base, _ = connected_components(graph, directed=False)
-    cut = []
+    both: list[set[int]] = [set() for _ in range(n)]
     for v in range(n):
-        keep = np.flatnonzero(np.arange(n) != v)
-        parts, _ = connected_components(graph[keep][:, keep], directed=False)
-        if parts > base:
-            cut.append(v)
-    return cut
+        for w in adj[v]:
+            if w != v:
+                both[v].add(w)
+                both[w].add(v)
+    base = _components(both)
+    return [v for v in range(n) if _components(both, without=v) > base]
+
+
+def _components(adj: list[set[int]], without: int = -1) -> int:
+    """How many connected components the graph has with the vertex ``without`` removed."""
+    seen = [v == without for v in range(len(adj))]
+    count = 0
+    for start in range(len(adj)):
+        if seen[start]:
+            continue
+        count += 1
+        seen[start] = True
+        stack = [start]
+        while stack:
+            for w in adj[stack.pop()]:
+                if not seen[w]:
+                    seen[w] = True
+                    stack.append(w)
+    return count
 
 
 def partition_members(part: PartitionConfig, positions: np.ndarray, adj: list[tuple[int, ...]]) -> tuple[int, ...]:

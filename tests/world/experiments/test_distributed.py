@@ -88,7 +88,7 @@ def test_process_points_run_at_once_as_the_cores_allow():
     assert points_at_once(ten, cores=64, limit=4) == 4  # never more than --workers
 
 
-@pytest.mark.realtime
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_process_points_run_concurrently_each_on_its_own_router(tmp_path):
     from world.analysis.runlog import read_run
 

@@ -6,8 +6,9 @@
   field the basis cannot represent (0.02 to 0.03 in rac compare --estimators).
 - Bound (17) where it is informative (a field the basis represents, so phi_eps_max is about 0), and said to
   be vacuous where it is (the default field: above the largest error the box allows).
-- The full comparison on the default scenario (slow: 15 full lockstep runs on two workers, about two
-  minutes): its claims other than the one the stopping rule implies.
+- The comparison on the default scenario, seeds 0-2 (slow: 9 full lockstep runs on two workers, about 75 CPU
+  s): its claims other than the one the stopping rule implies. ``rac compare`` runs seeds 0-4 by default
+  (the README's table) and exits 1 when a claim fails; seeds 3 and 4 add about 50 CPU s, a fifth of the suite.
 
 Eq 12 against the paper's formula, the dead zone near its threshold with adversarial phi_eps, and eq 8 against
 brute-force integrals are in tests/agents (test_dead_zone.py, test_estimator.py).
@@ -124,7 +125,7 @@ def test_bound_17_is_called_vacuous_where_it_is(lamps):
 
 @pytest.mark.slow
 def test_the_papers_claims_hold_on_the_default_scenario():
-    truth, outcomes = run_comparison(load_scenario(None), [0, 1, 2, 3, 4], workers=2)
+    truth, outcomes = run_comparison(load_scenario(None), [0, 1, 2], workers=2)
     found = claims(truth, outcomes)
     assert len(found) == 5
     # "max |p_i - C_hat_i| <= 0.01 and spread <= 0.01" follows from the stopping rule (both below 0.005 for

@@ -242,6 +242,7 @@ def test_a_killed_robot_leaves_a_run_that_finishes_and_the_others_re_cover(tmp_p
     assert any("robot 2's process is gone" in line.message for line in run.world_log)
 
 
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_losing_every_robot_is_an_outcome_with_its_own_status(tmp_path):
     spawned = Spawned()
     try:
@@ -303,6 +304,7 @@ def _kill_during_run(tmp_path: Path, run_id: str, victim: str) -> tuple[int, flo
     return code, took, (tmp_path / f"{run_id}.launcher.log").read_text()
 
 
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_a_sigkilled_recorder_stops_the_run_and_says_how_far_the_log_goes(tmp_path):
     code, took, out = _kill_during_run(tmp_path, "rec", "recorder")
     assert code == 1 and took < 10, out[-3000:]
@@ -316,6 +318,7 @@ def test_a_sigkilled_recorder_stops_the_run_and_says_how_far_the_log_goes(tmp_pa
     assert run.damage.truncated and run.last_truth is not None
 
 
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_a_router_death_is_noticed_and_the_teardown_is_quick(tmp_path):
     code, took, out = _kill_during_run(tmp_path, "rtr", "router")
     assert code == 1, out[-3000:]
@@ -323,6 +326,7 @@ def test_a_router_death_is_noticed_and_the_teardown_is_quick(tmp_path):
     assert took < 5.0, f"teardown took {took:.1f} s"
 
 
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("mount") is None, reason="needs root to mount a small tmpfs")
 def test_a_full_disk_stops_the_run_and_names_the_cause(tmp_path):
     full = tmp_path / "full"
@@ -341,6 +345,7 @@ def test_a_full_disk_stops_the_run_and_names_the_cause(tmp_path):
     assert "it covers the run up to t = " in out
 
 
+@pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path):
     spawned = Spawned()
     try:

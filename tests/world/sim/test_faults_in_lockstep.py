@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 from conftest import small_scenario
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from protocol.faults import FaultModel
 from protocol.scenario import PartitionConfig
@@ -21,6 +25,32 @@ def test_partition_members_come_from_the_start_graph():
     assert partition_members(PartitionConfig(kind="isolate", robot=3), pts, path_graph) == (3,)
     triangle = [(1, 2), (0, 2), (0, 1)]
     assert articulation_points(triangle) == []
+
+
+@st.composite
+def graphs(draw) -> list[tuple[int, ...]]:
+    """Adjacency lists, not necessarily symmetric (an edge listed on one side only is still an edge)."""
+    n = draw(st.integers(0, 12))
+    edges = draw(st.sets(st.tuples(st.integers(0, max(0, n - 1)), st.integers(0, max(0, n - 1))), max_size=30))
+    return [tuple(sorted({w for v, w in edges if v == u})) for u in range(n)] if n else []
+
+
+def _scipy_components(adj: list[tuple[int, ...]], keep: list[int]) -> int:
+    rows = [v for v in range(len(adj)) for _ in adj[v]]
+    cols = [w for v in range(len(adj)) for w in adj[v]]
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(adj),) * 2)
+    return connected_components(graph[keep][:, keep], directed=False)[0]
+
+
+@given(graphs())
+def test_cut_vertices_are_those_whose_removal_splits_the_graph_by_scipy(adj):
+    n = len(adj)
+    if n < 3:
+        assert articulation_points(adj) == []
+        return
+    base = _scipy_components(adj, list(range(n)))
+    expected = [v for v in range(n) if _scipy_components(adj, [u for u in range(n) if u != v]) > base]
+    assert articulation_points(adj) == expected
 
 
 def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
