@@ -140,11 +140,23 @@ def router_config(
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
+CLIENT_CONNECT_S = 3.0  # how long a client keeps trying to reach its router before it fails
+
+
 def client_config(connect: str, *, extra: dict[str, Any] | None = None) -> zenoh.Config:
     """A client of one loopback router. ``extra`` adds sections such as TLS root certificates or user
-    credentials (``$RAC_ZENOH_CLIENT_EXTRA``, see the README); it may not set listen, connect, mode or scouting."""
+    credentials (``$RAC_ZENOH_CLIENT_EXTRA``, see the README); it may not set listen, connect, mode or scouting.
+
+    It tries for ``CLIENT_CONNECT_S``, every 0.1 s at first, where Zenoh's client default is one attempt: a
+    router that is a moment late (a loaded machine, a router started by hand just after) is then waited for,
+    and a missing one is still an error within seconds."""
     conf = _base("client")
-    conf["connect"] = {"endpoints": [check_endpoint(connect, what="connect")]}
+    conf["connect"] = {
+        "endpoints": [check_endpoint(connect, what="connect")],
+        "timeout_ms": round(CLIENT_CONNECT_S * 1000),
+        "exit_on_failure": True,
+        "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
+    }
     conf["listen"] = {"endpoints": []}  # never the default, which binds every interface
     _merge_extra(conf, extra, "client config")
     return zenoh.Config.from_json5(json.dumps(conf))
@@ -277,7 +289,9 @@ class ZenohTransport(Transport):
         try:
             self.session = zenoh.open(client_config(connect, extra=client_extra()))
         except zenoh.ZError as exc:
-            raise RuntimeFailure(f"cannot reach a Zenoh router at {connect} ({exc})") from None
+            raise RuntimeFailure(
+                f"cannot reach a Zenoh router at {connect} within {CLIENT_CONNECT_S:g} s ({exc})"
+            ) from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._congestion = zenoh.CongestionControl.BLOCK if congestion_block else zenoh.CongestionControl.DROP
         self._closed = False

@@ -181,6 +181,30 @@ def test_configs_disable_scouting_and_never_listen_by_default():
 
 
 @pytest.mark.processes
+def test_a_router_a_moment_late_is_waited_for():
+    """The client retries for CLIENT_CONNECT_S (Zenoh's client default is one attempt): a router that comes
+    up half a second after the client started is reached."""
+    import zenoh
+
+    from protocol.zenoh_transport import CLIENT_CONNECT_S, free_loopback_endpoint
+
+    endpoint = free_loopback_endpoint()
+    late: list = []
+    starter = threading.Timer(0.5, lambda: late.append(zenoh.open(router_config(endpoint))))
+    started = time.monotonic()
+    starter.start()
+    try:
+        client = ZenohTransport(endpoint)
+        took = time.monotonic() - started
+        client.close()
+    finally:
+        starter.join()
+        for session in late:
+            session.close()
+    assert 0.5 <= took < CLIENT_CONNECT_S, took
+
+
+@pytest.mark.processes
 def test_no_router_is_a_clear_error_not_a_traceback():
     import subprocess
     import sys
@@ -189,7 +213,7 @@ def test_no_router_is_a_clear_error_not_a_traceback():
     from protocol.zenoh_transport import free_loopback_endpoint
 
     nowhere = free_loopback_endpoint()
-    with pytest.raises(RuntimeFailure, match=f"cannot reach a Zenoh router at {nowhere}"):
+    with pytest.raises(RuntimeFailure, match=f"cannot reach a Zenoh router at {nowhere} within 3 s"):
         ZenohTransport(nowhere)
     proc = subprocess.run(
         [sys.executable, "-m", "agents", "--connect", nowhere, "--run-id", "x", "--robot", "0"],
