@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 _STOP = object()
 DRAIN_S = 0.02  # wall seconds between two takes of the buffer
+REPORT_WAIT_PER_ROBOT_S = 0.05  # after the stop, how long the last reports may keep coming, per robot ...
+REPORT_WAIT_MAX_S = 5.0  # ... and at most
 BUFFER = 1 << 17  # messages; about 20 s of a 100-robot run
 
 
@@ -150,6 +152,7 @@ class RecorderProcess:
         loop = asyncio.get_running_loop()
         next_flush = loop.time() + self.flush_interval
         stopping_at: float | None = None
+        stopped_at: float | None = None  # when the valid stop message arrived
         while True:
             deadline = loop.time() + DRAIN_S if stopping_at is None else min(loop.time() + DRAIN_S, stopping_at)
             try:
@@ -159,11 +162,14 @@ class RecorderProcess:
             except TimeoutError:
                 pass
             try:
-                for env in everything.drain():
+                arrived = everything.drain()
+                for env in arrived:
                     writer.write(env, self.keys)
                     if env.key == stop_key and stopping_at is None and _valid_stop(env, self.limits):
-                        stopping_at = loop.time() + self.stop_grace
+                        stopped_at = loop.time()
                         writer.metadata("stop", {"received_unix_ns": str(env.received_ns)})
+                if stopped_at is not None and arrived:
+                    stopping_at = stop_deadline(stopped_at, loop.time(), self.stop_grace, self.limits.n)
                 if loop.time() >= next_flush:
                     writer.flush()
                     next_flush = loop.time() + self.flush_interval
@@ -171,6 +177,14 @@ class RecorderProcess:
                 raise RecorderFailed(f"cannot write {self.path}: {_describe(exc)}") from None
             if stopping_at is not None and loop.time() >= stopping_at:
                 return
+
+
+def stop_deadline(stopped_at: float, last_arrival: float, grace: float, robots: int) -> float:
+    """When to finish after a valid stop: ``grace`` after it, and ``grace`` after the latest message while
+    messages keep coming (the robots' last states and runtime reports), up to a wait that grows with the team:
+    100 robots on 2 cores take seconds to send theirs. Up to 10 robots, just ``grace`` after the stop."""
+    cap = stopped_at + max(grace, min(REPORT_WAIT_MAX_S, REPORT_WAIT_PER_ROBOT_S * robots))
+    return min(cap, max(stopped_at, last_arrival) + grace)
 
 
 def _valid_stop(env: Envelope, limits: Limits) -> bool:
