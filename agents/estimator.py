@@ -15,6 +15,7 @@ never by a full eigensolve.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -175,6 +176,9 @@ def _refresh(
     )
 
 
+_APPLY_WORK = 2 * 64  # dormqr's workspace: the two columns times its block size
+
+
 def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray, np.ndarray]]:
     """Smallest and largest eigenvalue of symmetric A with their vectors, from one reduction to tridiagonal
     form T = Q^T A Q (dsytrd): the two extreme eigenpairs of T, and Q applied to the two vectors (dormqr).
@@ -189,7 +193,7 @@ def exact_extremes(A: np.ndarray) -> tuple[tuple[float, float], tuple[np.ndarray
     for k, index in enumerate((1, m)):
         values[k], vectors[:, k] = _tridiagonal_eigenpair(d, e, index)
     # A's vectors are Q z, Q = diag(1, Q') with Q' the product of the reflectors below the subdiagonal
-    vectors[1:], _, status = lapack.dormqr("L", "N", reflectors[1:, : m - 1], tau, vectors[1:], lwork=64 * 2)
+    vectors[1:], _, status = lapack.dormqr("L", "N", reflectors[1:, : m - 1], tau, vectors[1:], lwork=_APPLY_WORK)
     _check("dormqr", status)
     return (float(values[0]), float(values[1])), (vectors[:, 0].copy(), vectors[:, 1].copy())
 
@@ -215,16 +219,12 @@ def _check(routine: str, status: int) -> None:
         raise np.linalg.LinAlgError(f"{routine} failed (info {status})")
 
 
-_TRIDIAGONAL_WORK: dict[int, int] = {}
-
-
+@functools.cache
 def _tridiagonal_work(m: int) -> int:
     """dsytrd's optimal workspace for order m (its blocked algorithm needs more than the default m)."""
-    if m not in _TRIDIAGONAL_WORK:
-        size, status = lapack.dsytrd_lwork(m, lower=1)
-        _check("dsytrd_lwork", status)
-        _TRIDIAGONAL_WORK[m] = max(m, int(size))
-    return _TRIDIAGONAL_WORK[m]
+    size, status = lapack.dsytrd_lwork(m, lower=1)
+    _check("dsytrd_lwork", status)
+    return max(m, int(size))
 
 
 def _power_max(A: np.ndarray, v: np.ndarray) -> tuple[float, np.ndarray]:

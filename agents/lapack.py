@@ -38,11 +38,8 @@ def _extension(package: str, name: str) -> ModuleType:
 def _load() -> tuple[ModuleType, ModuleType, str]:
     try:
         lapack, blas = _extension("scipy.linalg", "_flapack"), _extension("scipy.linalg", "_fblas")
-        for needed in ("dpotrf", "dpotrs", "dsytrd", "dsytrd_lwork", "dstebz", "dstein", "dstemr", "dormqr"):
-            getattr(lapack, needed)
-        blas.dtrsv  # noqa: B018 (present, or the fallback)
         return lapack, blas, "scipy.linalg._flapack"
-    except (ImportError, AttributeError, OSError):
+    except (ImportError, OSError):
         from scipy.linalg import blas as scipy_blas
         from scipy.linalg import lapack as scipy_lapack
 
