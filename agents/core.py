@@ -13,7 +13,7 @@ baselines start in cover.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -340,19 +340,40 @@ def _centre_ids(params: RobotParams, points: np.ndarray) -> list[int]:
 def on_message(params: RobotParams, state: RobotState, msg: RobotStateMsg | FloodMsg) -> tuple[RobotState, str]:
     """Take in a neighbour's state or flood tuple. Returns the new state and a verdict:
     ``"used"``, or the reason it was dropped (``"not-neighbour"``, ``"self"``, ``"stale"``)."""
-    sender = msg.robot
-    if sender == params.robot:
-        return state, "self"
-    if sender not in state.neighbours:
-        return state, "not-neighbour"
-    if isinstance(msg, FloodMsg):
-        return replace(state, flood=merge(state.flood, msg.modes)), "used"
-    previous = state.known.get(sender)
-    if previous is not None and msg.seq <= previous.seq:
-        return state, "stale"
-    known = dict(state.known)
-    known[sender] = Neighbour(position=msg.position, a_hat=msg.a_hat, seq=msg.seq)
-    return replace(state, known=known), "used"
+    state, (verdict,) = on_messages(params, state, (msg,))
+    return state, verdict
+
+
+def on_messages(
+    params: RobotParams, state: RobotState, msgs: Sequence[RobotStateMsg | FloodMsg]
+) -> tuple[RobotState, list[str]]:
+    """``on_message`` for each of ``msgs`` in turn, with one verdict each; the new state is built once."""
+    known: dict[int, Neighbour] | None = None  # a copy, once a state is used
+    flood = state.flood
+    verdicts = []
+    for msg in msgs:
+        sender = msg.robot
+        if sender == params.robot:
+            verdicts.append("self")
+        elif sender not in state.neighbours:
+            verdicts.append("not-neighbour")
+        elif isinstance(msg, FloodMsg):
+            flood = merge(flood, msg.modes)
+            verdicts.append("used")
+        else:
+            previous = (state.known if known is None else known).get(sender)
+            if previous is not None and msg.seq <= previous.seq:
+                verdicts.append("stale")
+                continue
+            if known is None:
+                known = dict(state.known)
+            known[sender] = Neighbour(position=msg.position, a_hat=msg.a_hat, seq=msg.seq)
+            verdicts.append("used")
+    if known is not None:
+        state = replace(state, known=known, flood=flood)
+    elif flood is not state.flood:
+        state = replace(state, flood=flood)
+    return state, verdicts
 
 
 def on_timer(params: RobotParams, state: RobotState, now: float) -> tuple[RobotState, list[Outgoing]]:

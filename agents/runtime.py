@@ -47,8 +47,13 @@ from protocol.wire import Limits, decode, encode
 log = logging.getLogger(__name__)
 
 KEY_KIND = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}  # events: "event"
+NEIGHBOUR_KINDS = ("state", "flood")  # what a robot reads of each neighbour, in its subscriptions' order
 _STOP = object()
 DECISION_BATCH_S = 0.5  # wall seconds between fault-decision batches
+
+
+def _arrival(item: tuple[int, int, str, Envelope]) -> int:
+    return item[0]
 
 
 def _key_kind(msg: core.Outgoing) -> str:
@@ -90,6 +95,10 @@ class RobotAgent:
         self._step_cpu = array("d")  # thread CPU seconds of each control step
         self._received = 0
         self._sent = 0
+        i = params.robot
+        self._start_key, self._stop_key = keys.control("start"), keys.control("stop")
+        self._observation_key = keys.observation(i)
+        self._publish_keys = {kind: keys.robot(i, kind) for kind in ("state", "flood", "cmd", "event")}
 
     # -- clocks
 
@@ -114,8 +123,8 @@ class RobotAgent:
         ]
         on_stop_signals(lambda: inbox.deliver(_STOP))
         self.transport.fetch(self.keys.control("start"), inbox.deliver)  # if the run has begun (a restart)
-        for kind in ("state", "flood", "cmd", "event"):
-            self.transport.advertise(self.keys.robot(i, kind))
+        for key in self._publish_keys.values():
+            self.transport.advertise(key)
         handles.append(self.transport.serve(self.keys.robot(i, "state"), lambda: self._last_state))
         handles.append(self.transport.declare_token(self.keys.alive("robot", i)))
         try:
@@ -168,12 +177,13 @@ class RobotAgent:
     # -- messages: the one place this process reads untrusted bytes
 
     def _handle(self, env: Envelope) -> None:
-        keys, i = self.keys, self.params.robot
+        """An item of the inbox: a control message, this robot's observation, or a fetched neighbour state."""
+        i = self.params.robot
         self._received += 1
-        if env.key == keys.control("start"):
+        if env.key == self._start_key:
             self._on_start(env)
             return
-        if env.key == keys.control("stop"):
+        if env.key == self._stop_key:
             try:
                 stop = decode(StopMsg, env.payload, self.limits)
             except WireError as exc:
@@ -184,7 +194,7 @@ class RobotAgent:
         if self.clock is None:
             self._reject(env.key, "before start")
             return
-        if env.key == keys.observation(i):
+        if env.key == self._observation_key:
             try:
                 obs = decode(Observation, env.payload, self.limits)
             except WireError as exc:
@@ -201,47 +211,60 @@ class RobotAgent:
             self._publish(out)
             self._follow_neighbours()
             return
-        parsed = keys.parse_robot(env.key)
-        if parsed is None or parsed[1] not in ("state", "flood"):
+        parsed = self.keys.parse_robot(env.key)
+        if parsed is None or parsed[1] not in NEIGHBOUR_KINDS:
             self._reject(env.key, "not a key this robot reads")
             return
-        sender, kind = parsed
+        self._hand_over(self._from_neighbour(*parsed, env))
+
+    def _from_neighbour(self, sender: int, kind: str, env: Envelope) -> list[RobotStateMsg | FloodMsg]:
+        """A neighbour's state or flood message (``env``, on that sender's ``kind`` key), decoded and checked,
+        and what the fault layer lets through of it now."""
         if sender not in self.subscriptions:  # the late answer to a fetch from a neighbour since dropped
             self.counts["dropped:no longer a neighbour"] += 1
-            return
+            return []
         try:
             msg = decode(RobotStateMsg if kind == "state" else FloodMsg, env.payload, self.limits)
         except WireError as exc:
             self._reject(env.key, str(exc))
-            return
+            return []
         if msg.robot != sender:
             self._reject(env.key, f"claims to be robot {msg.robot}")
-            return
+            return []
         if self.faults is not None and self.faults.applies_to(kind):
             assert self.clock is not None
             t = min(self.clock.true_at_unix(env.received_ns), self.clock.true_now())
-            for now in self.faults.receive(kind, msg, t):  # held copies wait for _take_in_neighbours
-                self._hand_over(now)
-            return
-        self._hand_over(msg)
+            return list(self.faults.receive(kind, msg, t))  # held copies wait for _take_in_neighbours
+        return [msg]
 
     def _take_in_neighbours(self) -> None:
-        """Every buffered neighbour message, in arrival order, then whatever the fault layer has due."""
-        waiting = [env for buffers in self.subscriptions.values() for b in buffers for env in b.drain()]
-        waiting.sort(key=lambda env: env.received_ns)
-        for env in waiting:
-            self._handle(env)
+        """Every buffered neighbour message, in arrival order, then whatever the fault layer has due.
+
+        A buffer holds one sender's messages of one kind (its subscription is that exact key), so they
+        skip the inbox's dispatch by key."""
+        waiting = [
+            (env.received_ns, j, kind, env)
+            for j, buffers in self.subscriptions.items()
+            for kind, buffer in zip(NEIGHBOUR_KINDS, buffers)
+            for env in buffer.drain()
+        ]
+        waiting.sort(key=_arrival)
+        self._received += len(waiting)
+        ready = [msg for _, j, kind, env in waiting for msg in self._from_neighbour(j, kind, env)]
         if self.faults is not None:
             assert self.clock is not None
-            for msg in self.faults.release(self.clock.true_now()):
-                self._hand_over(msg)
+            ready.extend(self.faults.release(self.clock.true_now()))
+        self._hand_over(ready)
 
-    def _hand_over(self, msg: RobotStateMsg | FloodMsg) -> None:
-        if msg.robot not in self.subscriptions:  # it stopped being a neighbour while held back
-            self.counts["dropped:no longer a neighbour"] += 1
+    def _hand_over(self, msgs: list[RobotStateMsg | FloodMsg]) -> None:
+        if not msgs:
             return
-        self.state, verdict = core.on_message(self.params, self.state, msg)
-        self.counts[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
+        current = [msg for msg in msgs if msg.robot in self.subscriptions]
+        if len(current) < len(msgs):  # it stopped being a neighbour while held back
+            self.counts["dropped:no longer a neighbour"] += len(msgs) - len(current)
+        self.state, verdicts = core.on_messages(self.params, self.state, current)
+        for msg, verdict in zip(current, verdicts):
+            self.counts[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
 
     # -- the fault layer's timing
 
@@ -323,8 +346,7 @@ class RobotAgent:
         assert self._inbox is not None
         for j in sorted(want - set(self.subscriptions)):
             self.subscriptions[j] = [
-                self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024)
-                for kind in ("state", "flood")
+                self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024) for kind in NEIGHBOUR_KINDS
             ]
             self.transport.fetch(self.keys.robot(j, "state"), self._inbox.deliver)
 
@@ -332,7 +354,7 @@ class RobotAgent:
         for msg in out:
             kind = _key_kind(msg)
             payload, stamp = encode(msg), self.stamp_ns(msg.stamp)
-            self.transport.publish(self.keys.robot(self.params.robot, kind), payload, seq=msg.seq, stamp_ns=stamp)
+            self.transport.publish(self._publish_keys[kind], payload, seq=msg.seq, stamp_ns=stamp)
             if kind == "state":
                 self._last_state = (payload, msg.seq, stamp)
             self.counts[f"sent:{kind}"] += 1

@@ -37,6 +37,7 @@ from protocol.wire import (
     UnixNs,
     Vec2,
     as_array,
+    f64_from_bytes,
 )
 
 WORLD = -1
@@ -375,7 +376,11 @@ class GridF64(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False)
     data: F64
 
     def __post_init__(self) -> None:
-        force_setattr(self, "data", as_array(FLOAT64, np.asarray(self.data, dtype=float).ravel(), "grid.data"))
+        data = self.data
+        if isinstance(data, bytes):  # decoded: base64 on the wire
+            force_setattr(self, "data", f64_from_bytes(data, "grid.data"))
+        else:
+            force_setattr(self, "data", as_array(FLOAT64, np.asarray(data, dtype=float).ravel(), "grid.data"))
         if self.data.size != self.rows * self.cols:
             raise WireError(f"grid.data: expected {self.rows} x {self.cols} values, got {self.data.size}")
 

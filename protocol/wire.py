@@ -16,8 +16,7 @@ other number must be finite, and a record refuses to be built with one that is n
 
 from __future__ import annotations
 
-import base64
-import binascii
+import functools
 import json
 import math
 import threading
@@ -35,8 +34,8 @@ from protocol.errors import WireError
 # ----------------------------------------------------------------------------- array field types
 # An array field is declared with its JSON shape (a tuple type msgspec validates natively, in C) and an
 # ``ArraySpec`` in its Annotated metadata; a record's ``__post_init__`` turns the decoded tuples, or
-# whatever it was built with, into a checked numpy array. Parameter vectors are the exception: ``F64``,
-# base64 of little-endian float64 on the wire, decoded by the hook below.
+# whatever it was built with, into a checked numpy array. Parameter vectors (``F64``) are bytes to
+# msgspec, which decodes their base64 in C; ``__post_init__`` makes them float64 arrays.
 
 
 @dataclass(frozen=True)
@@ -49,11 +48,13 @@ class ArraySpec:
     finite: bool = False
 
 
-class F64(np.ndarray):
-    """(k,) float64, finite; on the wire base64 of its little-endian bytes."""
+class F64Array(np.ndarray):
+    """A decoded or checked ``F64`` field: (k,) float64, finite; encoded as base64 of its little-endian bytes."""
 
 
 FLOAT64 = ArraySpec("f8", (-1,), finite=True)
+F64 = Annotated[bytes, FLOAT64, msgspec.Meta(description="little-endian float64 array")]
+"""A parameter vector: base64 of little-endian float64 on the wire, an ``F64Array`` in memory."""
 VEC2 = ArraySpec("f8", (2,), finite=True)
 POINTS = ArraySpec("f8", (-1, 2), finite=True)
 SAMPLES = ArraySpec("f8", (-1, 3), finite=True)
@@ -73,7 +74,7 @@ Ints = Annotated[tuple[int, ...], INTS]
 
 
 def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
-    """``value`` as an array of ``spec``'s dtype and shape (F64 stays F64), or WireError."""
+    """``value`` as an array of ``spec``'s dtype and shape (FLOAT64: an F64Array), or WireError."""
     try:
         a = np.asarray(value, dtype=spec.dtype)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -87,13 +88,22 @@ def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
         raise WireError(
             f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} NaN or infinite"
         )
-    return a.view(F64) if spec is FLOAT64 else a
+    return a.view(F64Array) if spec is FLOAT64 else a
+
+
+def f64_from_bytes(raw: bytes, where: str) -> F64Array:
+    """The float64 array in ``raw`` (little-endian), or WireError if it is not whole or not finite."""
+    if len(raw) % 8:
+        raise WireError(f"{where}: expected a whole number of float64, got {len(raw)} bytes")
+    a = np.frombuffer(raw, dtype="<f8")
+    if not np.isfinite(a).all():
+        bad = int(np.count_nonzero(~np.isfinite(a)))
+        raise WireError(f"{where}: expected finite numbers, got {bad} NaN or infinite")
+    return a.view(F64Array)
 
 
 def _from_wire(spec: ArraySpec, value: Any) -> np.ndarray:
-    """A decoded field as an array: msgspec has already checked its types, shape and finiteness."""
-    if spec is FLOAT64:
-        return value  # the hook below made it, checked
+    """A decoded tuple field as an array: msgspec has already checked its types, shape and finiteness."""
     a = np.asarray(value, dtype=spec.dtype)
     if a.size == 0 and len(spec.shape) == 2:
         a = a.reshape(0, spec.shape[1])
@@ -103,37 +113,14 @@ def _from_wire(spec: ArraySpec, value: Any) -> np.ndarray:
 _decoding = threading.local()  # set while ``decode`` runs: values come from msgspec, already validated
 
 
-def _dec_hook(tp: type, obj: Any) -> Any:
-    if tp is not F64:
-        raise NotImplementedError(f"no decoder for {tp!r}")
-    if not isinstance(obj, str):
-        raise TypeError(f"Expected a base64 string of float64, got `{type(obj).__name__}`")
-    try:
-        raw = base64.b64decode(obj, validate=True)
-    except (binascii.Error, ValueError):
-        raise ValueError("Invalid base64 string") from None
-    if len(raw) % 8:
-        raise ValueError(f"Expected a whole number of float64, got {len(raw)} bytes")
-    try:
-        return as_array(FLOAT64, np.frombuffer(raw, dtype="<f8"), "array")
-    except WireError as exc:
-        raise ValueError(str(exc).removeprefix("array: ")) from None
-
-
 def _enc_hook(obj: Any) -> Any:
-    if isinstance(obj, F64):
-        return base64.b64encode(np.ascontiguousarray(obj, dtype="<f8").tobytes()).decode("ascii")
+    if isinstance(obj, F64Array):
+        return np.ascontiguousarray(obj, dtype="<f8").tobytes()  # msgspec writes bytes as base64
     if isinstance(obj, np.ndarray):
         return obj.tolist()  # NaN (only where unknown is allowed) is written as null
     if isinstance(obj, np.generic):
         return obj.item()
     raise NotImplementedError(f"cannot encode {type(obj).__name__}")
-
-
-def _schema_hook(tp: type) -> dict[str, Any]:
-    if tp is F64:
-        return {"type": "string", "contentEncoding": "base64", "description": "little-endian float64 array"}
-    raise NotImplementedError(f"no schema for {tp!r}")
 
 
 # ----------------------------------------------------------------------------- scalar field types
@@ -198,38 +185,59 @@ class Limits:
         if unique and len(set(values)) != len(values):
             raise WireError(f"{where}: expected distinct robot ids, got {list(values)}")
 
-    def point(self, p: np.ndarray, where: str) -> None:
+    @functools.cached_property
+    def _box(self) -> tuple[float, float, float, float]:
+        """Q's box widened by a millionth of its width (a point on the boundary, rounded, is inside)."""
         xmin, xmax, ymin, ymax = self.bounds
         slack = 1e-6 * max(1.0, xmax - xmin if math.isfinite(xmax - xmin) else 1.0)
+        return xmin - slack, xmax + slack, ymin - slack, ymax + slack
+
+    @functools.cached_property
+    def _parameter_range(self) -> tuple[float, float]:
+        slack = 1e-9 * max(1.0, abs(self.a_max) if math.isfinite(self.a_max) else 1.0)
+        return self.a_min - slack, self.a_max + slack
+
+    def point(self, p: np.ndarray, where: str) -> None:
         x, y = float(p[0]), float(p[1])
+        lox, hix, loy, hiy = self._box
+        if lox <= x <= hix and loy <= y <= hiy:
+            return
         if math.isnan(x) or math.isnan(y):
             return  # an unknown point (Maybe types); the finite types refused NaN already
-        if not (xmin - slack <= x <= xmax + slack and ymin - slack <= y <= ymax + slack):
-            raise WireError(
-                f"{where}: expected a point in Q's box [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}], got ({x:g}, {y:g})"
-            )
+        xmin, xmax, ymin, ymax = self.bounds
+        raise WireError(
+            f"{where}: expected a point in Q's box [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}], got ({x:g}, {y:g})"
+        )
 
     def points(self, ps: np.ndarray, where: str) -> None:
         """Every row of (k, 2) in Q's box (rows with NaN are unknown points)."""
         if not len(ps):
             return
-        xmin, xmax, ymin, ymax = self.bounds
-        slack = 1e-6 * max(1.0, xmax - xmin if math.isfinite(xmax - xmin) else 1.0)
+        lox, hix, loy, hiy = self._box
+        if len(ps) <= 32:  # an observation's few samples: cheaper in Python than in numpy
+            for k, (x, y) in enumerate(ps.tolist()):
+                if not (lox <= x <= hix and loy <= y <= hiy):
+                    self.point(ps[k], f"{where}[{k}]")  # refuses it, unless it is unknown (NaN)
+            return
         x, y = ps[:, 0], ps[:, 1]
         with np.errstate(invalid="ignore"):
-            outside = (x < xmin - slack) | (x > xmax + slack) | (y < ymin - slack) | (y > ymax + slack)
+            outside = ((x < lox) | (x > hix) | (y < loy) | (y > hiy)) & ~(np.isnan(x) | np.isnan(y))
         if outside.any():
             k = int(np.argmax(outside))
             self.point(ps[k], f"{where}[{k}]")
 
     def parameters(self, a: np.ndarray, where: str) -> None:
-        if self.m >= 0 and a.size != self.m:  # m < 0: a reader that does not know the run's m
-            raise WireError(f"{where}: expected {self.m} float64 ({8 * self.m} bytes), got {a.size}")
-        slack = 1e-9 * max(1.0, abs(self.a_max) if math.isfinite(self.a_max) else 1.0)
-        if a.size and (a.min() < self.a_min - slack or a.max() > self.a_max + slack):
+        size = a.size
+        if self.m >= 0 and size != self.m:  # m < 0: a reader that does not know the run's m
+            raise WireError(f"{where}: expected {self.m} float64 ({8 * self.m} bytes), got {size}")
+        if not size:
+            return
+        lo, hi = self._parameter_range
+        smallest, largest = float(np.minimum.reduce(a)), float(np.maximum.reduce(a))
+        if smallest < lo or largest > hi:
             raise WireError(
                 f"{where}: expected parameters in [{self.a_min:g}, {self.a_max:g}], got values in "
-                f"[{a.min():g}, {a.max():g}]"
+                f"[{smallest:g}, {largest:g}]"
             )
 
     def count(self, values: np.ndarray | tuple, where: str) -> None:
@@ -250,16 +258,22 @@ class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, 
 
     def __post_init__(self) -> None:
         arrays, floats = _field_kinds(type(self))
-        decoded = getattr(_decoding, "active", False)  # then msgspec checked the arrays' types, shapes, finiteness
+        if getattr(_decoding, "active", False):  # msgspec has checked the types and shapes
+            for name, spec, optional in arrays:
+                value = getattr(self, name)
+                if value is None and optional:
+                    continue
+                if spec is FLOAT64:
+                    value = f64_from_bytes(value, f"{self.KIND or type(self).__name__}.{name}")
+                else:
+                    value = _from_wire(spec, value)
+                force_setattr(self, name, value)
+            return  # JSON has no NaN or infinity, and msgspec refuses a number that overflows
         for name, spec, optional in arrays:
             value = getattr(self, name)
             if value is None and optional:
                 continue
-            force_setattr(
-                self,
-                name,
-                _from_wire(spec, value) if decoded else as_array(spec, value, f"{type(self).__name__}.{name}"),
-            )
+            force_setattr(self, name, as_array(spec, value, f"{type(self).__name__}.{name}"))
         for name, optional in floats:
             value = getattr(self, name)
             if value is None or math.isfinite(value):
@@ -300,8 +314,6 @@ def _field_kinds(cls: type) -> tuple[tuple[tuple[str, ArraySpec, bool], ...], tu
 
 def array_spec(tp: Any) -> ArraySpec | None:
     """The ArraySpec of an array field's type, else None."""
-    if tp is F64:
-        return FLOAT64
     if typing.get_origin(tp) is Annotated:
         return next((m for m in typing.get_args(tp)[1:] if isinstance(m, ArraySpec)), None)
     return None
@@ -323,7 +335,7 @@ def encode(record: msgspec.Struct) -> bytes:
 def _decoder(kind: Any) -> msgspec.json.Decoder:
     decoder = _DECODERS.get(kind)
     if decoder is None:
-        decoder = _DECODERS[kind] = msgspec.json.Decoder(kind, dec_hook=_dec_hook)
+        decoder = _DECODERS[kind] = msgspec.json.Decoder(kind)
     return decoder
 
 
@@ -345,11 +357,11 @@ def decode(kind: type[R] | Any, payload: bytes | bytearray | memoryview, limits:
     try:
         record = _decoder(kind).decode(payload)
     except msgspec.DecodeError as exc:  # ValidationError included
-        raise WireError(f"{what}: {_lower(str(exc))}") from None
+        raise WireError(_prefixed(what, str(exc))) from None
     except RecursionError:
         raise WireError(f"{what}: JSON nested too deeply") from None
     except (WireError, ValueError, TypeError, OverflowError) as exc:  # from a record's own checks
-        raise WireError(f"{what}: {_lower(str(exc))}") from None
+        raise WireError(_prefixed(what, str(exc))) from None
     finally:
         _decoding.active = False
     if limits is not None:
@@ -357,16 +369,19 @@ def decode(kind: type[R] | Any, payload: bytes | bytearray | memoryview, limits:
     return record
 
 
-def _lower(text: str) -> str:
-    """msgspec's "Expected `int`..." as "expected `int`..." (but "JSON is malformed" stays)."""
-    return text[:1].lower() + text[1:] if text[1:2].islower() else text
+def _prefixed(what: str, text: str) -> str:
+    """An error as ``what: message``: msgspec's "Expected `int`..." as "expected `int`..." (but "JSON is
+    malformed" stays), a bytes field as the base64 string it is on the wire, and a message that already
+    names its field (``state.a_hat: ...``) as it is."""
+    if text[1:2].islower():
+        text = text[:1].lower() + text[1:]
+    text = text.replace("expected `bytes`", "expected a base64 string")
+    return text if text.startswith(f"{what}.") else f"{what}: {text}"
 
 
 def json_schema(kind: Any) -> dict[str, Any]:
     """The JSON Schema of a record kind, with every reference inlined (Foxglove reads inline schemas)."""
-    (root,), components = msgspec.json.schema_components(
-        [kind], schema_hook=_schema_hook, ref_template="#/$defs/{name}"
-    )
+    (root,), components = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
     return _inline(root, components)
 
 

@@ -179,3 +179,27 @@ def test_a_rejection_is_numbered_with_the_events():
     state, ev = core.rejected(p, state, key="k", reason="r" * 1000, count=2, now=0.6)
     assert ev.seq == 1 and len(ev.reason) == 400
     assert not isinstance(ev, TourEvent)
+
+
+def test_a_batch_of_messages_is_taken_in_as_one_at_a_time():
+    p = params()
+    state, _ = core.on_observation(p, core.initial_state(p), observation(0, (0.1, 0.5)), now=0.0)
+    batch = [
+        neighbour_state(5),
+        neighbour_state(4),  # stale, behind the one just taken
+        FloodMsg(robot=1, seq=0, stamp=0.1, modes=(0, 1)),
+        neighbour_state(2, robot=0),  # itself
+        neighbour_state(3, robot=3),  # not a neighbour
+        neighbour_state(6, position=(0.8, 0.4)),
+        FloodMsg(robot=1, seq=1, stamp=0.2, modes=(2, 0)),
+    ]
+    one_by_one, verdicts = state, []
+    for msg in batch:
+        one_by_one, verdict = core.on_message(p, one_by_one, msg)
+        verdicts.append(verdict)
+    together, batch_verdicts = core.on_messages(p, state, batch)
+    assert batch_verdicts == verdicts == ["used", "stale", "used", "self", "not-neighbour", "used", "used"]
+    assert together.flood.modes == one_by_one.flood.modes == (2, 1)
+    assert together.known.keys() == one_by_one.known.keys() == {1}
+    assert together.known[1].seq == 6 and np.array_equal(together.known[1].position, (0.8, 0.4))
+    assert core.on_messages(p, state, [])[0] is state

@@ -39,7 +39,7 @@ from protocol.records import (
     TruthMsg,
     WorldSummary,
 )
-from protocol.wire import Limits, decode, dumps, encode, json_schema, to_builtins
+from protocol.wire import Limits, decode, dumps, encode, f64_from_bytes, json_schema, to_builtins
 
 LIMITS = Limits(n=5, m=4, a_min=1e-3, a_max=1.0, bounds=(0.0, 1.0, 0.0, 1.0))
 
@@ -189,6 +189,17 @@ def test_parameter_vectors_are_exact_and_unknowns_are_null():
     assert wire["centroid_error"] == [None] * 5 and wire["lyapunov"] is None and wire["cost_model"] is None
 
 
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=12))
+def test_a_parameter_vector_is_refused_exactly_when_a_value_is_not_finite(floats):
+    values = np.array(floats, dtype="<f8")
+    raw = values.tobytes()
+    if np.isfinite(values).all():
+        assert np.array_equal(f64_from_bytes(raw, "x"), values)
+    else:
+        with pytest.raises(WireError, match="NaN or infinite"):
+            f64_from_bytes(raw, "x")
+
+
 def patched(**changes) -> bytes:
     obj = json.loads(encode(state()))
     obj.update(changes)
@@ -218,12 +229,13 @@ def f64(values) -> str:
         (patched(stamp="now"), "expected `float`, got `str` - at `$.stamp`"),
         (patched(position=[0.1]), "expected `array` of length 2 - at `$.position`"),
         (patched(position=[0.1, 7.0]), "state.position: expected a point in Q's box"),
-        (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "expected a base64 string of float64, got `list` - at `$.a_hat`"),
-        (patched(a_hat="not base64!"), "invalid base64 string - at `$.a_hat`"),
+        (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "state: expected a base64 string, got `array` - at `$.a_hat`"),
+        (patched(a_hat="not base64!"), "state: invalid base64 encoded string - at `$.a_hat`"),
+        (patched(a_hat="AAAAAAA="), "state.a_hat: expected a whole number of float64, got 5 bytes"),
         (patched(a_hat=f64(np.full(5, 0.5))), "state.a_hat: expected 4 float64 (32 bytes), got 5"),
         (
             patched(a_hat=f64([0.1, np.nan, 0.2, np.inf])),
-            "expected finite numbers, got 2 NaN or infinite - at `$.a_hat`",
+            "state.a_hat: expected finite numbers, got 2 NaN or infinite",
         ),
         (patched(a_hat=f64([0.1, 1e308, 0.2, 0.3])), "state.a_hat: expected parameters in [0.001, 1]"),
         (patched(mode=3), "expected `int` <= 2 - at `$.mode`"),
@@ -368,3 +380,30 @@ def test_a_damaged_record_is_a_record_or_a_wire_error(record, cut, flip):
         decode(kind, bytes(data), LIMITS)
     except WireError:
         pass
+
+
+_coordinate = st.sampled_from([0.0, 0.5, 1.0, 1.0 + 1e-7, -1e-7, 1.1, -3.0, float("nan")])
+
+
+@given(st.lists(st.tuples(_coordinate, _coordinate), max_size=40))
+def test_points_outside_the_box_are_refused_and_unknown_ones_are_not(rows):
+    """Both ways of looking (a loop for a few points, numpy for many) refuse the first known point outside."""
+    ps = np.array(rows, dtype=float).reshape(-1, 2)
+    box = Limits(n=2, m=1, bounds=(0.0, 1.0, 0.0, 1.0))
+    outside = [
+        k
+        for k, (x, y) in enumerate(rows)
+        if not (np.isnan(x) or np.isnan(y)) and not (-1e-6 <= x <= 1 + 1e-6 and -1e-6 <= y <= 1 + 1e-6)
+    ]
+    if outside:
+        with pytest.raises(WireError, match=rf"^p\[{outside[0]}\]: expected a point in Q's box"):
+            box.points(ps, "p")
+    else:
+        box.points(ps, "p")
+
+
+@pytest.mark.parametrize("inside", [1, 40])  # the loop, and numpy
+def test_an_unknown_point_does_not_hide_a_known_one_outside_the_box(inside):
+    ps = np.array([(np.nan, 5.0)] + [(0.5, 0.5)] * inside + [(7.0, 0.5)])
+    with pytest.raises(WireError, match=rf"^p\[{inside + 1}\]: expected a point in Q's box"):
+        Limits(n=2, m=1, bounds=(0.0, 1.0, 0.0, 1.0)).points(ps, "p")
