@@ -185,6 +185,7 @@ def test_every_record_round_trips_exactly_and_matches_its_schema(record):
 def test_parameter_vectors_are_exact_and_unknowns_are_null():
     s = state(a_hat=np.array([0.1, 1 / 3, 2 / 7, 1e-3]))
     assert np.array_equal(decode(RobotStateMsg, encode(s), LIMITS).a_hat, s.a_hat)
+    assert json.loads(encode(s))["a_hat"] == f64(s.a_hat)  # standard base64 of the little-endian bytes
     wire = json.loads(encode(truth()))
     assert wire["centroid_error"] == [None] * 5 and wire["lyapunov"] is None and wire["cost_model"] is None
 

@@ -148,7 +148,7 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from protocol.wire import dumps
-    from world.experiments.bench import bench_core, bench_inspect, bench_processes
+    from world.experiments.bench import bench_core, bench_inspect, bench_processes, bench_wire
 
     if args.suite == "links":
         from world.experiments.link_study import LOSSES, run_link_study
@@ -180,6 +180,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 "core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)",
                 figures,
             )
+    if args.suite in ("wire", "all"):
+        figures = bench_wire(scenario)
+        if args.json:
+            print(dumps(figures))
+        else:
+            print_figures("wire: a robot's strict decodes and encodes of one tick's records, in a warm loop", figures)
     if args.suite in ("processes", "all"):
         try:
             counts = tuple(int(c) for c in args.robots.split(","))
@@ -235,7 +241,7 @@ def add_bench_parser(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument(
         "suite",
-        choices=("core", "processes", "inspect", "links", "large-log", "all"),
+        choices=("core", "wire", "processes", "inspect", "links", "large-log", "all"),
         help="which benchmark (inspect takes a log in place of the scenario; large-log generates a log "
         "of --gb GB from the scenario, unless --log names one that exists, and measures rac inspect, "
         "check and plot on it)",

@@ -70,6 +70,47 @@ def bench_core(scenario: Scenario) -> dict[str, float]:
     }
 
 
+def bench_wire(scenario: Scenario, repeats: int = 2000) -> dict[str, Any]:
+    """The strict decode (``protocol.wire.decode`` with the run's limits) and the encode of what a robot
+    reads and writes every tick, at the scenario's m and n, in a warm loop: the median of ``repeats``."""
+    from protocol.records import CommandMsg, Observation, RobotStateMsg
+    from protocol.wire import Limits, decode, encode
+
+    limits = Limits.of(scenario)
+    n, m = limits.n, limits.m
+    xmin, xmax, ymin, ymax = limits.bounds
+    centre = ((xmin + xmax) / 2, (ymin + ymax) / 2)
+    rng = np.random.default_rng(0)
+    state = RobotStateMsg(
+        robot=0, seq=1, stamp=1.0, tick=20, position=centre,
+        a_hat=rng.uniform(scenario.estimator.a_min, scenario.estimator.a_max, m), mode=2, phase="cover",
+        used=tuple(range(1, min(n, 7))), centroid=centre, lam_max=2.0, lam_min=0.5, beta_norm=0.1, mass=1.0,
+    )  # fmt: skip
+    samples = [(*centre, 0.5)] * max(1, round(scenario.run.dt / 0.0125))
+    observation = Observation(
+        robot=0, seq=1, stamp=1.0, tick=20, position=centre, samples=samples, neighbours=tuple(range(1, min(n, 7)))
+    )
+    command = CommandMsg(robot=0, seq=1, stamp=1.0, tick=20, velocity=(0.01, 0.0))
+
+    def median_us(f: Any) -> float:
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t)
+        return 1e6 * statistics.median(times)
+
+    state_bytes, observation_bytes = encode(state), encode(observation)
+    figures: dict[str, Any] = {"robots": n, "m": m, "state_bytes": len(state_bytes)}
+    figures["decode_state_us"] = median_us(lambda: decode(RobotStateMsg, state_bytes, limits))
+    figures["decode_observation_us"] = median_us(lambda: decode(Observation, observation_bytes, limits))
+    figures["encode_state_us"] = median_us(lambda: encode(state))
+    figures["encode_command_us"] = median_us(lambda: encode(command))
+    figures["reference_cholesky_ms"] = reference_cholesky_ms()
+    figures["decode_state_over_cholesky"] = figures["decode_state_us"] / 1e3 / figures["reference_cholesky_ms"]
+    return figures
+
+
 def bench_processes(
     scenario: Scenario,
     counts: tuple[int, ...] = (10, 25, 50, 100),
