@@ -21,6 +21,7 @@ import time
 from array import array
 from collections import Counter
 from collections.abc import Callable
+from operator import itemgetter
 
 import numpy as np
 
@@ -50,10 +51,6 @@ KEY_KIND = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}  # eve
 NEIGHBOUR_KINDS = ("state", "flood")  # what a robot reads of each neighbour, in its subscriptions' order
 _STOP = object()
 DECISION_BATCH_S = 0.5  # wall seconds between fault-decision batches
-
-
-def _arrival(item: tuple[int, int, str, Envelope]) -> int:
-    return item[0]
 
 
 def _key_kind(msg: core.Outgoing) -> str:
@@ -122,10 +119,10 @@ class RobotAgent:
             self.transport.subscribe(self.keys.control("*"), inbox.deliver),
         ]
         on_stop_signals(lambda: inbox.deliver(_STOP))
-        self.transport.fetch(self.keys.control("start"), inbox.deliver)  # if the run has begun (a restart)
+        self.transport.fetch(self._start_key, inbox.deliver)  # if the run has begun (a restart)
         for key in self._publish_keys.values():
             self.transport.advertise(key)
-        handles.append(self.transport.serve(self.keys.robot(i, "state"), lambda: self._last_state))
+        handles.append(self.transport.serve(self._publish_keys["state"], lambda: self._last_state))
         handles.append(self.transport.declare_token(self.keys.alive("robot", i)))
         try:
             async with asyncio.TaskGroup() as tg:
@@ -248,7 +245,7 @@ class RobotAgent:
             for kind, buffer in zip(NEIGHBOUR_KINDS, buffers)
             for env in buffer.drain()
         ]
-        waiting.sort(key=_arrival)
+        waiting.sort(key=itemgetter(0))  # by arrival
         self._received += len(waiting)
         ready = [msg for _, j, kind, env in waiting for msg in self._from_neighbour(j, kind, env)]
         if self.faults is not None:

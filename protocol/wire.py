@@ -210,21 +210,12 @@ class Limits:
         )
 
     def points(self, ps: np.ndarray, where: str) -> None:
-        """Every row of (k, 2) in Q's box (rows with NaN are unknown points)."""
-        if not len(ps):
-            return
+        """Every row of (k, 2) in Q's box (rows with NaN are unknown points). A loop: the rows are an
+        observation's few samples or a tour's waypoints, fewer than numpy's set-up would pay for."""
         lox, hix, loy, hiy = self._box
-        if len(ps) <= 32:  # an observation's few samples: cheaper in Python than in numpy
-            for k, (x, y) in enumerate(ps.tolist()):
-                if not (lox <= x <= hix and loy <= y <= hiy):
-                    self.point(ps[k], f"{where}[{k}]")  # refuses it, unless it is unknown (NaN)
-            return
-        x, y = ps[:, 0], ps[:, 1]
-        with np.errstate(invalid="ignore"):
-            outside = ((x < lox) | (x > hix) | (y < loy) | (y > hiy)) & ~(np.isnan(x) | np.isnan(y))
-        if outside.any():
-            k = int(np.argmax(outside))
-            self.point(ps[k], f"{where}[{k}]")
+        for k, (x, y) in enumerate(ps.tolist()):
+            if not (lox <= x <= hix and loy <= y <= hiy):
+                self.point(ps[k], f"{where}[{k}]")  # refuses it, unless it is unknown (NaN)
 
     def parameters(self, a: np.ndarray, where: str) -> None:
         size = a.size

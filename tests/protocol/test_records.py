@@ -388,7 +388,7 @@ _coordinate = st.sampled_from([0.0, 0.5, 1.0, 1.0 + 1e-7, -1e-7, 1.1, -3.0, floa
 
 @given(st.lists(st.tuples(_coordinate, _coordinate), max_size=40))
 def test_points_outside_the_box_are_refused_and_unknown_ones_are_not(rows):
-    """Both ways of looking (a loop for a few points, numpy for many) refuse the first known point outside."""
+    """The first known point outside is refused, whatever unknown points come before it."""
     ps = np.array(rows, dtype=float).reshape(-1, 2)
     box = Limits(n=2, m=1, bounds=(0.0, 1.0, 0.0, 1.0))
     outside = [
@@ -403,7 +403,7 @@ def test_points_outside_the_box_are_refused_and_unknown_ones_are_not(rows):
         box.points(ps, "p")
 
 
-@pytest.mark.parametrize("inside", [1, 40])  # the loop, and numpy
+@pytest.mark.parametrize("inside", [1, 40])
 def test_an_unknown_point_does_not_hide_a_known_one_outside_the_box(inside):
     ps = np.array([(np.nan, 5.0)] + [(0.5, 0.5)] * inside + [(7.0, 0.5)])
     with pytest.raises(WireError, match=rf"^p\[{inside + 1}\]: expected a point in Q's box"):

@@ -86,7 +86,7 @@ def bench_wire(scenario: Scenario, repeats: int = 2000) -> dict[str, Any]:
         a_hat=rng.uniform(scenario.estimator.a_min, scenario.estimator.a_max, m), mode=2, phase="cover",
         used=tuple(range(1, min(n, 7))), centroid=centre, lam_max=2.0, lam_min=0.5, beta_norm=0.1, mass=1.0,
     )  # fmt: skip
-    samples = [(*centre, 0.5)] * max(1, round(scenario.run.dt / 0.0125))
+    samples = [(*centre, 0.5)] * scenario.sensor.samples_per_tick  # what the world sends each tick
     observation = Observation(
         robot=0, seq=1, stamp=1.0, tick=20, position=centre, samples=samples, neighbours=tuple(range(1, min(n, 7)))
     )
