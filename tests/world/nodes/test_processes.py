@@ -153,15 +153,22 @@ def test_no_robot_used_a_non_neighbour_and_strays_were_dropped(clean_run):
 
 
 def test_fidelity_with_the_lockstep_runner(clean_run):
-    """Same seed, no faults: final true cost within 2% and reconstruction L2 within 5% of lockstep."""
+    """Same seed, no faults: the final true cost within 2% of the lockstep run's, and the reconstruction's
+    L2 error at most 5% above lockstep's (and, as any estimate's, no lower than the basis's best).
+
+    L2 is bounded from above only. Real floods take time, so the robots can enter their tours a TDMA period
+    or more apart from lockstep's, and the tours then sample the field elsewhere: on one overloaded core
+    (``taskset -c 0``), 2 runs of 5 ended at L2 0.063-0.064 against lockstep's 0.0707, with costs within
+    1.3%. That is a different path, not a worse runtime; a worse reconstruction would be."""
     _, _, _, (_, _, _, messages), _ = clean_run
     final = [obj for topic, _, obj in messages if topic == "/world/truth"][-1]
     scenario = load_scenario(None, RUN)
     truth = compute_truth(scenario)
     lock = summary(run_lockstep(scenario, truth), truth)
     l2 = float(np.mean([e for e in final["errors"]["l2"] if e is not None]))
+    best = lock["l2"] / lock["l2_over_optimal"]  # the least-squares fit of phi in the basis
     assert final["cost"] == pytest.approx(lock["cost"], rel=0.02)
-    assert l2 == pytest.approx(lock["l2"], rel=0.05)
+    assert best <= l2 <= 1.05 * lock["l2"]
 
 
 # ----------------------------------------------------------------------------- faults of the run itself
