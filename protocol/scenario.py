@@ -201,6 +201,12 @@ class TruthConfig(Section):
     lp_resolution: doc(int, "grid per side for the L-infinity LP (eq 5)", ge=10, le=400) = 100
     verify_resolution: doc(int, "finer grid per side on which phi_eps_max is verified", ge=10, le=2000) = 400
     kmeans_restarts: doc(int, "restarts of weighted k-means for the near-global optimum", ge=1) = 50
+    kmeans_budget_s: doc(
+        float,
+        "wall seconds for k-means on first use; the best restart by then is the cached reference "
+        "(0 = no limit, and it finishes a cut one)",
+        ge=0,
+    ) = 60.0
     metrics_interval: doc(float, "simulated seconds between ground-truth samples", gt=0) = 0.5
     cache_dir: doc(str, "where LP solutions are cached; empty = ~/.cache/rac or $RAC_CACHE_DIR") = ""
 

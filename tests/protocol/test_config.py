@@ -61,6 +61,7 @@ def test_overrides_parse_as_toml_or_as_bare_strings():
             "estimator.dead_zone: expected one of 'verbatim', 'safe', 'l2', 'leakage', 'off', got 'maybe'",
         ),
         ("estimator.leakage=-0.1", "estimator.leakage: expected a value at least 0, got -0.1"),
+        ("truth.kmeans_budget_s=-1", "truth.kmeans_budget_s: expected a value at least 0, got -1"),
         ("basis.per_side=0", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 0"),
         ("basis.per_side=61", "basis.per_side: expected 'auto' or an integer from 1 to 60, got 61"),
         ("basis.per_side=fine", "basis.per_side: expected an integer or one of 'auto', got 'fine'"),

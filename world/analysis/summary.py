@@ -254,6 +254,7 @@ def _metrics_section(run: RunLog) -> dict[str, Any]:
     kmeans = run.kmeans_cost
     basis = run.basis
     out: dict[str, Any] = {"t": None, "kmeans_cost": kmeans}
+    out["kmeans_restarts"] = basis.kmeans_restarts if basis is not None else None  # None: not recorded
     if last is not None:
         cost = last.cost
         out.update(

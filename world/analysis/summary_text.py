@@ -140,6 +140,7 @@ def _render_metrics(m: dict[str, Any]) -> list[str]:
         return ["final metrics: no ground-truth sample in the log"]
     ratio = (
         f" = {m['cost_over_kmeans']:.4f} x the k-means reference {_num(m['kmeans_cost'])}"
+        + (f" (best of {m['kmeans_restarts']} restarts)" if m.get("kmeans_restarts") else "")
         if m.get("cost_over_kmeans")
         else " (no k-means reference in the log)"
     )

@@ -251,6 +251,12 @@ class Launcher:
                 progress=self.progress,
                 kmeans_cost=self.truth.kmeans_cost,
                 launched_at=started,
+                prepared=preparation_note(
+                    self.report.prepare_s,
+                    kmeans_s=self.truth.kmeans_s,
+                    done=self.truth.kmeans_restarts,
+                    restarts=self.scenario.truth.kmeans_restarts,
+                ),
             )
             n = self.scenario.robots.count
             here = "" if len(self.local_robots) == n else f" ({len(self.local_robots)} started here)"
@@ -356,6 +362,19 @@ class Launcher:
         return f"the run up to t = {max(0.0, t):.2f} s"
 
 
+def preparation_note(prepare_s: float, *, kmeans_s: float, done: int, restarts: int) -> str:
+    """For the startup line: how long resolving the scenario took, and k-means' part (``kmeans_s``, ``done``
+    of ``restarts``) when it ran here rather than coming from the cache."""
+    if prepare_s < 1.0:
+        return ""
+    if kmeans_s <= 0:
+        return f" ({prepare_s:.1f} s of it resolving the scenario)"
+    count = f"{done} restarts" if done >= restarts else f"{done} of {restarts} restarts, cut by truth.kmeans_budget_s"
+    return (
+        f" ({prepare_s:.1f} s of it resolving the scenario; weighted k-means on first use: {count} in {kmeans_s:.1f} s)"
+    )
+
+
 def print_report(report: RunReport, out=None) -> None:
     import sys
 
@@ -363,7 +382,7 @@ def print_report(report: RunReport, out=None) -> None:
     w = report.world
     t = f"{report.simulated_s:.2f}" if report.simulated_s is not None else "no"
     prepared = (
-        f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP and k-means on first use)"
+        f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP, k-means and calibration on first use)"
         if report.prepare_s >= 1.0
         else ""
     )

@@ -60,8 +60,10 @@ class RunMonitor:
         progress: Callable[[str], None],
         kmeans_cost: float,
         launched_at: float | None = None,
+        prepared: str = "",
     ) -> None:
         self.launched_at = launched_at  # time.monotonic() of the launch, for the startup line
+        self.prepared = prepared  # what of the startup went to resolving the scenario, for the same line
         self.scenario = scenario
         self.keys = keys
         self.transport = transport
@@ -178,7 +180,7 @@ class RunMonitor:
             if status.status == "running" and self.clock_started is None:
                 self.clock_started = time.monotonic()
                 after = (
-                    f" {self.clock_started - self.launched_at:.1f} s after the launch"
+                    f" {self.clock_started - self.launched_at:.1f} s after the launch{self.prepared}"
                     if self.launched_at is not None
                     else ""
                 )

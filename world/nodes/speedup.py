@@ -24,10 +24,12 @@ from protocol.wire import decode
 
 log = logging.getLogger(__name__)
 
-RUNTIME_MS_PER_TICK = 2.0
+RUNTIME_MS_PER_TICK = 2.5
 """A robot process's CPU per tick beyond its calibrated control step: taking in ~6 messages, publishing 2,
-its loop, and the step's own slowdown among busy neighbours (rac bench processes, 10 to 100 robots:
-2.8-3.4 ms per tick against a calibrated cover step of about 1.0 ms)."""
+its loop, and the step's own slowdown among busy neighbours. rac bench processes, 2026-12-19, against
+calibrated steps of 0.93-0.98 ms: 2.4-2.5 ms at 10 and 25 robots on a fast host and 3.1 on a slow one
+(where 2.0 chose 0.64 at 25 robots and the world missed 5.2% of its ticks; at 0.55, 0.7%), 1.9-2.8 at 50,
+2.0 at 100."""
 IDLE_CORES_PER_ROBOT = 0.003
 """A connected robot process's CPU per wall second between ticks (its Zenoh session, timers)."""
 MESSAGE_MS = 0.05

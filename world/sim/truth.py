@@ -8,9 +8,11 @@ their results are cached on disk, keyed by a hash of exactly those inputs.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,15 +180,42 @@ def coverage_costs(positions: np.ndarray, points: np.ndarray, *weights: np.ndarr
     return [float(w @ d2) for w in weights]
 
 
+@dataclass(frozen=True, eq=False)
+class KMeans:
+    """Weighted k-means' best placement over the restarts done so far."""
+
+    centres: np.ndarray  # (k, 2)
+    cost: float
+    restarts: int  # restarts done
+    rng_state: str  # the generator's state after them (JSON): more restarts can follow
+    seconds: float = 0.0  # wall time the call that returned this spent (0 from the cache)
+
+
 def weighted_kmeans(
-    points: np.ndarray, weights: np.ndarray, k: int, *, restarts: int, seed: int = 0, max_iter: int = 300
-) -> tuple[np.ndarray, float]:
-    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts: (centres (k, 2), cost)."""
+    points: np.ndarray,
+    weights: np.ndarray,
+    k: int,
+    *,
+    restarts: int,
+    seed: int = 0,
+    max_iter: int = 300,
+    budget_s: float = math.inf,
+    resume: KMeans | None = None,
+) -> KMeans:
+    """Best of ``restarts`` weighted Lloyd runs from k-means++ starts.
+
+    ``resume``: an earlier call's result, whose restarts count among these. The call stops early, after at
+    least one restart of its own, once ``budget_s`` wall seconds have passed. The starts come from one
+    generator in order, so the best of the first r restarts is the same in one call or in several."""
+    started = time.monotonic()
     rng = np.random.default_rng(seed)
-    best_cost, best = math.inf, points[:k]
+    best_cost, best, done = math.inf, points[:k].copy(), 0
+    if resume is not None:
+        rng.bit_generator.state = json.loads(resume.rng_state)
+        best_cost, best, done = resume.cost, resume.centres.copy(), resume.restarts
     p = weights / weights.sum()
     weighted = (weights * points[:, 0], weights * points[:, 1])
-    for _ in range(restarts):
+    while done < restarts:
         centres = _kmeans_pp(points, p, k, rng)
         labels = None
         for _ in range(max_iter):
@@ -201,7 +230,10 @@ def weighted_kmeans(
         cost = coverage_cost(centres, points, weights)
         if cost < best_cost:
             best_cost, best = cost, centres.copy()
-    return best, best_cost
+        done += 1
+        if time.monotonic() - started >= budget_s:
+            break
+    return KMeans(best, best_cost, done, json.dumps(rng.bit_generator.state), time.monotonic() - started)
 
 
 def nearest_centre(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -264,6 +296,8 @@ class Truth:
     optimal: Reconstruction
     kmeans_centres: np.ndarray
     kmeans_cost: float
+    kmeans_restarts: int = 0  # of truth.kmeans_restarts, done (fewer when truth.kmeans_budget_s cut them)
+    kmeans_s: float = 0.0  # wall seconds k-means took here (0: from the cache)
 
     @property
     def cell_area(self) -> float:
@@ -288,9 +322,9 @@ def compute_truth(
     inside = grid.inside
     points = grid.points[inside.ravel()]
     weights = phi_grid[inside] * grid.cell_area
-    centres, kcost = np.zeros((0, 2)), math.nan
+    kmeans = KMeans(np.zeros((0, 2)), math.nan, 0, "")
     if with_kmeans:
-        centres, kcost = cached_kmeans(scenario, points, weights)
+        kmeans = cached_kmeans(scenario, points, weights)
     return Truth(
         field=field,
         geometry=geometry,
@@ -301,22 +335,70 @@ def compute_truth(
         weights=weights,
         model_weights=model_grid[inside] * grid.cell_area,
         optimal=optimal,
-        kmeans_centres=centres,
-        kmeans_cost=kcost,
+        kmeans_centres=kmeans.centres,
+        kmeans_cost=kmeans.cost,
+        kmeans_restarts=kmeans.restarts,
+        kmeans_s=kmeans.seconds,
     )
 
 
-def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
+def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -> KMeans:
+    """The scenario's k-means reference, from the cache or computed (within ``truth.kmeans_budget_s`` wall
+    seconds) and cached. A cached result cut short by a budget is used as it is, unless the budget is 0
+    (none): then its remaining restarts run, from where it stopped."""
     n, restarts = scenario.robots.count, scenario.truth.kmeans_restarts
+    budget_s = scenario.truth.kmeans_budget_s or math.inf
     key = _hash(b"kmeans", points, weights, np.array([n, restarts]))
     path = cache_dir(scenario.truth.cache_dir) / f"kmeans-{key}.npz"
+    cached = _load_kmeans(path, n, restarts)
+    if cached is not None and (cached.restarts >= restarts or budget_s < math.inf):
+        return cached
+    if cached is None:
+        limit = f", at most {budget_s:g} s" if budget_s < math.inf else ""
+        log.info("weighted k-means: %d restarts%s (cached afterwards)", restarts, limit)
+    else:
+        log.info(
+            "weighted k-means: restarts %d to %d (the cache holds the first %d)",
+            cached.restarts + 1,
+            restarts,
+            cached.restarts,
+        )
+    result = weighted_kmeans(points, weights, n, restarts=restarts, budget_s=budget_s, resume=cached)
+    _save_cache(
+        path,
+        centres=result.centres,
+        cost=np.array(result.cost),
+        restarts=np.array(result.restarts),
+        rng_state=np.array(result.rng_state),
+    )
+    if result.restarts < restarts:
+        log.warning(
+            "weighted k-means: %d of %d restarts within truth.kmeans_budget_s = %g s; the reference is the best "
+            "of those (cached; a run with truth.kmeans_budget_s = 0 does the rest)",
+            result.restarts,
+            restarts,
+            budget_s,
+        )
+    return result
+
+
+def _load_kmeans(path: Path, k: int, restarts: int) -> KMeans | None:
+    """A cached k-means result; None when missing or damaged (it is then computed again). An entry
+    without a restart count predates the budget: it holds all of them."""
     cached = _load_cache(path)
-    if cached is not None:
-        return cached["centres"], float(cached["cost"])
-    log.info("weighted k-means, %d restarts (cached afterwards)", restarts)
-    centres, cost = weighted_kmeans(points, weights, n, restarts=restarts)
-    _save_cache(path, centres=centres, cost=np.array(cost))
-    return centres, cost
+    if cached is None:
+        return None
+    try:
+        centres, cost = np.asarray(cached["centres"], dtype=float), float(cached["cost"])
+        done = int(cached["restarts"]) if "restarts" in cached else restarts
+        state = str(cached["rng_state"]) if "rng_state" in cached else ""
+        if done < restarts:
+            np.random.default_rng().bit_generator.state = json.loads(state)  # resumable, or damaged
+    except (KeyError, TypeError, ValueError):
+        return None
+    if centres.shape != (k, 2) or not np.isfinite(centres).all() or done < 1 or not math.isfinite(cost):
+        return None
+    return KMeans(centres, cost, min(done, restarts), state)
 
 
 def _hash(*parts: bytes | np.ndarray) -> str:
@@ -378,5 +460,6 @@ def run_context(truth: Truth) -> RunContext:
         phi_eps_max=truth.optimal.phi_eps_max,
         optimal_l2=truth.optimal.l2,
         kmeans_cost=truth.kmeans_cost if math.isfinite(truth.kmeans_cost) else None,
+        kmeans_restarts=truth.kmeans_restarts or None,
     )
     return RunContext(basis=basis, phi=GridF64.of(truth.phi_grid), phi_optimal=GridF64.of(truth.model_grid))

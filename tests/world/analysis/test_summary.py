@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 
 import numpy as np
@@ -112,6 +113,8 @@ def test_final_metrics_are_the_last_truth_sample(clean):
     assert m["bound"] == last.bound
     assert m["kmeans_cost"] is not None
     assert m["cost_over_kmeans"] == pytest.approx(last.cost / run.kmeans_cost)
+    assert m["kmeans_restarts"] == run.basis.kmeans_restarts == 5  # the small scenario's, none cut
+    assert re.search(r"x the k-means reference [0-9.e-]+ \(best of 5 restarts\)", render(summarize(run)))
 
 
 def test_bound_17_is_shown_beside_the_true_error_and_called_vacuous_when_it_is(clean):

@@ -15,6 +15,7 @@ from agents.geometry import make_geometry
 from world.sim.bound import theorem_bound
 from world.sim.fields import build_field
 from world.sim.truth import (
+    cached_kmeans,
     coverage_cost,
     nearest_centre,
     sample_points,
@@ -109,13 +110,81 @@ def test_weighted_kmeans_beats_random_placements_and_its_centres_are_centroids()
     x, y = np.meshgrid(g, g)
     pts = np.column_stack([x.ravel(), y.ravel()])
     w = np.exp(-((pts - 0.2) ** 2).sum(axis=1) / 0.05)
-    centres, cost = weighted_kmeans(pts, w, 5, restarts=5)
+    found = weighted_kmeans(pts, w, 5, restarts=5)
+    centres, cost = found.centres, found.cost
+    assert found.restarts == 5
     assert cost == pytest.approx(coverage_cost(centres, pts, w))
     assert all(cost <= coverage_cost(rng.uniform(0, 1, (5, 2)), pts, w) for _ in range(50))
     labels = np.argmin(((pts[:, None] - centres[None]) ** 2).sum(axis=2), axis=1)
     for k in range(5):
         mine = labels == k
         assert np.allclose(centres[k], (w[mine, None] * pts[mine]).sum(axis=0) / w[mine].sum(), atol=1e-9)
+
+
+def _blobs() -> tuple[np.ndarray, np.ndarray]:
+    g = np.linspace(0, 1, 40)
+    x, y = np.meshgrid(g, g)
+    pts = np.column_stack([x.ravel(), y.ravel()])
+    return pts, np.exp(-((pts - 0.3) ** 2).sum(axis=1) / 0.02) + 0.5 * np.exp(-((pts - 0.8) ** 2).sum(axis=1) / 0.01)
+
+
+def test_a_budget_cuts_the_restarts_and_resuming_gives_what_one_call_gives():
+    pts, w = _blobs()
+    whole = weighted_kmeans(pts, w, 4, restarts=6)
+    first = weighted_kmeans(pts, w, 4, restarts=6, budget_s=0.0)  # spent at once: one restart, then stop
+    assert (whole.restarts, first.restarts) == (6, 1)
+    assert first.cost == weighted_kmeans(pts, w, 4, restarts=1).cost
+    rest = weighted_kmeans(pts, w, 4, restarts=6, resume=first)
+    assert rest.restarts == 6 and rest.cost == whole.cost
+    assert np.array_equal(rest.centres, whole.centres)
+
+
+def _cache_scenario(tmp_path, budget: str):
+    return small_scenario(f"truth.cache_dir='{tmp_path}'", f"truth.kmeans_budget_s={budget}", "truth.kmeans_restarts=4")
+
+
+def test_a_budget_cut_result_is_cached_as_such_and_a_run_without_budget_finishes_it(tmp_path):
+    pts, w = _blobs()
+    n = small_scenario().robots.count
+    cut = cached_kmeans(_cache_scenario(tmp_path, "1e-9"), pts, w)
+    assert cut.restarts == 1 and cut.seconds > 0
+    again = cached_kmeans(_cache_scenario(tmp_path, "30"), pts, w)  # a budget: the cached cut is used as it is
+    assert again.restarts == 1 and again.seconds == 0 and again.cost == cut.cost
+    finished = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)  # no budget: the other 3 restarts run
+    assert finished.restarts == 4 and finished.seconds > 0
+    assert finished.cost == weighted_kmeans(pts, w, n, restarts=4).cost
+    assert cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w).seconds == 0  # and it is cached whole
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        {"rng_state": np.array("not json")},
+        {"rng_state": np.array('{"bit_generator": "PCG64"}')},
+        {"restarts": np.array(0)},
+        {"centres": np.zeros(3)},
+        {"cost": np.array(np.nan)},
+        {"cost": np.array("cheap")},
+    ],
+)
+def test_a_damaged_kmeans_cache_entry_is_computed_again(tmp_path, damage):
+    pts, w = _blobs()
+    cut = cached_kmeans(_cache_scenario(tmp_path, "1e-9"), pts, w)
+    (entry,) = tmp_path.glob("kmeans-*.npz")
+    with np.load(entry) as data:
+        arrays = {k: data[k] for k in data}
+    np.savez(entry, **{**arrays, **damage})
+    redone = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
+    assert redone.seconds > 0 and redone.restarts == 4 and redone.cost <= cut.cost
+
+
+def test_a_kmeans_cache_entry_from_before_the_budget_holds_every_restart(tmp_path):
+    pts, w = _blobs()
+    whole = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
+    (entry,) = tmp_path.glob("kmeans-*.npz")
+    np.savez(entry, centres=whole.centres, cost=np.array(whole.cost))  # the old format: no restart count
+    old = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
+    assert old.seconds == 0 and old.restarts == 4 and old.cost == whole.cost
 
 
 def test_theorem_bound_formula():
