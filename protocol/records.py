@@ -411,7 +411,8 @@ class BasisInfo(Record):
     phi_eps_max: Annotated[float, msgspec.Meta(ge=0)]
     optimal_l2: Annotated[float, msgspec.Meta(ge=0)]
     kmeans_cost: float | None = None
-    kmeans_restarts: Annotated[int, msgspec.Meta(ge=1)] | None = None  # done, of truth.kmeans_restarts
+    kmeans_restarts: Annotated[int, msgspec.Meta(ge=1)] | None = None  # done ...
+    kmeans_restarts_asked: Annotated[int, msgspec.Meta(ge=1)] | None = None  # ... of truth.kmeans_restarts
 
     @property
     def m(self) -> int:

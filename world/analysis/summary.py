@@ -255,6 +255,7 @@ def _metrics_section(run: RunLog) -> dict[str, Any]:
     basis = run.basis
     out: dict[str, Any] = {"t": None, "kmeans_cost": kmeans}
     out["kmeans_restarts"] = basis.kmeans_restarts if basis is not None else None  # None: not recorded
+    out["kmeans_restarts_asked"] = basis.kmeans_restarts_asked if basis is not None else None
     if last is not None:
         cost = last.cost
         out.update(

@@ -135,12 +135,20 @@ def _render_timelines(summary: Summary, *, everything: bool) -> list[str]:
     return lines
 
 
+def _kmeans_restarts(done: int | None, asked: int | None) -> str:
+    if not done:
+        return ""  # a log from before the restarts were recorded
+    if asked and done < asked:
+        return f" (best of {done} of {asked} restarts: truth.kmeans_budget_s cut them)"
+    return f" (best of {done} restarts)"
+
+
 def _render_metrics(m: dict[str, Any]) -> list[str]:
     if m.get("t") is None:
         return ["final metrics: no ground-truth sample in the log"]
     ratio = (
         f" = {m['cost_over_kmeans']:.4f} x the k-means reference {_num(m['kmeans_cost'])}"
-        + (f" (best of {m['kmeans_restarts']} restarts)" if m.get("kmeans_restarts") else "")
+        + _kmeans_restarts(m.get("kmeans_restarts"), m.get("kmeans_restarts_asked"))
         if m.get("cost_over_kmeans")
         else " (no k-means reference in the log)"
     )

@@ -37,8 +37,9 @@ from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
+from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
-from world.sim.truth import Truth, cache_dir, compute_truth
+from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ class RunReport:
     simulated_s: float | None = None  # how far the run got: the world's final status, else its last truth sample
     recorder: RecorderSummary | None = None
     wall_s: float = 0.0
-    prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP and k-means, computed on first use)
+    prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP, k-means and calibration, on first use)
     startup_s: float | None = None  # from the launch to the clock's start (prepare_s included)
     speedup: float | None = None  # the run's speed-up (the chosen one, for "auto")
     children: dict[str, int | None] = field(default_factory=dict)  # name -> exit status
@@ -154,9 +155,10 @@ class Launcher:
         path = self.logs_dir / f"{self.run_id}.toml"
         path.write_text(scenario_to_toml(resolved))
         if resolved.network.speedup == "auto":
-            cache = calibration_cache(scenario_to_toml(resolved, with_docs=False), cache_dir(resolved.truth.cache_dir))
+            costless = replace_in(resolved, **{"truth.kmeans_budget_s": 0.0})  # a budget changes no run's cost
+            cache = calibration_cache(scenario_to_toml(costless, with_docs=False), cache_dir(resolved.truth.cache_dir))
             costs, cached = measure_costs(path, cache=cache)
-            speedup, why = choose_speedup(costs)
+            speedup, why = choose_speedup(costs, host_probe_ms() if cached else None)
             self.progress(f"network.speedup auto: {speedup:g} ({why}; {'cached' if cached else 'measured'})")
             self.scenario = replace_in(self.scenario, **{"network.speedup": speedup})
             resolved = replace_in(resolved, **{"network.speedup": speedup})
@@ -251,12 +253,7 @@ class Launcher:
                 progress=self.progress,
                 kmeans_cost=self.truth.kmeans_cost,
                 launched_at=started,
-                prepared=preparation_note(
-                    self.report.prepare_s,
-                    kmeans_s=self.truth.kmeans_s,
-                    done=self.truth.kmeans_restarts,
-                    restarts=self.scenario.truth.kmeans_restarts,
-                ),
+                prepared=preparation_note(self.report.prepare_s, self.truth.kmeans),
             )
             n = self.scenario.robots.count
             here = "" if len(self.local_robots) == n else f" ({len(self.local_robots)} started here)"
@@ -362,17 +359,20 @@ class Launcher:
         return f"the run up to t = {max(0.0, t):.2f} s"
 
 
-def preparation_note(prepare_s: float, *, kmeans_s: float, done: int, restarts: int) -> str:
-    """For the startup line: how long resolving the scenario took, and k-means' part (``kmeans_s``, ``done``
-    of ``restarts``) when it ran here rather than coming from the cache."""
-    if prepare_s < 1.0:
-        return ""
-    if kmeans_s <= 0:
-        return f" ({prepare_s:.1f} s of it resolving the scenario)"
-    count = f"{done} restarts" if done >= restarts else f"{done} of {restarts} restarts, cut by truth.kmeans_budget_s"
-    return (
-        f" ({prepare_s:.1f} s of it resolving the scenario; weighted k-means on first use: {count} in {kmeans_s:.1f} s)"
-    )
+def preparation_note(prepare_s: float, kmeans: KMeans) -> str:
+    """For the startup line: how long resolving the scenario took, k-means' part when it ran here, and
+    whether the k-means reference is a budget's cut (from the cache too)."""
+    parts = [f"{prepare_s:.1f} s of it resolving the scenario"] if prepare_s >= 1.0 else []
+    if kmeans.seconds > 0:
+        ran = kmeans.restarts - kmeans.resumed_from
+        after = f", after the {kmeans.resumed_from} cached" if kmeans.resumed_from else ""
+        parts.append(f"weighted k-means: {ran} restarts in {kmeans.seconds:.1f} s{after}")
+    if kmeans.restarts < kmeans.asked:
+        parts.append(
+            f"the k-means reference is the best of {kmeans.restarts} of {kmeans.asked} restarts: "
+            "truth.kmeans_budget_s cut them, and 0 finishes them"
+        )
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def print_report(report: RunReport, out=None) -> None:

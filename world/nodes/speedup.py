@@ -35,12 +35,14 @@ IDLE_CORES_PER_ROBOT = 0.003
 MESSAGE_MS = 0.05
 """CPU per message of the run beyond the robots and the world: the router's forwarding and the recorder's
 decoding and writing (10 robots: router and recorder about 1 CPU s each per 4000 messages)."""
-CALIBRATION_VERSION = 2
+CALIBRATION_VERSION = 3
 """Part of the cache key: a change to what the calibration measures is measured again."""
 UTILISATION = 0.65
 """The share of the cores a run may plan to use; the rest absorbs bursts (every robot steps at once).
 Measured (rac bench processes, 2 cores): at 80% the world missed 4-6% of its ticks at 25 and 50 robots;
 at 67%, 0.9% at 100."""
+SLOWDOWN_RANGE = (0.5, 3.0)
+"""The host's speed against its calibration's, as far as it is believed: beyond this the probe is noise."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,7 @@ class Costs:
     dt: float
     step_ms: float  # median control step
     world_ms: float  # the world's tick: dynamics, sensors, topology, ground truth
+    probe_ms: float = 0.0  # world.sim.calibrate.host_probe_ms when these were measured (0: not known)
 
 
 def messages_per_tick(n: int) -> float:
@@ -59,18 +62,32 @@ def messages_per_tick(n: int) -> float:
     return n * (8 + 2 + 2)
 
 
-def choose_speedup(costs: Costs) -> tuple[float, str]:
-    """(speed-up, why): the largest at which the run needs at most UTILISATION of the cores, at most 1."""
+def host_slowdown(costs: Costs, probe_ms: float | None) -> float:
+    """How much more CPU the same work takes on this host now than when ``costs`` were measured: the ratio
+    of the two probes, within SLOWDOWN_RANGE (1 when either is unknown)."""
+    if not probe_ms or costs.probe_ms <= 0:
+        return 1.0
+    low, high = SLOWDOWN_RANGE
+    return min(high, max(low, probe_ms / costs.probe_ms))
+
+
+def choose_speedup(costs: Costs, probe_ms: float | None = None) -> tuple[float, str]:
+    """(speed-up, why): the largest at which the run needs at most UTILISATION of the cores, at most 1, with
+    every CPU cost scaled by the host's slowdown since the calibration (``probe_ms``: the probe now)."""
     n = costs.robots
-    per_tick_ms = n * (costs.step_ms + RUNTIME_MS_PER_TICK) + costs.world_ms + messages_per_tick(n) * MESSAGE_MS
-    spare = costs.cores * UTILISATION - n * IDLE_CORES_PER_ROBOT
+    slow = host_slowdown(costs, probe_ms)
+    cost_ms = n * (costs.step_ms + RUNTIME_MS_PER_TICK) + costs.world_ms + messages_per_tick(n) * MESSAGE_MS
+    per_tick_ms = cost_ms * slow
+    spare = costs.cores * UTILISATION - n * IDLE_CORES_PER_ROBOT * slow
     raw = spare * costs.dt * 1e3 / per_tick_ms if spare > 0 else 0.0
     speedup = min(1.0, max(0.01, round(raw, 2 if raw < 0.1 else 1 if raw >= 1 else 2)))
     why = (
         f"{costs.cores} cores at {UTILISATION:.0%}; a tick ({costs.dt * 1e3:g} ms simulated) costs {n} robots x "
         f"({costs.step_ms:.2f} ms step + {RUNTIME_MS_PER_TICK} ms runtime) + world {costs.world_ms:.1f} ms + "
-        f"{messages_per_tick(n):.0f} messages x {MESSAGE_MS} ms = {per_tick_ms:.0f} ms of CPU"
+        f"{messages_per_tick(n):.0f} messages x {MESSAGE_MS} ms = {cost_ms:.0f} ms of CPU"
     )
+    if slow != 1.0:
+        why += f", x {slow:.2f} for this host's speed now against its calibration's = {per_tick_ms:.0f} ms"
     if raw > 1.0:
         why += " (real time is the most auto picks)"
     return speedup, why

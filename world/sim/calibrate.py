@@ -14,9 +14,26 @@ import numpy as np
 
 from protocol.config import load_scenario, replace_in
 from world.sim.lockstep import run_lockstep
-from world.sim.truth import compute_truth
+from world.sim.truth import compute_truth, nearest_centre
 
 CALIBRATION_TICKS = 30
+PROBE_ROUNDS = 7
+
+
+def host_probe_ms(rounds: int = PROBE_ROUNDS) -> float:
+    """How slow this host is now: the median thread CPU (ms) of a fixed numpy workload, nearest-centre passes
+    over 40,000 points like the world's and the cells' integrals (no BLAS, so thread settings do not matter).
+    On a shared host the same work takes up to twice the CPU at busy hours; the calibration keeps its own
+    figure, and the launcher scales the cached costs by the ratio of its figure to that one."""
+    rng = np.random.default_rng(0)
+    points, centres = rng.random((40_000, 2)), rng.random((10, 2))
+    times = []
+    for _ in range(rounds):
+        began = time.thread_time()
+        for _ in range(3):
+            nearest_centre(points, centres)
+        times.append(time.thread_time() - began)
+    return float(np.median(times)) * 1e3
 
 
 def _timed(scenario, truth) -> tuple[float, float]:
@@ -54,6 +71,7 @@ def calibrate(scenario_toml: Path) -> dict[str, Any]:
         "dt": scenario.run.dt,
         "step_ms": step_ms,
         "world_ms": world_ms,
+        "probe_ms": host_probe_ms(),
     }
 
 

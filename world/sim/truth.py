@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,8 +188,10 @@ class KMeans:
     centres: np.ndarray  # (k, 2)
     cost: float
     restarts: int  # restarts done
+    asked: int  # restarts asked for (more than done when a budget cut them)
     rng_state: str  # the generator's state after them (JSON): more restarts can follow
     seconds: float = 0.0  # wall time the call that returned this spent (0 from the cache)
+    resumed_from: int = 0  # restarts that call found done already
 
 
 def weighted_kmeans(
@@ -204,9 +207,10 @@ def weighted_kmeans(
 ) -> KMeans:
     """Best of ``restarts`` weighted Lloyd runs from k-means++ starts.
 
-    ``resume``: an earlier call's result, whose restarts count among these. The call stops early, after at
-    least one restart of its own, once ``budget_s`` wall seconds have passed. The starts come from one
-    generator in order, so the best of the first r restarts is the same in one call or in several."""
+    ``resume``: an earlier call's result, whose restarts count among these. Once ``budget_s`` wall seconds
+    have passed, the call stops after the restart under way (so 0 means one more restart; no limit is
+    ``math.inf``). The starts come from one generator in order, so the best of the first r restarts is the
+    same in one call or in several."""
     started = time.monotonic()
     rng = np.random.default_rng(seed)
     best_cost, best, done = math.inf, points[:k].copy(), 0
@@ -233,7 +237,9 @@ def weighted_kmeans(
         done += 1
         if time.monotonic() - started >= budget_s:
             break
-    return KMeans(best, best_cost, done, json.dumps(rng.bit_generator.state), time.monotonic() - started)
+    state = json.dumps(rng.bit_generator.state)
+    seconds = time.monotonic() - started
+    return KMeans(best, best_cost, done, restarts, state, seconds, resume.restarts if resume else 0)
 
 
 def nearest_centre(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -294,14 +300,19 @@ class Truth:
     weights: np.ndarray  # (P,) phi dA at ``points``
     model_weights: np.ndarray  # (P,) K^T a dA
     optimal: Reconstruction
-    kmeans_centres: np.ndarray
-    kmeans_cost: float
-    kmeans_restarts: int = 0  # of truth.kmeans_restarts, done (fewer when truth.kmeans_budget_s cut them)
-    kmeans_s: float = 0.0  # wall seconds k-means took here (0: from the cache)
+    kmeans: KMeans  # the near-global optimum's reference; no restarts (cost NaN) when not computed
 
     @property
     def cell_area(self) -> float:
         return self.geometry.grid.cell_area
+
+    @property
+    def kmeans_centres(self) -> np.ndarray:
+        return self.kmeans.centres
+
+    @property
+    def kmeans_cost(self) -> float:
+        return self.kmeans.cost
 
 
 def compute_truth(
@@ -322,7 +333,7 @@ def compute_truth(
     inside = grid.inside
     points = grid.points[inside.ravel()]
     weights = phi_grid[inside] * grid.cell_area
-    kmeans = KMeans(np.zeros((0, 2)), math.nan, 0, "")
+    kmeans = KMeans(np.zeros((0, 2)), math.nan, 0, 0, "")
     if with_kmeans:
         kmeans = cached_kmeans(scenario, points, weights)
     return Truth(
@@ -335,10 +346,7 @@ def compute_truth(
         weights=weights,
         model_weights=model_grid[inside] * grid.cell_area,
         optimal=optimal,
-        kmeans_centres=kmeans.centres,
-        kmeans_cost=kmeans.cost,
-        kmeans_restarts=kmeans.restarts,
-        kmeans_s=kmeans.seconds,
+        kmeans=kmeans,
     )
 
 
@@ -350,7 +358,7 @@ def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -
     budget_s = scenario.truth.kmeans_budget_s or math.inf
     key = _hash(b"kmeans", points, weights, np.array([n, restarts]))
     path = cache_dir(scenario.truth.cache_dir) / f"kmeans-{key}.npz"
-    cached = _load_kmeans(path, n, restarts)
+    cached = _load_kmeans(path, points, weights, n, restarts)
     if cached is not None and (cached.restarts >= restarts or budget_s < math.inf):
         return cached
     if cached is None:
@@ -382,9 +390,10 @@ def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -
     return result
 
 
-def _load_kmeans(path: Path, k: int, restarts: int) -> KMeans | None:
-    """A cached k-means result; None when missing or damaged (it is then computed again). An entry
-    without a restart count predates the budget: it holds all of them."""
+def _load_kmeans(path: Path, points: np.ndarray, weights: np.ndarray, k: int, restarts: int) -> KMeans | None:
+    """A cached k-means result; None when missing or damaged (it is then computed again): its cost must be
+    its centres' cost here, and a cut one's generator state must be one to go on from. An entry without
+    a restart count predates the budget: it holds all of them."""
     cached = _load_cache(path)
     if cached is None:
         return None
@@ -394,11 +403,13 @@ def _load_kmeans(path: Path, k: int, restarts: int) -> KMeans | None:
         state = str(cached["rng_state"]) if "rng_state" in cached else ""
         if done < restarts:
             np.random.default_rng().bit_generator.state = json.loads(state)  # resumable, or damaged
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
         return None
     if centres.shape != (k, 2) or not np.isfinite(centres).all() or done < 1 or not math.isfinite(cost):
         return None
-    return KMeans(centres, cost, min(done, restarts), state)
+    if not math.isclose(cost, coverage_cost(centres, points, weights), rel_tol=1e-9):
+        return None
+    return KMeans(centres, cost, min(done, restarts), restarts, state)
 
 
 def _hash(*parts: bytes | np.ndarray) -> str:
@@ -410,9 +421,9 @@ def _hash(*parts: bytes | np.ndarray) -> str:
 
 def _load_cache(path: Path) -> dict[str, np.ndarray] | None:
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with path.open("rb") as f, np.load(f, allow_pickle=False) as data:  # our handle: closed on any error
             return {k: data[k] for k in data}
-    except (OSError, ValueError, EOFError):
+    except (OSError, ValueError, TypeError, EOFError, zipfile.BadZipFile):  # TypeError: a .npy, not a .npz
         return None  # missing or damaged: recompute
 
 
@@ -460,6 +471,7 @@ def run_context(truth: Truth) -> RunContext:
         phi_eps_max=truth.optimal.phi_eps_max,
         optimal_l2=truth.optimal.l2,
         kmeans_cost=truth.kmeans_cost if math.isfinite(truth.kmeans_cost) else None,
-        kmeans_restarts=truth.kmeans_restarts or None,
+        kmeans_restarts=truth.kmeans.restarts or None,
+        kmeans_restarts_asked=truth.kmeans.asked or None,
     )
     return RunContext(basis=basis, phi=GridF64.of(truth.phi_grid), phi_optimal=GridF64.of(truth.model_grid))

@@ -113,8 +113,22 @@ def test_final_metrics_are_the_last_truth_sample(clean):
     assert m["bound"] == last.bound
     assert m["kmeans_cost"] is not None
     assert m["cost_over_kmeans"] == pytest.approx(last.cost / run.kmeans_cost)
-    assert m["kmeans_restarts"] == run.basis.kmeans_restarts == 5  # the small scenario's, none cut
+    assert m["kmeans_restarts"] == m["kmeans_restarts_asked"] == 5  # the small scenario's, none cut
     assert re.search(r"x the k-means reference [0-9.e-]+ \(best of 5 restarts\)", render(summarize(run)))
+
+
+@pytest.mark.parametrize(
+    "done, asked, shown",
+    [
+        (None, None, ""),  # a log from before the restarts were recorded
+        (50, 50, " (best of 50 restarts)"),
+        (42, 50, " (best of 42 of 50 restarts: truth.kmeans_budget_s cut them)"),
+    ],
+)
+def test_the_k_means_reference_says_how_many_restarts_it_is_the_best_of(done, asked, shown):
+    from world.analysis.summary_text import _kmeans_restarts
+
+    assert _kmeans_restarts(done, asked) == shown
 
 
 def test_bound_17_is_shown_beside_the_true_error_and_called_vacuous_when_it_is(clean):

@@ -2,19 +2,37 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from world.nodes.launcher import preparation_note
+from world.sim.truth import KMeans
 
 
-def test_a_quick_preparation_goes_unmentioned():
-    assert preparation_note(0.4, kmeans_s=0.0, done=50, restarts=50) == ""
+def kmeans(done: int, asked: int = 50, *, seconds: float = 0.0, resumed_from: int = 0) -> KMeans:
+    return KMeans(np.zeros((3, 2)), 1.0, done, asked, "", seconds, resumed_from)
+
+
+def test_a_quick_preparation_from_the_cache_goes_unmentioned():
+    assert preparation_note(0.4, kmeans(50)) == ""
 
 
 def test_a_slow_preparation_from_the_cache_says_only_how_long():
-    assert preparation_note(3.2, kmeans_s=0.0, done=50, restarts=50) == " (3.2 s of it resolving the scenario)"
+    assert preparation_note(3.2, kmeans(50)) == " (3.2 s of it resolving the scenario)"
 
 
-def test_k_means_on_first_use_says_how_long_it_took_and_whether_the_budget_cut_it():
-    whole = preparation_note(31.0, kmeans_s=28.4, done=50, restarts=50)
-    assert whole == " (31.0 s of it resolving the scenario; weighted k-means on first use: 50 restarts in 28.4 s)"
-    cut = preparation_note(63.5, kmeans_s=60.9, done=36, restarts=50)
-    assert "36 of 50 restarts, cut by truth.kmeans_budget_s in 60.9 s" in cut
+def test_k_means_run_here_says_how_many_restarts_and_how_long():
+    note = preparation_note(31.0, kmeans(50, seconds=28.4))
+    assert note == " (31.0 s of it resolving the scenario; weighted k-means: 50 restarts in 28.4 s)"
+    resumed = preparation_note(12.0, kmeans(50, seconds=10.4, resumed_from=42))
+    assert "weighted k-means: 8 restarts in 10.4 s, after the 42 cached" in resumed
+
+
+def test_a_budget_cut_reference_is_said_on_first_use_and_from_the_cache_however_quick():
+    first = preparation_note(63.5, kmeans(42, seconds=61.2))
+    assert "weighted k-means: 42 restarts in 61.2 s" in first
+    assert "the k-means reference is the best of 42 of 50 restarts" in first
+    cached = preparation_note(0.2, kmeans(42))
+    expected = (
+        "the k-means reference is the best of 42 of 50 restarts: truth.kmeans_budget_s cut them, and 0 finishes them"
+    )
+    assert cached == f" ({expected})"

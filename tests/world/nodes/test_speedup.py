@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 from conftest import small_scenario
 
@@ -33,6 +35,28 @@ def test_it_never_runs_faster_than_real_time_and_slows_with_the_team_and_the_ste
     assert choose_speedup(costs(50, step_ms=3.0))[0] < choose_speedup(costs(50))[0]
     assert choose_speedup(costs(50, cores=8))[0] > choose_speedup(costs(50))[0]
     assert choose_speedup(costs(5000))[0] == 0.01  # a floor, not zero or negative
+
+
+def test_cached_costs_follow_the_host_speed_that_the_probes_measure():
+    from world.nodes.speedup import SLOWDOWN_RANGE, host_slowdown
+
+    c = replace(costs(50), probe_ms=10.0)
+    assert host_slowdown(c, None) == host_slowdown(costs(50), 20.0) == 1.0  # either probe unknown
+    assert host_slowdown(c, 15.0) == pytest.approx(1.5)
+    assert host_slowdown(c, 1000.0) == SLOWDOWN_RANGE[1] and host_slowdown(c, 0.1) == SLOWDOWN_RANGE[0]
+    same, why = choose_speedup(c, 10.0)
+    assert (same, why) == choose_speedup(c) and "host's speed" not in why
+    slower, why = choose_speedup(c, 20.0)  # the same work takes twice the CPU now: a little under half
+    assert 0.4 * same < slower <= same / 2 + 0.005 and "x 2.00 for this host's speed now" in why
+    assert choose_speedup(c, 5.0)[0] > same
+
+
+def test_a_cached_calibration_without_a_probe_reads_with_none():
+    from protocol.wire import decode
+    from world.nodes.speedup import Costs
+
+    old = decode(Costs, b'{"robots": 10, "cores": 2, "dt": 0.05, "step_ms": 1.0, "world_ms": 6.0}')
+    assert old.probe_ms == 0 and choose_speedup(old, 30.0) == choose_speedup(old)
 
 
 def test_auto_is_a_valid_setting_and_the_world_refuses_it_unresolved():
@@ -69,6 +93,7 @@ def test_the_calibration_runs_once_and_a_damaged_cache_entry_is_measured_again(t
     cache.write_text('{"robots": "many"')  # damaged
     measured, cached = measure_costs(scenario, cache=cache)
     assert not cached and measured.robots == 4 and measured.step_ms > 0 and measured.cores >= 1
+    assert measured.probe_ms > 0  # the host's speed then, for the launches that read this entry
     again, cached = measure_costs(scenario, cache=cache)
     assert cached and again == measured
     assert calibration_cache(toml + "# another scenario\n", tmp_path) != cache

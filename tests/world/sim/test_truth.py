@@ -147,11 +147,11 @@ def test_a_budget_cut_result_is_cached_as_such_and_a_run_without_budget_finishes
     pts, w = _blobs()
     n = small_scenario().robots.count
     cut = cached_kmeans(_cache_scenario(tmp_path, "1e-9"), pts, w)
-    assert cut.restarts == 1 and cut.seconds > 0
+    assert (cut.restarts, cut.asked) == (1, 4) and cut.seconds > 0
     again = cached_kmeans(_cache_scenario(tmp_path, "30"), pts, w)  # a budget: the cached cut is used as it is
     assert again.restarts == 1 and again.seconds == 0 and again.cost == cut.cost
     finished = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)  # no budget: the other 3 restarts run
-    assert finished.restarts == 4 and finished.seconds > 0
+    assert finished.restarts == 4 and finished.resumed_from == 1 and finished.seconds > 0
     assert finished.cost == weighted_kmeans(pts, w, n, restarts=4).cost
     assert cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w).seconds == 0  # and it is cached whole
 
@@ -161,21 +161,44 @@ def test_a_budget_cut_result_is_cached_as_such_and_a_run_without_budget_finishes
     [
         {"rng_state": np.array("not json")},
         {"rng_state": np.array('{"bit_generator": "PCG64"}')},
+        {"rng_state": np.array('{"bit_generator": "PCG64", "state": {"state": -1, "inc": 1}}')},
         {"restarts": np.array(0)},
+        {"restarts": np.array(np.inf)},
         {"centres": np.zeros(3)},
+        {"centres": np.zeros((4, 2))},  # the right shape, but not where its cost says
         {"cost": np.array(np.nan)},
+        {"cost": np.array(-1.0)},
         {"cost": np.array("cheap")},
     ],
 )
-def test_a_damaged_kmeans_cache_entry_is_computed_again(tmp_path, damage):
+def test_a_damaged_kmeans_cache_entry_is_computed_again(tmp_path, damage, caplog):
     pts, w = _blobs()
-    cut = cached_kmeans(_cache_scenario(tmp_path, "1e-9"), pts, w)
+    n = small_scenario().robots.count
+    cached_kmeans(_cache_scenario(tmp_path, "1e-9"), pts, w)
     (entry,) = tmp_path.glob("kmeans-*.npz")
     with np.load(entry) as data:
         arrays = {k: data[k] for k in data}
     np.savez(entry, **{**arrays, **damage})
+    with caplog.at_level("INFO", logger="world.sim.truth"):
+        redone = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
+    whole = weighted_kmeans(pts, w, n, restarts=4)
+    assert redone.resumed_from == 0 and redone.restarts == 4  # from scratch, not from the damaged entry
+    assert redone.cost == whole.cost and np.array_equal(redone.centres, whole.centres)
+    assert "weighted k-means: 4 restarts" in caplog.text
+
+
+@pytest.mark.parametrize("cut", [0, 100, -1, None], ids=["empty", "truncated", "a byte short", "a .npy"])
+def test_a_cache_file_that_is_not_a_whole_npz_is_computed_again(tmp_path, cut):
+    pts, w = _blobs()
+    cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
+    (entry,) = tmp_path.glob("kmeans-*.npz")
+    if cut is None:
+        with entry.open("wb") as f:
+            np.save(f, np.zeros(3))
+    else:
+        entry.write_bytes(entry.read_bytes()[:cut])
     redone = cached_kmeans(_cache_scenario(tmp_path, "0"), pts, w)
-    assert redone.seconds > 0 and redone.restarts == 4 and redone.cost <= cut.cost
+    assert redone.seconds > 0 and redone.restarts == 4
 
 
 def test_a_kmeans_cache_entry_from_before_the_budget_holds_every_restart(tmp_path):
