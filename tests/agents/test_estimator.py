@@ -118,16 +118,45 @@ def test_exact_extremes_are_the_extreme_eigenpairs(a):
         assert np.linalg.norm(a @ v - value * v) <= 1e-10 * scale
 
 
-def test_exact_extremes_where_bisection_gives_up_on_a_cluster():
-    """Q I Q^T rounded: bisection's first interval is too small for the top eigenvalue (dstebz info 2),
-    and MRRR takes over."""
-    q, _ = np.linalg.qr(np.random.default_rng(2).normal(size=(23, 23)))
-    a = q @ q.T
-    _, d, e, _, _ = est.lapack.dsytrd(a.T, lower=1, lwork=est._tridiagonal_work(23))
-    assert est.lapack.dstebz(d, e, 3, 0.0, 0.0, 23, 23, 0.0, "B")[-1] == 2  # the case this test is about
-    (low, high), (v_low, v_high) = est.exact_extremes(a)
-    assert abs(low - 1.0) < 1e-13 and abs(high - 1.0) < 1e-13
-    assert np.allclose(a @ v_high, v_high, atol=1e-13) and abs(float(v_high @ v_high) - 1.0) < 1e-13
+def clustered_tridiagonals():
+    """Tridiagonals T = (d, e) with every eigenvalue within a few ulps of 1: d = 1 + k eps, e = k' eps with
+    small integers k, k' from a seeded generator, so each T is exact in binary on every machine."""
+    eps = np.finfo(float).eps
+    for seed in range(2000):
+        rng = np.random.default_rng(seed)
+        m = int(rng.integers(2, 24))
+        yield 1.0 + rng.integers(-3, 4, size=m) * eps, rng.integers(-3, 4, size=m - 1) * eps
+
+
+def test_tridiagonal_eigenpair_where_bisection_gives_up_on_a_cluster():
+    """Where bisection's first interval is too small for the top eigenvalue of a cluster (dstebz info 2,
+    as Lambda_0 = lambda0 I under a low-rank sum can give), MRRR takes over and the pair is still exact.
+    The cases are found, not assumed: rounding decides which clusters make dstebz give up."""
+    given_up = []
+    for d, e in clustered_tridiagonals():
+        for index in (1, d.size):
+            if est.lapack.dstebz(d, e, 3, 0.0, 0.0, index, index, 0.0, "B")[-1] == 2:
+                given_up.append((d, e, index))
+        if len(given_up) >= 5:
+            break
+    assert len(given_up) >= 5, "no cluster made bisection give up: the fallback is untested here"
+    for d, e, index in given_up:
+        t = np.diag(d) + np.diag(e, 1) + np.diag(e, -1)
+        value, v = est._tridiagonal_eigenpair(d, e, index)
+        exact = np.linalg.eigvalsh(t)[index - 1]
+        assert abs(value - exact) < 1e-14
+        assert abs(float(v @ v) - 1.0) < 1e-13 and np.linalg.norm(t @ v - value * v) < 1e-13
+
+
+def test_exact_extremes_of_rounded_identities():
+    """Q I Q^T rounded, whose tridiagonal form is such a cluster: both extremes are 1 and A v = v."""
+    for seed in range(5):
+        q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(23, 23)))
+        a = q @ q.T
+        (low, high), (v_low, v_high) = est.exact_extremes(a)
+        assert abs(low - 1.0) < 1e-13 and abs(high - 1.0) < 1e-13
+        for v in (v_low, v_high):
+            assert np.allclose(a @ v, v, atol=1e-13) and abs(float(v @ v) - 1.0) < 1e-13
 
 
 def test_cholesky_refuses_a_matrix_that_is_not_positive_definite():
