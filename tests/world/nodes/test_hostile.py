@@ -167,7 +167,10 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
                 "-s",
                 f"network.connect='{endpoint}'",
             ]
-            for override in [*REAL_RUN, "network.speedup=1"]:  # real time: the attack's load must not move the run
+            # Real time, so the attack's load must not move the run. It converges at about 22 s; a start that
+            # runs late under load (ticks missed in the first second, with other tests on the cores) can send
+            # the robots to other cells, from which they settle more slowly: 30 s did not hold one such run.
+            for override in [*REAL_RUN, "network.speedup=1", "run.duration=90"]:
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")
             watch = Watcher(endpoint, RUN_ID, Limits(n=N, m=36))
