@@ -205,10 +205,12 @@ class RunLogWriter:
     def attachment(self, name: str, media_type: str, data: bytes, *, unix_ns: int) -> None:
         self.writer.add_attachment(create_time=unix_ns, log_time=unix_ns, name=name, media_type=media_type, data=data)
 
-    def context(self, scenario_toml: str, scenario_json: str, context: RunContext, *, unix_ns: int) -> None:
+    def context(self, scenario_toml: str, scenario_json: str, context: RunContext | None, *, unix_ns: int) -> None:
         """The resolved scenario as metadata; the true field, the optimal reconstruction and the basis as
-        attachments."""
+        attachments, when the world served them (``None``: the log goes without them)."""
         self.metadata("scenario", {"toml": scenario_toml, "json": scenario_json})
+        if context is None:
+            return
         self.attachment("phi.npy", "application/x-npy", npy_bytes(context.phi.array), unix_ns=unix_ns)
         self.attachment("phi_optimal.npy", "application/x-npy", npy_bytes(context.phi_optimal.array), unix_ns=unix_ns)
         self.attachment("basis.json", "application/json", encode(context.basis), unix_ns=unix_ns)

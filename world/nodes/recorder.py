@@ -37,6 +37,7 @@ DRAIN_S = 0.02  # wall seconds between two takes of the buffer
 REPORT_WAIT_PER_ROBOT_S = 0.05  # after the stop, how long the last reports may keep coming, per robot ...
 REPORT_WAIT_MAX_S = 5.0  # ... and at most
 BUFFER = 1 << 17  # messages; about 20 s of a 100-robot run
+CONTEXT_TIMEOUT_S = 10.0  # wall seconds the world has to serve the run context (the field and the basis)
 
 
 class RecorderFailed(Exception):
@@ -87,13 +88,12 @@ class RecorderProcess:
                 stream = self.path.open("wb")
                 writer = RunLogWriter(stream, limits=self.limits)
                 writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(self.wall())})
-                if self.context is not None:
-                    writer.context(
-                        scenario_to_toml(self.scenario, with_docs=False),
-                        scenario_to_json(self.scenario),
-                        self.context,
-                        unix_ns=self.wall(),
-                    )
+                writer.context(
+                    scenario_to_toml(self.scenario, with_docs=False),
+                    scenario_to_json(self.scenario),
+                    self.context,
+                    unix_ns=self.wall(),
+                )
                 writer.flush()
             except OSError as exc:
                 raise RecorderFailed(f"cannot write {self.path}: {_describe(exc)}") from None
@@ -235,9 +235,16 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return ExitStatus.FAILED
-        raw = transport.query(keys.context, timeout=10.0)
+        raw = transport.query(keys.context, timeout=CONTEXT_TIMEOUT_S)
         context = None
-        if raw is not None:
+        if raw is None:
+            log.warning(
+                "no run context from the world on %s within %g s; the log goes without the true field and the "
+                "basis (the scenario is recorded)",
+                keys.context,
+                CONTEXT_TIMEOUT_S,
+            )
+        else:
             try:
                 context = decode(RunContext, raw, None)
             except WireError as exc:

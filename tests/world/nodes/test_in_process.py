@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from conftest import small_scenario
+from conftest import rac_in_process, small_scenario
 from virtual_time import run_virtual
 
 from agents import core
@@ -31,8 +31,9 @@ from world.sim.resolve import resolve_scenario
 from world.sim.truth import compute_truth, run_context
 
 
-def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
-    """Run a small scenario with every node in this process; (world summary, log path, robot agents)."""
+def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None, with_context: bool = True):
+    """Run a small scenario with every node in this process; (world summary, log path, robot agents).
+    ``with_context=False``: the recorder got no run context from the world (its query timed out)."""
     scenario = small_scenario("network.speedup=1", *overrides)
     truth = compute_truth(scenario)
     resolved = resolve_scenario(scenario, truth)
@@ -63,7 +64,7 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None):
             keys,
             path,
             scenario_toml=scenario_to_toml(resolved, with_docs=False).encode(),
-            context=run_context(truth),
+            context=run_context(truth) if with_context else None,
             flush_interval=0.2,
             wall=wall,
         )
@@ -115,3 +116,16 @@ def test_losing_every_robot_in_process_ends_the_run_with_that_outcome(tmp_path):
     assert run.final_status.status == "failed" and run.final_status.reason == result.outcome
     assert any(line.level >= 4 and "every robot is gone" in line.message for line in run.world_log)
     assert encode(result)  # the summary is strict JSON: no NaN reached the encoder
+
+
+def test_a_log_recorded_without_the_run_context_still_carries_its_scenario(tmp_path):
+    """A recorder whose context query timed out keeps the scenario it was served: the log reads back and
+    the tools work on it, without the true field's attachments."""
+    _, path, _, (scenario, _) = in_process(tmp_path, stop_robots_at=2.0, with_context=False)
+    run = read_run(path)
+    assert run.scenario is not None and run.scenario.robots.count == scenario.robots.count
+    assert run.basis is None and run.grids == {}
+    inspect = rac_in_process("inspect", str(path))
+    assert inspect.returncode == 0, inspect.stderr
+    assert "every robot is gone" in inspect.stdout
+    assert "missing: attachment phi.npy; attachment phi_optimal.npy; attachment basis.json" in inspect.stdout
