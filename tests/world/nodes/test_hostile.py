@@ -167,9 +167,7 @@ def test_ten_thousand_hostile_payloads_change_nothing_and_crash_nothing(tmp_path
                 "-s",
                 f"network.connect='{endpoint}'",
             ]
-            # Real time, so the attack's load must not move the run. It converges at about 22 s; a start that
-            # runs late under load (ticks missed in the first second, with other tests on the cores) can send
-            # the robots to other cells, from which they settle more slowly: 30 s did not hold one such run.
+            # real time, so the attack's load must not move the run; 90 s: a late start under load can settle slowly
             for override in [*REAL_RUN, "network.speedup=1", "run.duration=90"]:
                 args += ["-s", override]
             launcher = spawned.start(args, log=tmp_path / "launcher.log")
