@@ -150,6 +150,7 @@ def bench_processes(
             "missed_tick_fraction": w.missed_ticks / w.ticks if w is not None and w.ticks else None,
             "rss_mb_per_robot": statistics.fmean(u.rss_mb for u in robots) if robots else None,
             "startup_s": report.startup_s,
+            "host_steal": report.steal_share,
             "robots_reporting": costs and costs["robots_reporting"],
             "step_share": costs and costs["step_share"],
             "world_cpu_s": report.usage["world"].cpu_s if "world" in report.usage else None,

@@ -37,6 +37,7 @@ from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
+from world.nodes.steal import read_cpu_times, steal_share
 from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
 from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
@@ -45,6 +46,7 @@ log = logging.getLogger(__name__)
 
 ROBOT_NICENESS = 5  # robot processes yield the CPU to the world, router and recorder (the run's clock and log)
 ROUTER_DEAD_TEARDOWN_S = 2.0  # after a router's death nothing can be told: SIGTERM at once, then SIGKILL
+STEAL_WORTH_SAYING = 0.01  # the run summary says the host's CPU steal from this share on
 
 
 def new_run_id() -> str:
@@ -99,6 +101,7 @@ class RunReport:
     prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP, k-means and calibration, on first use)
     startup_s: float | None = None  # from the launch to the clock's start (prepare_s included)
     speedup: float | None = None  # the run's speed-up (the chosen one, for "auto")
+    steal_share: float | None = None  # the CPU time the hypervisor gave to other guests, processes' start to end
     children: dict[str, int | None] = field(default_factory=dict)  # name -> exit status
     usage: dict[str, Usage] = field(default_factory=dict)  # name -> its last sample
 
@@ -144,6 +147,7 @@ class Launcher:
 
     def prepare(self) -> Path:
         """Resolve the scenario (LP and k-means from the cache, computed on first use) into logs/<id>.toml."""
+        cpu_before = read_cpu_times()  # for "auto": the host's steal while this prepares
         self.truth = compute_truth(self.scenario, base_dir=self.base_dir)
         resolved = resolve_scenario(self.scenario, self.truth)
         warning = start_warning(self.scenario, self.truth)
@@ -158,7 +162,9 @@ class Launcher:
             costless = replace_in(resolved, **{"truth.kmeans_budget_s": 0.0})  # a budget changes no run's cost
             cache = calibration_cache(scenario_to_toml(costless, with_docs=False), cache_dir(resolved.truth.cache_dir))
             costs, cached = measure_costs(path, cache=cache)
-            speedup, why = choose_speedup(costs, host_probe_ms() if cached else None)
+            probe_ms = host_probe_ms() if cached else None
+            steal = steal_share(cpu_before, read_cpu_times())
+            speedup, why = choose_speedup(costs, probe_ms, steal=steal)
             self.progress(f"network.speedup auto: {speedup:g} ({why}; {'cached' if cached else 'measured'})")
             self.scenario = replace_in(self.scenario, **{"network.speedup": speedup})
             resolved = replace_in(resolved, **{"network.speedup": speedup})
@@ -262,7 +268,9 @@ class Launcher:
                 f"logs in {self.run_dir}/, traffic to {self.mcap_path}"
             )
             vital = ("world", "recorder") if self.scenario.network.connect else ("router", "world", "recorder")
+            cpu_before = read_cpu_times()
             watched = asyncio.run(monitor.watch(vital=vital))
+            self.report.steal_share = steal_share(cpu_before, read_cpu_times())
             if monitor.clock_started is not None:
                 self.report.startup_s = monitor.clock_started - started
         except KeyboardInterrupt:
@@ -406,6 +414,12 @@ def print_report(report: RunReport, out=None) -> None:
         cpu = sum(u.cpu_s for u in robots) / len(robots)
         peak = max(u.peak_rss_mb for u in robots)
         print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
+    if report.steal_share is not None and report.steal_share >= STEAL_WORTH_SAYING:
+        print(
+            f"  {'host CPU steal':<24} {report.steal_share:.0%} of the CPU time this machine wanted went to other "
+            "guests of its hypervisor: a loss of capacity no CPU figure shows",
+            file=out,
+        )
     r = report.recorder
     if r is not None:
         print(

@@ -4,7 +4,9 @@ The launcher measures the two costs that grow with the scenario, in a child proc
 robots (one BLAS thread, ``python -m world.sim.calibrate``): the median control step and the world's
 tick, over a short lockstep run of the scenario itself. The rest of the CPU a run takes was measured
 once per message and per process (``rac bench processes``; the constants below) and is added to them.
-The speed-up is the one at which the whole run would use ``UTILISATION`` of the cores, at most 1.
+The speed-up is the one at which the whole run would use ``UTILISATION`` of the cores, at most 1. On a
+virtual machine the cores are those its hypervisor leaves it: the CPU stolen while the run prepares is
+taken off (``world.nodes.steal``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,10 @@ UTILISATION = 0.65
 """The share of the cores a run may plan to use; the rest absorbs bursts (every robot steps at once).
 Measured (rac bench processes, 2 cores): at 80% the world missed 4-6% of its ticks at 25 and 50 robots;
 at 67%, 0.9% at 100."""
+STEAL_MAX = 0.8
+"""The stolen share of the CPU auto believes at most; beyond it the measurement is a moment's."""
+STEAL_WORTH_PLANNING = 0.01
+"""Below this share the stolen CPU is not named in the reason (it still counts)."""
 SLOWDOWN_RANGE = (0.5, 3.0)
 """The host's speed against its calibration's, as far as it is believed: beyond this the probe is noise."""
 
@@ -71,14 +77,16 @@ def host_slowdown(costs: Costs, probe_ms: float | None) -> float:
     return min(high, max(low, probe_ms / costs.probe_ms))
 
 
-def choose_speedup(costs: Costs, probe_ms: float | None = None) -> tuple[float, str]:
+def choose_speedup(costs: Costs, probe_ms: float | None = None, *, steal: float | None = None) -> tuple[float, str]:
     """(speed-up, why): the largest at which the run needs at most UTILISATION of the cores, at most 1, with
-    every CPU cost scaled by the host's slowdown since the calibration (``probe_ms``: the probe now)."""
+    every CPU cost scaled by the host's slowdown since the calibration (``probe_ms``: the probe now) and
+    the cores reduced by the share the hypervisor is stealing (``steal``, measured while the run prepared)."""
     n = costs.robots
     slow = host_slowdown(costs, probe_ms)
+    stolen = min(STEAL_MAX, max(0.0, steal or 0.0))
     cost_ms = n * (costs.step_ms + RUNTIME_MS_PER_TICK) + costs.world_ms + messages_per_tick(n) * MESSAGE_MS
     per_tick_ms = cost_ms * slow
-    spare = costs.cores * UTILISATION - n * IDLE_CORES_PER_ROBOT * slow
+    spare = costs.cores * (1.0 - stolen) * UTILISATION - n * IDLE_CORES_PER_ROBOT * slow
     raw = spare * costs.dt * 1e3 / per_tick_ms if spare > 0 else 0.0
     speedup = min(1.0, max(0.01, round(raw, 2 if raw < 0.1 else 1 if raw >= 1 else 2)))
     why = (
@@ -88,6 +96,8 @@ def choose_speedup(costs: Costs, probe_ms: float | None = None) -> tuple[float, 
     )
     if slow != 1.0:
         why += f", x {slow:.2f} for this host's speed now against its calibration's = {per_tick_ms:.0f} ms"
+    if stolen >= STEAL_WORTH_PLANNING:
+        why += f"; the hypervisor is stealing {stolen:.0%} of the CPU, so {costs.cores * (1.0 - stolen):.2f} cores"
     if raw > 1.0:
         why += " (real time is the most auto picks)"
     return speedup, why

@@ -1,10 +1,14 @@
-"""The launcher's own words: what its startup line says about resolving the scenario."""
+"""The launcher's own words: what its startup line says about resolving the scenario, and its summary
+about the host's CPU steal."""
 
 from __future__ import annotations
 
-import numpy as np
+import io
 
-from world.nodes.launcher import preparation_note
+import numpy as np
+import pytest
+
+from world.nodes.launcher import RunReport, preparation_note, print_report
 from world.sim.truth import KMeans
 
 
@@ -36,3 +40,12 @@ def test_a_budget_cut_reference_is_said_on_first_use_and_from_the_cache_however_
         "the k-means reference is the best of 42 of 50 restarts: truth.kmeans_budget_s cut them, and 0 finishes them"
     )
     assert cached == f" ({expected})"
+
+
+@pytest.mark.parametrize(("share", "said"), [(None, False), (0.0, False), (0.009, False), (0.01, True), (0.32, True)])
+def test_the_summary_says_the_hosts_cpu_steal_when_there_is_some(share, said):
+    out = io.StringIO()
+    print_report(RunReport(run_id="r", outcome="converged", steal_share=share, wall_s=1.0), out)
+    assert ("host CPU steal" in out.getvalue()) is said
+    if said:
+        assert f"{share:.0%} of the CPU time this machine wanted went to other guests" in out.getvalue()

@@ -51,6 +51,18 @@ def test_cached_costs_follow_the_host_speed_that_the_probes_measure():
     assert choose_speedup(c, 5.0)[0] > same
 
 
+def test_the_cores_the_hypervisor_steals_are_not_planned_with():
+    from world.nodes.speedup import STEAL_MAX
+
+    c = costs(50)
+    none, why = choose_speedup(c)
+    assert choose_speedup(c, steal=None) == choose_speedup(c, steal=0.0) == (none, why) and "stealing" not in why
+    third, why = choose_speedup(c, steal=1 / 3)  # two thirds of the cores left: about two thirds the speed-up
+    assert 0.6 * none <= third <= 0.7 * none and "stealing 33% of the CPU, so 1.33 cores" in why
+    assert choose_speedup(c, steal=0.99) == choose_speedup(c, steal=STEAL_MAX)  # a moment's figure is capped
+    assert choose_speedup(c, steal=-0.5) == (none, choose_speedup(c)[1])
+
+
 def test_a_cached_calibration_without_a_probe_reads_with_none():
     from protocol.wire import decode
     from world.nodes.speedup import Costs

@@ -1,0 +1,65 @@
+"""CPU steal from /proc/stat: the parsing of its aggregate line and the stolen share between readings."""
+
+from __future__ import annotations
+
+import pytest
+
+from world.nodes.steal import MIN_JIFFIES, PROC_STAT, CpuTimes, parse_proc_stat, read_cpu_times, steal_share
+
+LINE = "cpu  205771 41924 26222 189301 772 10 2184 13846 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\n"
+
+
+def test_the_aggregate_line_gives_busy_and_stolen_jiffies():
+    assert parse_proc_stat(LINE) == CpuTimes(busy=205771 + 41924 + 26222 + 10 + 2184, steal=13846)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "",
+        "cpu0 1 2 3 4 5 6 7 8\n",  # no aggregate line
+        "cpu  1 2 3 4 5 6 7\n",  # a kernel without the steal column
+        "cpu  1 2 3 x 5 6 7 8\n",
+        "cpu  1 2 3 4 5 6 7 -8\n",
+        "cpu  1 2 3 4 5 6 7 8.5\n",
+    ],
+)
+def test_a_line_that_is_not_the_counts_reads_as_none(text):
+    assert parse_proc_stat(text) is None
+
+
+def test_an_unreadable_file_reads_as_none(tmp_path):
+    assert read_cpu_times(tmp_path / "absent") is None
+    binary = tmp_path / "stat"
+    binary.write_bytes(b"\xff\xfe cpu 1 2")
+    assert read_cpu_times(binary) is None
+
+
+def test_the_stolen_share_is_of_the_time_wanted_between_readings():
+    before = CpuTimes(busy=1000, steal=100)
+    assert steal_share(before, CpuTimes(busy=1200, steal=200)) == pytest.approx(100 / 300)
+    assert steal_share(before, CpuTimes(busy=1300, steal=100)) == 0.0
+
+
+@pytest.mark.parametrize(
+    "after",
+    [
+        None,
+        CpuTimes(busy=900, steal=150),
+        CpuTimes(busy=1100, steal=90),
+        CpuTimes(busy=1000 + MIN_JIFFIES - 2, steal=101),
+    ],
+)
+def test_no_share_is_said_without_two_readings_going_forwards_over_enough_time(after):
+    before = CpuTimes(busy=1000, steal=100)
+    assert steal_share(before, after) is None
+    assert steal_share(None, before) is None
+
+
+@pytest.mark.skipif(not PROC_STAT.exists(), reason="no /proc/stat: not Linux")
+def test_this_machine_counts_forwards():
+    first = read_cpu_times()
+    assert first is not None
+    sum(i * i for i in range(3_000_000))  # some busy time
+    second = read_cpu_times()
+    assert second is not None and second.busy >= first.busy and second.steal >= first.steal

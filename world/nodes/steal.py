@@ -1,0 +1,60 @@
+"""CPU steal: the share of the time this machine's CPUs wanted to run that its hypervisor gave to other
+guests (``/proc/stat``). On a shared virtual machine it is a loss of capacity that no CPU-time figure
+shows (a stolen moment is not counted to any thread), so the launcher says it beside the missed ticks
+and ``network.speedup = "auto"`` plans with the cores that are left."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+PROC_STAT = Path("/proc/stat")
+MIN_JIFFIES = 20
+"""Below this much busy and stolen time (in the kernel's 1/100 s ticks) between two readings the share is
+not said: it would be a count of a few ticks."""
+
+
+@dataclass(frozen=True)
+class CpuTimes:
+    """All CPUs' time so far, in jiffies: running (user, nice, system, irq, softirq) and stolen."""
+
+    busy: int
+    steal: int
+
+
+def parse_proc_stat(text: str) -> CpuTimes | None:
+    """The aggregate ``cpu`` line of /proc/stat (user nice system idle iowait irq softirq steal ...); None
+    when there is none, or it has no steal column, or a field is not a count."""
+    for line in text.splitlines():
+        fields = line.split()
+        if not fields or fields[0] != "cpu":
+            continue
+        if len(fields) < 9:
+            return None
+        try:
+            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(f) for f in fields[1:9])
+        except ValueError:
+            return None
+        if min(user, nice, system, irq, softirq, steal) < 0:
+            return None
+        return CpuTimes(busy=user + nice + system + irq + softirq, steal=steal)
+    return None
+
+
+def read_cpu_times(path: Path = PROC_STAT) -> CpuTimes | None:
+    """This machine's CPU times now, or None where there is no readable /proc/stat (not Linux)."""
+    try:
+        return parse_proc_stat(path.read_text())
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def steal_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None:
+    """Of the CPU time wanted between two readings, the stolen share (0 to 1); None when either reading is
+    missing, the counters went backwards, or too little time passed to say."""
+    if before is None or after is None:
+        return None
+    busy, steal = after.busy - before.busy, after.steal - before.steal
+    if busy < 0 or steal < 0 or busy + steal < MIN_JIFFIES:
+        return None
+    return steal / (busy + steal)
