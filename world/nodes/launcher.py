@@ -416,8 +416,8 @@ def print_report(report: RunReport, out=None) -> None:
         print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
     if report.steal_share is not None and report.steal_share >= STEAL_WORTH_SAYING:
         print(
-            f"  {'host CPU steal':<24} {report.steal_share:.0%} of the CPU time this machine wanted went to other "
-            "guests of its hypervisor: a loss of capacity no CPU figure shows",
+            f"  {'host CPU steal':<24} {report.steal_share:.0%} of the CPU time wanted here went to other guests "
+            "of the hypervisor",
             file=out,
         )
     r = report.recorder

@@ -48,4 +48,4 @@ def test_the_summary_says_the_hosts_cpu_steal_when_there_is_some(share, said):
     print_report(RunReport(run_id="r", outcome="converged", steal_share=share, wall_s=1.0), out)
     assert ("host CPU steal" in out.getvalue()) is said
     if said:
-        assert f"{share:.0%} of the CPU time this machine wanted went to other guests" in out.getvalue()
+        assert f"{share:.0%} of the CPU time wanted here went to other guests of the hypervisor" in out.getvalue()
