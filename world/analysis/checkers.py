@@ -439,14 +439,16 @@ def check_bound(run: RunLog) -> Verdict:
         return Verdict("bound-17", prop, UNKNOWN, "no parameter error for every live robot")
     worst = float(errors.max())
     e = run.scenario.estimator
-    largest = math.inf if run.basis is None else largest_param_error(run.basis.a_optimal, a_min=e.a_min, a_max=e.a_max)
-    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst, "largest_possible": largest, "vacuous": bound >= largest}
+    largest = None if run.basis is None else largest_param_error(run.basis.a_optimal, a_min=e.a_min, a_max=e.a_max)
+    vacuous = None if largest is None else bound >= largest
+    stats = {"bound": bound, "max_abs_a_minus_a_opt": worst, "largest_possible": largest, "vacuous": vacuous}
     if worst <= bound:
-        note = (
-            f" (vacuous: the bound is above {largest:.3f}, the largest error any a_hat in the box can have)"
-            if bound >= largest
-            else ""
-        )
+        if largest is None:
+            note = " (whether it is vacuous is unknown: the log has no basis.json)"
+        elif vacuous:
+            note = f" (vacuous: the bound is above {largest:.3f}, the largest error any a_hat in the box can have)"
+        else:
+            note = ""
         return Verdict("bound-17", prop, TRUE, f"max |a_i - a| = {worst:.3f} <= {bound:.3f}{note}", stats=stats)
     return Verdict(
         "bound-17",

@@ -72,9 +72,12 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _region(run: RunLog):
-    if run.basis is None:
-        raise Skip("no basis.json attachment (region and grid)")
-    return make_region(np.asarray(run.basis.region))
+    """Q from basis.json, else from the scenario (a log whose recorder had no run context has only that)."""
+    if run.basis is not None:
+        return make_region(np.asarray(run.basis.region))
+    if run.scenario is not None:
+        return make_region(np.asarray(run.scenario.region.vertices, dtype=float))
+    raise Skip("no basis.json attachment and no scenario (the region)")
 
 
 def _robot_for_fig3(run: RunLog, robot: int | None) -> int:

@@ -103,13 +103,23 @@ def cmd_check(args: argparse.Namespace) -> int:
         return ExitStatus.USAGE
     run = read_run(args.log, strict=args.strict)
     verdicts = run_checks(run, only=only)
+    missing = run.missing()
     if args.json:
         write_out(
-            dumps({"log": str(args.log), "damage": run.damage.describe(), "verdicts": [v.as_dict() for v in verdicts]})
+            dumps(
+                {
+                    "log": str(args.log),
+                    "damage": run.damage.describe(),
+                    "missing": missing,
+                    "verdicts": [v.as_dict() for v in verdicts],
+                }
+            )
             + "\n"
         )
     else:
         lines = [f"{args.log}: {run.damage.describe()}"]
+        if missing:
+            lines.append("  missing: " + "; ".join(missing))
         width = max(len(v.name) for v in verdicts)
         for v in verdicts:
             lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")

@@ -37,7 +37,7 @@ from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
-from world.nodes.steal import read_cpu_times, steal_share
+from world.nodes.steal import read_cpu_times, steal_share, steal_while_busy
 from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
 from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
@@ -101,7 +101,7 @@ class RunReport:
     prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP, k-means and calibration, on first use)
     startup_s: float | None = None  # from the launch to the clock's start (prepare_s included)
     speedup: float | None = None  # the run's speed-up (the chosen one, for "auto")
-    steal_share: float | None = None  # the CPU time the hypervisor gave to other guests, processes' start to end
+    steal_share: float | None = None  # CPU time the hypervisor gave to other guests, monitor's start to run's end
     children: dict[str, int | None] = field(default_factory=dict)  # name -> exit status
     usage: dict[str, Usage] = field(default_factory=dict)  # name -> its last sample
 
@@ -163,7 +163,7 @@ class Launcher:
             cache = calibration_cache(scenario_to_toml(costless, with_docs=False), cache_dir(resolved.truth.cache_dir))
             costs, cached = measure_costs(path, cache=cache)
             probe_ms = host_probe_ms() if cached else None
-            steal = steal_share(cpu_before, read_cpu_times())
+            steal = steal_while_busy(cpu_before, lambda: host_probe_ms(rounds=1), read=read_cpu_times)
             speedup, why = choose_speedup(costs, probe_ms, steal=steal)
             self.progress(f"network.speedup auto: {speedup:g} ({why}; {'cached' if cached else 'measured'})")
             self.scenario = replace_in(self.scenario, **{"network.speedup": speedup})

@@ -37,7 +37,7 @@ IDLE_CORES_PER_ROBOT = 0.003
 MESSAGE_MS = 0.05
 """CPU per message of the run beyond the robots and the world: the router's forwarding and the recorder's
 decoding and writing (10 robots: router and recorder about 1 CPU s each per 4000 messages)."""
-CALIBRATION_VERSION = 3
+CALIBRATION_VERSION = 4  # 4: the costs in thread CPU time, not wall time
 """Part of the cache key: a change to what the calibration measures is measured again."""
 UTILISATION = 0.65
 """The share of the cores a run may plan to use; the rest absorbs bursts (every robot steps at once).

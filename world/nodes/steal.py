@@ -5,6 +5,7 @@ and ``network.speedup = "auto"`` plans with the cores that are left."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +13,8 @@ PROC_STAT = Path("/proc/stat")
 MIN_JIFFIES = 20
 """Below this much busy and stolen time (in the kernel's 1/100 s ticks) between two readings the share is
 not said: it would be a count of a few ticks."""
+SAMPLE_JIFFIES = 100
+"""How much busy and stolen time ``steal_while_busy`` works for (1 s of one core) before it says a share."""
 
 
 @dataclass(frozen=True)
@@ -58,3 +61,22 @@ def steal_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None
     if busy < 0 or steal < 0 or busy + steal < MIN_JIFFIES:
         return None
     return steal / (busy + steal)
+
+
+def steal_while_busy(
+    before: CpuTimes | None,
+    work: Callable[[], object],
+    *,
+    jiffies: int = SAMPLE_JIFFIES,
+    max_rounds: int = 60,
+    read: Callable[[], CpuTimes | None] = read_cpu_times,
+) -> float | None:
+    """The stolen share since ``before``, calling ``work`` (a short CPU-bound task) until the window holds
+    ``jiffies`` of busy and stolen time, or ``max_rounds`` times: a share of a few ticks would be noise."""
+    after = read()
+    for _ in range(max_rounds):
+        if before is None or after is None or (after.busy - before.busy) + (after.steal - before.steal) >= jiffies:
+            break
+        work()
+        after = read()
+    return steal_share(before, after)

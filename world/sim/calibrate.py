@@ -37,12 +37,14 @@ def host_probe_ms(rounds: int = PROBE_ROUNDS) -> float:
 
 
 def _timed(scenario, truth) -> tuple[float, float]:
-    """(median control step, the rest of a tick) in ms, over a short lockstep run."""
+    """(median control step, the rest of a tick) in CPU ms, over a short lockstep run. CPU time, as the
+    robots report theirs: wall time would count what a hypervisor steals meanwhile, and that steal is
+    planned for apart (``world.nodes.steal``). This process has one BLAS thread, so it is all one thread's."""
     short = replace_in(scenario, **{"run.duration": CALIBRATION_TICKS * scenario.run.dt})
     steps: list[float] = []
-    started = time.perf_counter()  # the clock of the step times
-    result = run_lockstep(short, truth, step_times=steps)
-    total = time.perf_counter() - started
+    started = time.thread_time()
+    result = run_lockstep(short, truth, step_times=steps, step_clock=time.thread_time)
+    total = time.thread_time() - started
     ticks = max(1, len(result.trajectory))
     step = float(np.median(steps)) if steps else 0.0
     return step * 1e3, max(0.0, (total - float(np.sum(steps))) / ticks * 1e3)

@@ -119,6 +119,7 @@ class Lockstep:
         sink: LogSink | None = None,
         on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
         step_times: list[float] | None = None,
+        step_clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.scenario = s = resolve_scenario(scenario, truth)
         self.n = n = s.robots.count
@@ -139,6 +140,7 @@ class Lockstep:
         self.stamps = _Stamps(sink)
         self.on_tick = on_tick
         self.step_times = step_times
+        self.step_clock = step_clock
         self._queue: list[Event] = []
         self._order = itertools.count()
         self._timer_version = [0] * n
@@ -216,10 +218,10 @@ class Lockstep:
             if not self.running[i]:
                 continue
             self.stamps.world(f"/world/obs/{i}", obs, t)
-            started = time.perf_counter()
+            started = self.step_clock()
             self.states[i], out = core.on_observation(self.params[i], self.states[i], obs, self.clocks[i].local(t))
             if self.step_times is not None:
-                self.step_times.append(time.perf_counter() - started)
+                self.step_times.append(self.step_clock() - started)
             for msg in out:
                 self.send(t, msg)
         self.end_time = t
@@ -358,10 +360,11 @@ class Lockstep:
 
 def run_lockstep(scenario: Scenario, truth: Truth, **options) -> RunResult:
     """Run a scenario to its time limit or to convergence, with its clocks and faults; ``options`` are
-    :class:`Lockstep`'s (clocks, sample_interval, sink, on_tick, step_times).
+    :class:`Lockstep`'s (clocks, sample_interval, sink, on_tick, step_times, step_clock).
 
     ``sink`` receives every message as a log record; ``on_tick`` sees the world after each tick;
-    ``step_times``, if given, receives the duration in seconds of every robot control step.
+    ``step_times``, if given, receives the duration in seconds of every robot control step, by
+    ``step_clock`` (wall time by default; ``time.thread_time`` for CPU time, with one BLAS thread).
     """
     return Lockstep(scenario, truth, **options).run()
 

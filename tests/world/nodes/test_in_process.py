@@ -9,6 +9,7 @@ outcome."""
 from __future__ import annotations
 
 import asyncio
+import json
 
 import pytest
 from conftest import rac_in_process, small_scenario
@@ -120,12 +121,22 @@ def test_losing_every_robot_in_process_ends_the_run_with_that_outcome(tmp_path):
 
 def test_a_log_recorded_without_the_run_context_still_carries_its_scenario(tmp_path):
     """A recorder whose context query timed out keeps the scenario it was served: the log reads back and
-    the tools work on it, without the true field's attachments."""
-    _, path, _, (scenario, _) = in_process(tmp_path, stop_robots_at=2.0, with_context=False)
+    every log tool works on it and says what it lacks."""
+    _, path, _, (scenario, _) = in_process(tmp_path, with_context=False)
     run = read_run(path)
     assert run.scenario is not None and run.scenario.robots.count == scenario.robots.count
     assert run.basis is None and run.grids == {}
+    missing = "missing: attachment phi.npy; attachment phi_optimal.npy; attachment basis.json"
     inspect = rac_in_process("inspect", str(path))
-    assert inspect.returncode == 0, inspect.stderr
-    assert "every robot is gone" in inspect.stdout
-    assert "missing: attachment phi.npy; attachment phi_optimal.npy; attachment basis.json" in inspect.stdout
+    assert inspect.returncode == 0 and missing in inspect.stdout, inspect.stderr
+    check = rac_in_process("check", str(path))
+    assert missing in check.stdout, check.stdout
+    assert "whether it is vacuous is unknown: the log has no basis.json" in check.stdout, check.stdout
+    verdicts = json.loads(rac_in_process("check", str(path), "--json").stdout)["verdicts"]
+    bound = next(v for v in verdicts if v["name"] == "bound-17")
+    assert bound["status"] == "true" and bound["stats"]["vacuous"] is None
+    plot = rac_in_process("plot", str(path), "--out", str(tmp_path / "plots"))
+    assert plot.returncode == 0, plot.stderr
+    drawn = {p.name for p in (tmp_path / "plots").glob("*.png")}
+    assert "fig4_trajectories.png" in drawn, drawn  # Q from the scenario
+    assert "fig3_weighting_functions.png" not in drawn, drawn  # no phi grids, no basis for phi_hat

@@ -7,8 +7,12 @@ import io
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 
-from world.nodes.launcher import RunReport, preparation_note, print_report
+from world.nodes import launcher
+from world.nodes.launcher import Launcher, RunReport, preparation_note, print_report
+from world.nodes.speedup import Costs, choose_speedup
+from world.nodes.steal import CpuTimes
 from world.sim.truth import KMeans
 
 
@@ -49,3 +53,19 @@ def test_the_summary_says_the_hosts_cpu_steal_when_there_is_some(share, said):
     assert ("host CPU steal" in out.getvalue()) is said
     if said:
         assert f"{share:.0%} of the CPU time wanted here went to other guests of the hypervisor" in out.getvalue()
+
+
+def test_auto_plans_with_the_steal_seen_while_preparing(tmp_path, monkeypatch):
+    """The launcher hands the steal of its preparation to the choice, and says it in the auto line."""
+    costs = Costs(robots=100, cores=2, dt=0.05, step_ms=1.0, world_ms=30.0, probe_ms=10.0)
+    monkeypatch.setattr(launcher, "measure_costs", lambda path, cache: (costs, True))
+    monkeypatch.setattr(launcher, "host_probe_ms", lambda rounds=7: 10.0)
+    readings = iter([CpuTimes(busy=1000, steal=0), CpuTimes(busy=1700, steal=300)])
+    monkeypatch.setattr(launcher, "read_cpu_times", lambda: next(readings))
+    lines: list[str] = []
+    run = Launcher(small_scenario("network.speedup='auto'"), logs_dir=tmp_path, run_id="steal", progress=lines.append)
+    run.prepare()
+    speedup, why = choose_speedup(costs, 10.0, steal=0.3)
+    assert speedup < choose_speedup(costs, 10.0)[0] and run.report.speedup == speedup
+    assert f"network.speedup auto: {speedup:g} ({why}; cached)" in lines
+    assert "stealing 30% of the CPU, so 1.40 cores" in why

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import pytest
 
-from world.nodes.steal import MIN_JIFFIES, PROC_STAT, CpuTimes, parse_proc_stat, read_cpu_times, steal_share
+from world.nodes.steal import (
+    MIN_JIFFIES,
+    PROC_STAT,
+    CpuTimes,
+    parse_proc_stat,
+    read_cpu_times,
+    steal_share,
+    steal_while_busy,
+)
 
 LINE = "cpu  205771 41924 26222 189301 772 10 2184 13846 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\n"
 
@@ -63,3 +71,32 @@ def test_this_machine_counts_forwards():
     sum(i * i for i in range(3_000_000))  # some busy time
     second = read_cpu_times()
     assert second is not None and second.busy >= first.busy and second.steal >= first.steal
+    share = steal_share(first, second)
+    assert share is None or 0.0 <= share <= 1.0
+    share = steal_while_busy(first, lambda: sum(i * i for i in range(300_000)), jiffies=MIN_JIFFIES)
+    assert share is not None and 0.0 <= share <= 1.0  # it worked until there was enough to say
+
+
+class Counters:
+    """A fake /proc/stat: every call to ``work`` adds 10 busy and 5 stolen jiffies."""
+
+    def __init__(self) -> None:
+        self.now, self.calls = CpuTimes(busy=0, steal=0), 0
+
+    def work(self) -> None:
+        self.calls += 1
+        self.now = CpuTimes(busy=self.now.busy + 10, steal=self.now.steal + 5)
+
+    def read(self) -> CpuTimes:
+        return self.now
+
+
+def test_steal_while_busy_works_until_the_window_is_long_enough_to_say():
+    c = Counters()
+    assert steal_while_busy(CpuTimes(0, 0), c.work, jiffies=100, read=c.read) == pytest.approx(1 / 3)
+    assert c.calls == 7  # 7 x 15 jiffies: the first reading of 100 or more
+    c = Counters()
+    assert steal_while_busy(CpuTimes(0, 0), c.work, jiffies=100, max_rounds=1, read=c.read) is None  # 15 < 20
+    assert c.calls == 1
+    c = Counters()
+    assert steal_while_busy(None, c.work, read=c.read) is None and c.calls == 0  # no /proc/stat: no work
