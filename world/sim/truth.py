@@ -16,14 +16,17 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from agents.basis import GaussianBasis
 from agents.geometry import Geometry, Region, make_geometry, make_region
+from protocol.errors import WireError
 from protocol.records import BasisInfo, GridF64, RunContext
 from protocol.scenario import Scenario
+from protocol.wire import decode
 from world.sim.basis_fit import resolve_basis
 from world.sim.fields import Field, build_field
 
@@ -215,7 +218,7 @@ def weighted_kmeans(
     rng = np.random.default_rng(seed)
     best_cost, best, done = math.inf, points[:k].copy(), 0
     if resume is not None:
-        rng.bit_generator.state = json.loads(resume.rng_state)
+        rng.bit_generator.state = generator_state(resume.rng_state)
         best_cost, best, done = resume.cost, resume.centres.copy(), resume.restarts
     p = weights / weights.sum()
     weighted = (weights * points[:, 0], weights * points[:, 1])
@@ -390,6 +393,11 @@ def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -
     return result
 
 
+def generator_state(text: str) -> dict[str, Any]:
+    """A generator state kept as JSON in the cache, strictly decoded (WireError for anything not an object)."""
+    return decode(dict[str, Any], text.encode())
+
+
 def _load_kmeans(path: Path, points: np.ndarray, weights: np.ndarray, k: int, restarts: int) -> KMeans | None:
     """A cached k-means result; None when missing or damaged (it is then computed again): its cost must be
     its centres' cost here, and a cut one's generator state must be one to go on from. An entry without
@@ -402,8 +410,8 @@ def _load_kmeans(path: Path, points: np.ndarray, weights: np.ndarray, k: int, re
         done = int(cached["restarts"]) if "restarts" in cached else restarts
         state = str(cached["rng_state"]) if "rng_state" in cached else ""
         if done < restarts:
-            np.random.default_rng().bit_generator.state = json.loads(state)  # resumable, or damaged
-    except (KeyError, TypeError, ValueError, OverflowError):
+            np.random.default_rng().bit_generator.state = generator_state(state)  # resumable, or damaged
+    except (KeyError, TypeError, ValueError, OverflowError, WireError):
         return None
     if centres.shape != (k, 2) or not np.isfinite(centres).all() or done < 1 or not math.isfinite(cost):
         return None

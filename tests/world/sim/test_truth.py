@@ -160,6 +160,8 @@ def test_a_budget_cut_result_is_cached_as_such_and_a_run_without_budget_finishes
     "damage",
     [
         {"rng_state": np.array("not json")},
+        {"rng_state": np.array("[" * 100_000)},  # nested past the interpreter's recursion limit
+        {"rng_state": np.array("5")},  # JSON, but not a state
         {"rng_state": np.array('{"bit_generator": "PCG64"}')},
         {"rng_state": np.array('{"bit_generator": "PCG64", "state": {"state": -1, "inc": 1}}')},
         {"restarts": np.array(0)},
