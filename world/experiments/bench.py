@@ -6,7 +6,6 @@ same run: a 225 x 225 Cholesky factorisation, the single most expensive operatio
 
 from __future__ import annotations
 
-import json
 import os
 import resource
 import statistics
@@ -20,7 +19,9 @@ from typing import Any
 import numpy as np
 
 from protocol.config import replace_in
+from protocol.errors import RuntimeFailure, WireError
 from protocol.scenario import Scenario
+from protocol.wire import decode
 from world.sim.lockstep import run_lockstep
 from world.sim.truth import compute_truth
 
@@ -233,7 +234,10 @@ def measure(args: list[str]) -> dict[str, Any]:
         )
         err.seek(0)
         tail = err.read()[-400:].decode("utf-8", errors="replace").strip()
-    row = json.loads(done.stdout)
+    try:
+        row = decode(dict[str, Any], done.stdout)
+    except WireError as exc:
+        raise RuntimeFailure(f"measuring {' '.join(args)}: its usage could not be read ({exc})") from None
     if tail and row["exit"] not in (0, 1, 2):
         row["stderr_tail"] = tail
     return row

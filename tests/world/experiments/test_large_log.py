@@ -12,9 +12,10 @@ import pytest
 from conftest import rac_in_process, small_scenario
 
 from protocol.config import replace_in
-from protocol.errors import ConfigError
+from protocol.errors import ConfigError, RuntimeFailure
 from world.analysis.checkers import run_checks
 from world.analysis.runlog import read_run
+from world.experiments import bench
 from world.experiments.bench import bench_log_tools, measure
 from world.experiments.large_log import check_continuable, write_large_log
 
@@ -101,6 +102,13 @@ def test_a_child_reports_its_own_peak_memory_not_its_parents():
     assert 150 < big["peak_rss_mb"] < 250
     assert small["peak_rss_mb"] < 40
     assert measure([sys.executable, "-c", "raise SystemExit(3)"])["exit"] == 3
+
+
+@pytest.mark.parametrize("printed", ["5", "[" * 100_000, "not json"])
+def test_a_measurement_that_prints_no_usage_is_a_clear_failure(monkeypatch, printed):
+    monkeypatch.setattr(bench, "_MEASURE", f"import sys; sys.stdout.write({printed!r})")
+    with pytest.raises(RuntimeFailure, match="its usage could not be read"):
+        measure([sys.executable, "-c", "pass"])
 
 
 @pytest.mark.processes
