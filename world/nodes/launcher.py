@@ -37,7 +37,7 @@ from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
-from world.nodes.steal import read_cpu_times, steal_share, steal_while_busy
+from world.nodes.steal import WORTH_SAYING, read_cpu_times, steal_share, steal_while_busy
 from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
 from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
@@ -46,7 +46,6 @@ log = logging.getLogger(__name__)
 
 ROBOT_NICENESS = 5  # robot processes yield the CPU to the world, router and recorder (the run's clock and log)
 ROUTER_DEAD_TEARDOWN_S = 2.0  # after a router's death nothing can be told: SIGTERM at once, then SIGKILL
-STEAL_WORTH_SAYING = 0.01  # the run summary says the host's CPU steal from this share on
 
 
 def new_run_id() -> str:
@@ -414,7 +413,7 @@ def print_report(report: RunReport, out=None) -> None:
         cpu = sum(u.cpu_s for u in robots) / len(robots)
         peak = max(u.peak_rss_mb for u in robots)
         print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
-    if report.steal_share is not None and report.steal_share >= STEAL_WORTH_SAYING:
+    if report.steal_share is not None and report.steal_share >= WORTH_SAYING:
         print(
             f"  {'host CPU steal':<24} {report.steal_share:.0%} of the CPU time wanted here went to other guests "
             "of the hypervisor",

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from protocol.errors import WireError
 from protocol.wire import decode
+from world.nodes.steal import WORTH_SAYING
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +46,6 @@ Measured (rac bench processes, 2 cores): at 80% the world missed 4-6% of its tic
 at 67%, 0.9% at 100."""
 STEAL_MAX = 0.8
 """The stolen share of the CPU auto believes at most; beyond it the measurement is a moment's."""
-STEAL_WORTH_PLANNING = 0.01
-"""Below this share the stolen CPU is not named in the reason (it still counts)."""
 SLOWDOWN_RANGE = (0.5, 3.0)
 """The host's speed against its calibration's, as far as it is believed: beyond this the probe is noise."""
 
@@ -96,7 +95,7 @@ def choose_speedup(costs: Costs, probe_ms: float | None = None, *, steal: float 
     )
     if slow != 1.0:
         why += f", x {slow:.2f} for this host's speed now against its calibration's = {per_tick_ms:.0f} ms"
-    if stolen >= STEAL_WORTH_PLANNING:
+    if stolen >= WORTH_SAYING:
         why += f"; the hypervisor is stealing {stolen:.0%} of the CPU, so {costs.cores * (1.0 - stolen):.2f} cores"
     if raw > 1.0:
         why += " (real time is the most auto picks)"

@@ -13,6 +13,8 @@ PROC_STAT = Path("/proc/stat")
 MIN_JIFFIES = 20
 """Below this much busy and stolen time (in the kernel's 1/100 s ticks) between two readings the share is
 not said: it would be a count of a few ticks."""
+WORTH_SAYING = 0.01
+"""Below this share the steal goes unnamed: in the run summary and in auto's reason (it still counts)."""
 SAMPLE_JIFFIES = 100
 """How much busy and stolen time ``steal_while_busy`` works for (1 s of one core) before it says a share."""
 
