@@ -9,7 +9,10 @@ the scenario act at this receiver through the shared fault layer, at each messag
 The process wakes for its observation (once a tick), its TDMA deadlines and control messages only.
 Neighbours' states and floods wait in buffers and are taken in, in arrival order, just before the core
 needs them: before each control step and each broadcast. The core keeps only the latest of each, so
-this is what handling them one by one would give, for a fraction of the wake-ups.
+this is what handling them one by one would give, for a fraction of the wake-ups. A control step takes in
+only what arrived before its observation (by the router's timestamps), so a process that falls behind its
+inbox does not act on news from after the instant it is stepping: a flood that came later would let it
+plan a tour while the last robot to stop is, at that observation, still moving.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import logging
 import resource
 import time
 from array import array
+from bisect import bisect_right
 from collections import Counter
 from collections.abc import Callable
 from operator import itemgetter
@@ -92,6 +96,7 @@ class RobotAgent:
         self._step_cpu = array("d")  # thread CPU seconds of each control step
         self._received = 0
         self._sent = 0
+        self._later: list[tuple[int, int, str, Envelope]] = []  # arrived after the observation last stepped
         i = params.robot
         self._start_key, self._stop_key = keys.control("start"), keys.control("stop")
         self._observation_key = keys.observation(i)
@@ -152,11 +157,14 @@ class RobotAgent:
 
     async def _inbox_loop(self, inbox: AsyncInbox) -> None:
         while True:
-            for item in await inbox.get_batch():
-                if item is _STOP:
-                    raise _Stopped()
-                assert isinstance(item, Envelope)
-                self._handle(item)
+            self._handle_all(await inbox.get_batch())
+
+    def _handle_all(self, items: list[object]) -> None:
+        for item in items:
+            if item is _STOP:
+                raise _Stopped()
+            assert isinstance(item, Envelope)
+            self._handle(item)
 
     async def _timer_loop(self) -> None:
         await self._started.wait()
@@ -165,6 +173,8 @@ class RobotAgent:
             local = self.local_now()
             deadline = core.next_deadline(self.params, self.state, local)
             await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
+            if self._inbox is not None:  # an observation that came before the broadcast is stepped first
+                self._handle_all(self._inbox.take_ready())
             self._take_in_neighbours()
             self.state, out = core.on_timer(self.params, self.state, self.local_now())
             self._publish(out)
@@ -200,7 +210,7 @@ class RobotAgent:
             if obs.robot != i:
                 self._reject(env.key, f"observation for robot {obs.robot}")
                 return
-            self._take_in_neighbours()
+            self._take_in_neighbours(until_ns=env.arrived_ns)
             # the control step happens at the observation's instant, by this robot's clock
             began = time.thread_time()
             self.state, out = core.on_observation(self.params, self.state, obs, self.clock_model.local(obs.stamp))
@@ -230,27 +240,31 @@ class RobotAgent:
             return []
         if self.faults is not None and self.faults.applies_to(kind):
             assert self.clock is not None
-            t = min(self.clock.true_at_unix(env.received_ns), self.clock.true_now())
+            t = min(self.clock.true_at_unix(env.arrived_ns), self.clock.true_now())
             return list(self.faults.receive(kind, msg, t))  # held copies wait for _take_in_neighbours
         return [msg]
 
-    def _take_in_neighbours(self) -> None:
-        """Every buffered neighbour message, in arrival order, then whatever the fault layer has due.
+    def _take_in_neighbours(self, until_ns: int | None = None) -> None:
+        """Every buffered neighbour message that arrived by ``until_ns`` (all of them if None), in arrival
+        order, then whatever the fault layer has due by then. Later arrivals wait for the next take-in.
 
         A buffer holds one sender's messages of one kind (its subscription is that exact key), so they
         skip the inbox's dispatch by key."""
-        waiting = [
-            (env.received_ns, j, kind, env)
+        drained = [
+            (env.arrived_ns, j, kind, env)
             for j, buffers in self.subscriptions.items()
             for kind, buffer in zip(NEIGHBOUR_KINDS, buffers)
             for env in buffer.drain()
         ]
-        waiting.sort(key=itemgetter(0))  # by arrival
-        self._received += len(waiting)
+        self._received += len(drained)
+        waiting = sorted(self._later + drained, key=itemgetter(0))  # by arrival
+        cut = len(waiting) if until_ns is None else bisect_right(waiting, until_ns, key=itemgetter(0))
+        waiting, self._later = waiting[:cut], waiting[cut:]
         ready = [msg for _, j, kind, env in waiting for msg in self._from_neighbour(j, kind, env)]
         if self.faults is not None:
             assert self.clock is not None
-            ready.extend(self.faults.release(self.clock.true_now()))
+            now = self.clock.true_now()
+            ready.extend(self.faults.release(now if until_ns is None else min(now, self.clock.true_at_unix(until_ns))))
         self._hand_over(ready)
 
     def _hand_over(self, msgs: list[RobotStateMsg | FloodMsg]) -> None:

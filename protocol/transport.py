@@ -42,7 +42,15 @@ class Envelope:
     payload: bytes
     seq: int | None  # the sender's sequence number on this key, None if it sent no valid header
     stamp_ns: int | None  # the sender's clock, Unix ns
-    received_ns: int  # the receiver's wall clock, Unix ns
+    received_ns: int  # when it arrived: the receiver's wall clock, Unix ns (buffered: see subscribe_buffered)
+    routed_ns: int | None = None  # the router's timestamp of it (Unix ns), where the transport knows one
+
+    @property
+    def arrived_ns(self) -> int:
+        """The one order of arrival across a process's subscriptions: the router's timestamp where there is
+        one (it stamps every message it forwards, so messages from different senders compare), else the
+        receipt. A process that falls behind its inbox still knows which message came first."""
+        return self.routed_ns if self.routed_ns is not None else self.received_ns
 
 
 Deliver = Callable[[Envelope], None]
@@ -166,12 +174,17 @@ class AsyncInbox:
     async def get_batch(self) -> list[object]:
         """Every item waiting now (at least one), oldest first."""
         while True:
-            with self._lock:
-                if self._items:
-                    items = list(self._items)
-                    self._items.clear()
-                    return items
+            items = self.take_ready()
+            if items:
+                return items
             await self._arrival()
+
+    def take_ready(self) -> list[object]:
+        """Every item waiting now (possibly none), oldest first. Never blocks."""
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
 
 
 def wall_ns() -> int:

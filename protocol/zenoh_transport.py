@@ -231,25 +231,30 @@ LINGER_S = 0.2
 lease grows with the team: 0.2 s to 25 robots, 0.8 s at 100). At 100 robots stopping at once on 2 cores,
 0.2 s lost 11 of the 100 robots' last event."""
 ARRIVAL_WINDOW_NS = 2_000_000_000
-"""How far before a drain a buffered message's arrival stamp may lie; a stamp outside [drain - this,
-drain] (a forged or foreign-clock timestamp) is clamped into it."""
+"""How far before its receipt (for a buffered message, the drain) a message's router stamp may lie; a stamp
+outside [receipt - this, receipt] (a forged or foreign-clock timestamp) is clamped into it."""
 
 
-def _envelope(sample: zenoh.Sample, received_ns: int) -> Envelope:
+def _envelope(sample: zenoh.Sample, received_ns: int, routed_ns: int | None) -> Envelope:
     attachment = sample.attachment
     seq, stamp = unpack_header(attachment.to_bytes() if attachment is not None else None)
     return Envelope(
-        key=str(sample.key_expr), payload=sample.payload.to_bytes(), seq=seq, stamp_ns=stamp, received_ns=received_ns
+        key=str(sample.key_expr),
+        payload=sample.payload.to_bytes(),
+        seq=seq,
+        stamp_ns=stamp,
+        received_ns=received_ns,
+        routed_ns=routed_ns,
     )
 
 
-def arrival_ns(sample: zenoh.Sample, drained_ns: int) -> int:
-    """When a buffered sample arrived: the router's timestamp of it (Unix ns), clamped to the window
-    before the drain; the drain's time if it carries none."""
+def routed_ns(sample: zenoh.Sample, received_ns: int) -> int | None:
+    """The router's timestamp of a sample (Unix ns), clamped to the window before its receipt; None if it
+    carries none."""
     ts = sample.timestamp
     if ts is None:
-        return drained_ns
-    return min(drained_ns, max(drained_ns - ARRIVAL_WINDOW_NS, ts.get_time_as_ntp64().as_nanos()))
+        return None
+    return min(received_ns, max(received_ns - ARRIVAL_WINDOW_NS, ts.get_time_as_ntp64().as_nanos()))
 
 
 class _ZenohBuffer(Buffer):
@@ -265,7 +270,8 @@ class _ZenohBuffer(Buffer):
         put = zenoh.SampleKind.PUT
         while (sample := sub.try_recv()) is not None:
             if sample.kind == put:
-                out.append(_envelope(sample, arrival_ns(sample, now)))
+                routed = routed_ns(sample, now)
+                out.append(_envelope(sample, now if routed is None else routed, routed))
         return out
 
     def close(self) -> None:
@@ -312,7 +318,8 @@ class ZenohTransport(Transport):
     def subscribe(self, key_expr: str, deliver: Deliver) -> Handle:
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
-                deliver(_envelope(sample, wall_ns()))
+                now = wall_ns()
+                deliver(_envelope(sample, now, routed_ns(sample, now)))
 
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
         return _ZenohHandle(sub)
@@ -350,7 +357,7 @@ class ZenohTransport(Transport):
     def fetch(self, key: str, deliver: Deliver, *, timeout: float = 1.0) -> None:
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
-                deliver(_envelope(reply.ok, wall_ns()))
+                deliver(_envelope(reply.ok, wall_ns(), None))  # an answer, not a forwarded publication
 
         self.session.get(key, zenoh.handlers.Callback(on_reply, indirect=False), timeout=timeout)
 

@@ -16,7 +16,16 @@ from agents.runtime import RobotAgent
 from protocol.config import load_scenario
 from protocol.faults import FaultModel
 from protocol.keys import Keys
-from protocol.records import FloodMsg, Observation, RejectedEvent, RobotEvent, RobotStateMsg, StartMsg, StopMsg
+from protocol.records import (
+    FloodMsg,
+    Observation,
+    RejectedEvent,
+    RobotEvent,
+    RobotStateMsg,
+    StartMsg,
+    StopMsg,
+    TourEvent,
+)
 from protocol.transport import Envelope, MemoryHub, MemoryTransport
 from protocol.wire import Limits, decode, encode
 
@@ -176,6 +185,28 @@ async def test_it_broadcasts_its_tuple_in_its_own_slot_by_its_clock():
         phase = (f.stamp % period) / period
         assert 2 / 3 <= phase < 1.0
     assert [f.seq for f in floods][:2] == [0, 1]
+    world.publish(KEYS.control("stop"), StopMsg(reason="test"))
+    await asyncio.wait_for(task, 5)
+
+
+async def test_a_step_takes_in_only_what_arrived_before_its_observation():
+    """A process behind its inbox steps observation k with what came before it: a flood that came after
+    waits for the next step. Taken in early, it let a robot plan its tour at a tick when the last robot to
+    stop was still moving."""
+    hub = MemoryHub()
+    agent = agent_on(hub)
+    world, task = await started(hub, agent)
+    target = tuple(agent.params.tour_centres.mean(axis=0))  # its partition target while it knows no neighbour
+    commands = lambda: len(world.on(KEYS.robot(0, "cmd")))  # noqa: E731
+    world.publish(KEYS.observation(0), observation(0, position=target))
+    await until(lambda: commands() == 1)  # it stops, in explore, and listens to robot 1
+    world.publish(KEYS.observation(0), observation(1, position=target))
+    world.publish(KEYS.robot(1, "flood"), FloodMsg(robot=1, seq=0, stamp=0.05, modes=(0, 1, 1)))
+    await until(lambda: commands() == 2)  # both were waiting when it stepped observation 1
+    world.publish(KEYS.observation(0), observation(2, position=target))
+    await until(lambda: commands() == 3)
+    events = [decode(RobotEvent, e.payload, agent.limits) for e in world.on(KEYS.robot(0, "event"))]
+    assert [e.tick for e in events if isinstance(e, TourEvent)] == [2]
     world.publish(KEYS.control("stop"), StopMsg(reason="test"))
     await asyncio.wait_for(task, 5)
 

@@ -90,6 +90,34 @@ def test_publish_subscribe_with_wildcards_and_headers(pair):
     handle.close()
 
 
+def test_arrival_order_holds_across_delivered_and_buffered_messages(pair):
+    """A buffered message drained late still sorts before one that was delivered after it (on Zenoh both
+    carry the router's timestamp), so a process that falls behind its inbox knows what came first."""
+    a, b = pair
+    got = Collector()
+    handle = b.subscribe("rac/r1/obs", got)
+    buffer = b.subscribe_buffered("rac/r1/flood")
+    settle(a, b, "rac/r1")
+    for k in range(200):  # until the buffered subscription is known too
+        a.publish("rac/r1/flood", b"probe", seq=k, stamp_ns=1)
+        time.sleep(0.01)
+        if buffer.drain():
+            break
+    a.publish("rac/r1/obs", b"1", seq=0, stamp_ns=1)
+    a.publish("rac/r1/flood", b"2", seq=0, stamp_ns=1)
+    time.sleep(0.05)
+    a.publish("rac/r1/obs", b"3", seq=1, stamp_ns=1)
+    first, third = got.wait(2)
+    time.sleep(0.05)
+    (second,) = buffer.drain()
+    assert [e.payload for e in (first, second, third)] == [b"1", b"2", b"3"]
+    assert first.arrived_ns <= second.arrived_ns < third.arrived_ns
+    if isinstance(a, ZenohTransport):
+        assert all(e.routed_ns is not None and e.routed_ns <= e.received_ns for e in (first, second, third))
+    handle.close()
+    buffer.close()
+
+
 def test_tokens_are_reported_with_history_and_when_they_go(pair):
     a, b = pair
     token = a.declare_token("rac/r1/alive/robot/0")
