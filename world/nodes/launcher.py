@@ -44,7 +44,7 @@ from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
 
 log = logging.getLogger(__name__)
 
-ROBOT_NICENESS = 5  # robot processes yield the CPU to the world, router and recorder (the run's clock and log)
+ROBOT_NICENESS = 5  # robots run this much nicer than the launcher: they yield to the world, router and recorder
 ROUTER_DEAD_TEARDOWN_S = 2.0  # after a router's death nothing can be told: SIGTERM at once, then SIGKILL
 
 
@@ -184,7 +184,7 @@ class Launcher:
             env=self._env(),
         )
         try:  # the world, the router and the recorder go first when every robot steps at once
-            os.setpriority(os.PRIO_PROCESS, child.pid, ROBOT_NICENESS)
+            os.setpriority(os.PRIO_PROCESS, child.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + ROBOT_NICENESS))
         except OSError as exc:  # it has already exited: the monitor will say so
             log.debug("renice robot %d: %s", i, exc)
 

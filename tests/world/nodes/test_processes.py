@@ -27,6 +27,7 @@ from protocol.config import load_scenario, scenario_from_dict
 from protocol.wire import Limits
 from world.analysis.checkers import run_checks
 from world.analysis.runlog import read_run
+from world.nodes.launcher import ROBOT_NICENESS
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.truth import compute_truth
 
@@ -258,6 +259,7 @@ def test_losing_every_robot_is_an_outcome_with_its_own_status(tmp_path):
             try:
                 watch.wait_for(watch.keys.world("truth"), lambda t: t.t >= 3.0, timeout=120)
                 pids = pids_of(tmp_path / "all.d")
+                nice = {name: os.getpriority(os.PRIO_PROCESS, pid) for name, pid in pids.items()}
                 for i in range(4):
                     os.kill(pids[f"robot{i}"], signal.SIGKILL)
                 final = watch.wait_for(watch.keys.world("status"), lambda s: s.status == "failed", timeout=30)
@@ -267,6 +269,9 @@ def test_losing_every_robot_is_an_outcome_with_its_own_status(tmp_path):
     finally:
         spawned.reap()
     assert code == 1
+    # the robots yield to the world, the router and the recorder, relative to however nice the launch was
+    assert nice["world"] == nice["recorder"] == nice["launcher"]
+    assert all(nice[f"robot{i}"] == min(19, nice["launcher"] + ROBOT_NICENESS) for i in range(4))
     assert final.reason.startswith("every robot is gone at t = ") and final.summary.alive == 0
     out = (tmp_path / "all.launcher.log").read_text()
     assert "every robot is gone at t = " in out and "Traceback" not in out
