@@ -65,25 +65,6 @@ def realtime_group(item: pytest.Item) -> str:
     return "realtime" if marker is None or not marker.args else f"realtime-{marker.args[0]}"
 
 
-UNTIMED_NICENESS = 10
-"""A worker running tests that keep no time runs at this niceness, behind the real-time worker's runs."""
-
-
-@pytest.fixture(autouse=True)
-def _untimed_tests_yield_to_the_timed_run(request: pytest.FixtureRequest) -> None:
-    """Under xdist, the worker of a test outside the real-time group (and every process it starts, robots
-    included: the launcher nices them relative to itself) yields the CPU to the timed run's processes, so
-    that another test's imports and lockstep runs do not make that run miss ticks. Only root may lower a
-    niceness again, which a worker only wants if the real-time group comes after another test."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        return
-    timed = is_realtime(request.node) and realtime_group(request.node) == "realtime"
-    wanted = 0 if timed else UNTIMED_NICENESS
-    if os.getpriority(os.PRIO_PROCESS, 0) != wanted:
-        with contextlib.suppress(PermissionError):
-            os.setpriority(os.PRIO_PROCESS, 0, wanted)
-
-
 def shares_a_module_fixture(item: pytest.Item) -> bool:
     info = getattr(item, "_fixtureinfo", None)
     return info is not None and any(d[-1].scope == "module" for d in info.name2fixturedefs.values() if d)
