@@ -143,6 +143,8 @@ class RobotAgent:
             for subs in self.subscriptions.values():
                 for h in subs:
                     h.close()
+            if self._later:  # arrived after the last step: never judged
+                self.counts["dropped:after the last step"] += len(self._later)
             self._flush_decisions()  # the last batch
             self._report_cost()
             for h in reversed(handles):
@@ -173,7 +175,10 @@ class RobotAgent:
             local = self.local_now()
             deadline = core.next_deadline(self.params, self.state, local)
             await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
-            if self._inbox is not None:  # an observation that came before the broadcast is stepped first
+            # an observation that came before the broadcast is stepped first, with what came before it: the
+            # buffers are drained before the inbox is looked at, so nothing later slips in between
+            self._drain_neighbours()
+            if self._inbox is not None:
                 self._handle_all(self._inbox.take_ready())
             self._take_in_neighbours()
             self.state, out = core.on_timer(self.params, self.state, self.local_now())
@@ -210,7 +215,8 @@ class RobotAgent:
             if obs.robot != i:
                 self._reject(env.key, f"observation for robot {obs.robot}")
                 return
-            self._take_in_neighbours(until_ns=env.arrived_ns)
+            # what came before it, by the router's stamps (unstamped, there is no order to keep: everything)
+            self._take_in_neighbours(until_ns=env.routed_ns)
             # the control step happens at the observation's instant, by this robot's clock
             began = time.thread_time()
             self.state, out = core.on_observation(self.params, self.state, obs, self.clock_model.local(obs.stamp))
@@ -244,9 +250,8 @@ class RobotAgent:
             return list(self.faults.receive(kind, msg, t))  # held copies wait for _take_in_neighbours
         return [msg]
 
-    def _take_in_neighbours(self, until_ns: int | None = None) -> None:
-        """Every buffered neighbour message that arrived by ``until_ns`` (all of them if None), in arrival
-        order, then whatever the fault layer has due by then. Later arrivals wait for the next take-in.
+    def _drain_neighbours(self) -> None:
+        """Every buffered neighbour message, into ``_later`` in arrival order.
 
         A buffer holds one sender's messages of one kind (its subscription is that exact key), so they
         skip the inbox's dispatch by key."""
@@ -256,8 +261,15 @@ class RobotAgent:
             for kind, buffer in zip(NEIGHBOUR_KINDS, buffers)
             for env in buffer.drain()
         ]
-        self._received += len(drained)
-        waiting = sorted(self._later + drained, key=itemgetter(0))  # by arrival
+        if drained:
+            self._received += len(drained)
+            self._later = sorted(self._later + drained, key=itemgetter(0))
+
+    def _take_in_neighbours(self, until_ns: int | None = None) -> None:
+        """Every neighbour message that arrived by ``until_ns`` (all of them if None), in arrival order, then
+        whatever the fault layer has due by then. Later arrivals wait for the next take-in."""
+        self._drain_neighbours()
+        waiting = self._later
         cut = len(waiting) if until_ns is None else bisect_right(waiting, until_ns, key=itemgetter(0))
         waiting, self._later = waiting[:cut], waiting[cut:]
         ready = [msg for _, j, kind, env in waiting for msg in self._from_neighbour(j, kind, env)]

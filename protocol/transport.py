@@ -273,8 +273,9 @@ class MemoryTransport(Transport):
             raise RuntimeError("publish on a closed transport")
         with self.hub.lock:
             targets = [d for expr, d in self.hub.subscriptions if key_matches(expr, key)]
-        for deliver in targets:
-            deliver(Envelope(key=key, payload=payload, seq=seq, stamp_ns=stamp_ns, received_ns=self.clock_ns()))
+        for deliver in targets:  # the medium stamps each message as it passes, as a Zenoh router does
+            now = self.clock_ns()
+            deliver(Envelope(key=key, payload=payload, seq=seq, stamp_ns=stamp_ns, received_ns=now, routed_ns=now))
 
     def _track(self, handle: Handle) -> Handle:
         self._handles.append(handle)

@@ -121,6 +121,9 @@ def router_config_dict(
                 "retry": {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2},
             }
         )
+    # it stamps every publication it forwards: the one order of arrival the robots' steps keep (Zenoh's
+    # default for a router, pinned here)
+    conf["timestamping"] = {"enabled": True}
     _merge_extra(conf, extra, "router config")
     return conf
 

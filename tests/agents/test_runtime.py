@@ -33,11 +33,23 @@ OVERRIDES = ["robots.count=3", "basis.per_side=4", "integration.resolution=20", 
 KEYS = Keys("inproc")
 
 
+def strictly_increasing_ns():
+    """The wall clock in ns, but never the same reading twice: the world's messages have a strict order."""
+    last = 0
+
+    def now() -> int:
+        nonlocal last
+        last = max(last + 1, time.time_ns())
+        return last
+
+    return now
+
+
 class World:
     """The test's side of the hub: publishes like the world, and keeps every envelope per key in order."""
 
     def __init__(self, hub: MemoryHub) -> None:
-        self.transport = MemoryTransport(hub)
+        self.transport = MemoryTransport(hub, clock_ns=strictly_increasing_ns())
         self.seen: dict[str, list[Envelope]] = {}
         self.transport.subscribe(KEYS.everything, lambda env: self.seen.setdefault(env.key, []).append(env))
         self.seq = 0

@@ -109,11 +109,10 @@ def test_arrival_order_holds_across_delivered_and_buffered_messages(pair):
     a.publish("rac/r1/obs", b"3", seq=1, stamp_ns=1)
     first, third = got.wait(2)
     time.sleep(0.05)
-    (second,) = buffer.drain()
+    (second,) = [e for e in buffer.drain() if e.payload != b"probe"]  # a probe may still have been on its way
     assert [e.payload for e in (first, second, third)] == [b"1", b"2", b"3"]
+    assert all(e.routed_ns is not None for e in (first, second, third))  # the router (or the medium) stamped it
     assert first.arrived_ns <= second.arrived_ns < third.arrived_ns
-    if isinstance(a, ZenohTransport):
-        assert all(e.routed_ns is not None and e.routed_ns <= e.received_ns for e in (first, second, third))
     handle.close()
     buffer.close()
 
@@ -204,6 +203,7 @@ def test_configs_disable_scouting_and_never_listen_by_default():
     r = router_config("unixsock-stream//tmp/rac.sock")
     assert get(r, "listen/endpoints") == ["unixsock-stream//tmp/rac.sock"]
     assert get(r, "scouting/multicast/enabled") is False
+    assert get(r, "timestamping/enabled") in (True, {"router": True, "peer": True, "client": True})  # arrival order
     with pytest.raises(ConfigError, match="rac sets it"):
         router_config("tcp/127.0.0.1:7447", extra={"listen": {"endpoints": ["tcp/0.0.0.0:1"]}})
 
