@@ -251,7 +251,7 @@ def _envelope(sample: zenoh.Sample, received_ns: int, routed_ns: int | None) -> 
     )
 
 
-def routed_ns(sample: zenoh.Sample, received_ns: int) -> int | None:
+def router_stamp_ns(sample: zenoh.Sample, received_ns: int) -> int | None:
     """The router's timestamp of a sample (Unix ns), clamped to the window before its receipt; None if it
     carries none."""
     ts = sample.timestamp
@@ -273,7 +273,7 @@ class _ZenohBuffer(Buffer):
         put = zenoh.SampleKind.PUT
         while (sample := sub.try_recv()) is not None:
             if sample.kind == put:
-                routed = routed_ns(sample, now)
+                routed = router_stamp_ns(sample, now)
                 out.append(_envelope(sample, now if routed is None else routed, routed))
         return out
 
@@ -322,7 +322,7 @@ class ZenohTransport(Transport):
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
                 now = wall_ns()
-                deliver(_envelope(sample, now, routed_ns(sample, now)))
+                deliver(_envelope(sample, now, router_stamp_ns(sample, now)))
 
         sub = self.session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
         return _ZenohHandle(sub)
