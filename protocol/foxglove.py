@@ -1,8 +1,9 @@
 """Foxglove messages as typed records: ``foxglove.SceneUpdate``, ``foxglove.Grid`` and ``foxglove.Log``.
 
 Foxglove recognises a JSON channel by its schema name; the records follow the official schemas of the
-npm package ``@foxglove/schemas`` for the fields we send (the tests validate them against those), and the
-schemas the log carries are generated from these definitions like every other record's.
+npm package ``@foxglove/schemas`` field for field (the tests validate them against those), and the
+schemas the log carries are generated from these definitions like every other record's
+(``protocol.schema``), titled with the schema name.
 """
 
 from __future__ import annotations
@@ -92,6 +93,41 @@ class LinePrimitive(_Part):
     indices: tuple[Annotated[int, msgspec.Meta(ge=0)], ...]
 
 
+class ArrowPrimitive(_Part):
+    pose: Pose
+    shaft_length: float
+    shaft_diameter: float
+    head_length: float
+    head_diameter: float
+    color: Color
+
+
+class CylinderPrimitive(_Part):
+    pose: Pose
+    size: Vector3
+    bottom_scale: float
+    top_scale: float
+    color: Color
+
+
+class TriangleListPrimitive(_Part):
+    pose: Pose
+    points: tuple[Vector3, ...]
+    color: Color
+    colors: tuple[Color, ...]
+    indices: tuple[Annotated[int, msgspec.Meta(ge=0)], ...]
+
+
+class ModelPrimitive(_Part):
+    pose: Pose
+    scale: Vector3
+    color: Color
+    override_color: bool
+    url: str
+    media_type: str
+    data: bytes  # base64 on the wire
+
+
 class TextPrimitive(_Part):
     pose: Pose
     billboard: bool
@@ -114,14 +150,14 @@ class SceneEntity(_Part):
     lifetime: Duration
     frame_locked: bool
     metadata: tuple[KeyValuePair, ...]
-    arrows: tuple[()]  # the primitives we never send are always empty
+    arrows: tuple[ArrowPrimitive, ...]  # we send none of these (their schema is whole all the same)
     cubes: tuple[CubePrimitive, ...]
     spheres: tuple[SpherePrimitive, ...]
-    cylinders: tuple[()]
+    cylinders: tuple[CylinderPrimitive, ...]  # none
     lines: tuple[LinePrimitive, ...]
-    triangles: tuple[()]
+    triangles: tuple[TriangleListPrimitive, ...]  # none
     texts: tuple[TextPrimitive, ...]
-    models: tuple[()]
+    models: tuple[ModelPrimitive, ...]  # none
 
 
 class SceneUpdate(Record):

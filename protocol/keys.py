@@ -29,14 +29,16 @@ from typing import Any
 
 from protocol import foxglove
 from protocol.errors import ConfigError, WireError
+from protocol.log_records import (
+    RecorderSummary,
+    RejectedPayload,
+)
 from protocol.records import (
     CommandMsg,
     FaultBatch,
     FloodMsg,
     Observation,
     ProcessFaultMsg,
-    RecorderSummary,
-    RejectedPayload,
     RobotEvent,
     RobotStateMsg,
     StartMsg,

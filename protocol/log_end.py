@@ -8,6 +8,7 @@ import zlib
 from pathlib import Path
 
 from protocol.errors import LogReadError, WireError
+from protocol.log_records import RecorderSummary
 from protocol.reading import (
     _FOOTER,
     _METADATA,
@@ -20,7 +21,6 @@ from protocol.reading import (
     _string_map,
     scan_log,
 )
-from protocol.records import RecorderSummary
 from protocol.wire import decode
 
 _METADATA_INDEX = 0x0D

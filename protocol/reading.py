@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from protocol.errors import LogReadError
+from protocol.version import LOG_FORMAT, VERSION
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "rac"
@@ -128,7 +129,8 @@ class LogFile:
 
     path: Path
     profile: str = ""
-    library: str = ""
+    library: str = ""  # the writer: "rac 0.2.0" (rac 0.1 wrote "rac")
+    log_format: int | None = None  # from the ``rac`` metadata record
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
     topics: dict[str, str] = field(default_factory=dict)  # topic -> schema name
@@ -206,6 +208,9 @@ class _Pass:
         self.channels.setdefault(cid, (topic, sid))
 
     def message(self, channel: int, sequence: int, log_time: int, publish_time: int, data: bytes) -> None:
+        if self.log.log_format is None and self.log.profile == PROFILE:  # a writer always names it first
+            self.log.log_format = -1
+            _refuse_format(self.log, -1, self.log.library)
         known = self.channels.get(channel)
         if known is None:
             if len(self.held) < MAX_HELD:
@@ -292,10 +297,33 @@ class _Pass:
         name, p = _string(content, 0)
         values, _ = _string_map(content, p)
         self.log.metadata[name] = values
+        if name == "rac" and self.log.profile == PROFILE and self.log.log_format is None:
+            text = values.get("log_format", "")
+            found = int(text) if text.isascii() and text.isdigit() and len(text) < 6 else -1
+            self.log.log_format = found
+            _refuse_format(self.log, found, values.get("writer", self.log.library))
 
     def header(self, content: memoryview) -> None:
         self.log.profile, p = _string(content, 0)
         self.log.library, _ = _string(content, p)
+        if self.log.profile == PROFILE and self.log.library == "rac":  # rac 0.1 named no version
+            _refuse_format(self.log, 1, "rac 0.1")
+
+
+def _refuse_format(log: LogFile, found: int, writer: str) -> None:
+    """LogReadError, in one line naming both formats, unless ``found`` is the format this rac reads."""
+    if found == LOG_FORMAT:
+        return
+    writer = "".join(c if c.isprintable() else "?" for c in writer[:60]) or "an unnamed writer"
+    shown = f"format {found}" if found >= 0 else "a format it does not name"
+    advice = (
+        "record the run again, or read it with the rac that wrote it"
+        if 0 <= found < LOG_FORMAT
+        else "read it with a rac that reads its format"
+    )
+    raise LogReadError(
+        f"{log.path}: a rac log in {shown} (written by {writer}); rac {VERSION} reads log format {LOG_FORMAT}: {advice}"
+    )
 
 
 class _Crc:

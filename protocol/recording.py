@@ -8,6 +8,9 @@
 - Every payload is decoded with the record's strict decoder before it is written as received; one
   that does not decode, carries no valid header or lies outside the run is kept whole on
   ``/_recorder/rejected`` with the reason. Nothing is dropped.
+- The header names the writer, ``rac <version>``; the first metadata record, ``rac``, the log format
+  (``LOG_FORMAT``: it changes whenever a record's JSON does, and ``protocol.reading`` refuses a format
+  it does not read, in one line naming both).
 - Metadata ``run`` (run id, the recorder's start), ``scenario`` (resolved TOML and JSON), ``stop``
   and, at the end, ``recorder`` (a RecorderSummary: counts, per-sender sequence gaps). Attachments: the
   true field and the optimal reconstruction on the integration grid (``.npy``), and ``basis.json``.
@@ -23,17 +26,24 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import IO, Any, Protocol
 
-import msgspec
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from protocol.errors import WireError
 from protocol.keys import REJECTED_TOPIC, Keys, decode_topic, schema_name, topic_of
-from protocol.records import RecorderSummary, RejectedPayload, RunContext, SequenceCounts
+from protocol.log_records import (
+    RecorderSummary,
+    RejectedPayload,
+    RunContext,
+    SequenceCounts,
+)
+from protocol.schema import schema_bytes
 from protocol.transport import Envelope
-from protocol.wire import Limits, encode, json_schema
+from protocol.version import LOG_FORMAT, VERSION
+from protocol.wire import Limits, encode
 
 PROFILE = "rac"
+WRITER = f"rac {VERSION}"
 LOCKSTEP_EPOCH_NS = 946_684_800 * 10**9  # 2000-01-01T00:00:00Z: true time 0 of a lockstep run's log
 
 
@@ -89,7 +99,8 @@ class SequenceTracker:
 def topic_schema(kind: Any) -> tuple[str, bytes]:
     """The schema of the channels carrying ``kind``: its name (``rac.RobotState``, ``foxglove.Grid``) and its
     JSON Schema as bytes. The log and the live view (``world.nodes.live``) both register it this way."""
-    return schema_name(kind), msgspec.json.encode(json_schema(kind))
+    name = schema_name(kind)
+    return name, schema_bytes(kind, name)
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -118,7 +129,8 @@ class RunLogWriter:
         self.writer = Writer(
             stream, chunk_size=chunk_size, compression=compression, enable_crcs=True, enable_data_crcs=True
         )
-        self.writer.start(profile=PROFILE, library="rac")
+        self.writer.start(profile=PROFILE, library=WRITER)
+        self.writer.add_metadata("rac", {"log_format": str(LOG_FORMAT), "writer": WRITER})
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.sequences = SequenceTracker()

@@ -1,31 +1,27 @@
-"""What crosses the wire: one typed record per payload kind, and what the log keeps of its own.
+"""What crosses the wire: one typed record per payload kind (``protocol.log_records`` has the log's own).
 
-Every payload a process sends or receives, and every payload the log holds, is one of the records below
-(``protocol.keys.TOPICS`` says which key carries which); ``protocol.wire`` decodes and encodes them.
+Every payload a process sends or receives is one of the records below (``protocol.keys.TOPICS`` says
+which key carries which); ``protocol.wire`` decodes and encodes them, and ``protocol.schema`` writes
+their JSON Schemas.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated, ClassVar, Literal
 
 import msgspec
 import numpy as np
-from msgspec.structs import force_setattr
 
 from protocol.errors import WireError
 from protocol.wire import (
     F64,
-    FLOAT64,
-    MAYBE_FLOATS,
-    Flags,
-    Ints,
     Limits,
     Magnitude,
-    MaybeFloats,
-    MaybePoints,
     ModeName,
     ModeValue,
     Phase,
+    Point2,
     Points,
     Record,
     RobotId,
@@ -36,8 +32,6 @@ from protocol.wire import (
     Tick,
     UnixNs,
     Vec2,
-    as_array,
-    f64_from_bytes,
 )
 
 WORLD = -1
@@ -56,7 +50,7 @@ class Observation(Record):
     stamp: Seconds  # world (true) time of the tick
     tick: Tick
     position: Vec2
-    samples: Samples  # x, y, phi along the path of the last tick, ending at ``position``
+    samples: Samples  # x, y, phi along the path of the last tick, ending at ``position``: (k, 3) in memory
     neighbours: tuple[RobotId, ...]
 
     def check(self, limits: Limits) -> None:
@@ -132,8 +126,8 @@ class CommandMsg(Record):
             raise WireError(f"command.velocity: expected components of at most 1e6, got {self.velocity.tolist()}")
 
 
-class EventMsg(Record, tag_field="event"):
-    """Robot -> log: something worth a line in the record. The ``event`` field names the kind."""
+class EventMsg(Record, tag_field="kind"):
+    """Robot -> log: something worth a line in the record. The ``kind`` field names the kind."""
 
     SCHEMA: ClassVar[str] = "rac.Event"
     KIND: ClassVar[str] = "event"
@@ -208,54 +202,125 @@ RobotEvent = ModeEvent | PhaseEvent | TourEvent | RejectedEvent | RuntimeEvent
 # ----------------------------------------------------------------------------- the world
 
 
-class ErrorSet(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False):
-    """Per robot (n,): L-infinity and L2 of phi_hat - phi, and of phi_hat - K^T a (NaN unknown)."""
-
-    linf: MaybeFloats
-    l2: MaybeFloats
-    linf_opt: MaybeFloats
-    l2_opt: MaybeFloats
-
-    def __post_init__(self) -> None:
-        for name in ("linf", "l2", "linf_opt", "l2_opt"):
-            force_setattr(self, name, as_array(MAYBE_FLOATS, getattr(self, name), f"errors.{name}"))
+ERROR_NAMES = ("linf", "l2", "linf_opt", "l2_opt")
 
 
-class TruthMsg(Record):
-    """World -> log: one ground-truth sample of the run (per-robot arrays are (n,), NaN where unknown)."""
+class ErrorSet(msgspec.Struct, frozen=True, eq=False):
+    """Per robot (n,): L-infinity and L2 of phi_hat - phi, and of phi_hat - K^T a (NaN unknown). In memory
+    only: on the wire each robot's figures are fields of its ``RobotTruth``."""
+
+    linf: np.ndarray
+    l2: np.ndarray
+    linf_opt: np.ndarray
+    l2_opt: np.ndarray
+
+
+class RobotTruth(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
+    """One robot in a ground-truth sample; a figure not known yet (before its first state) is left out."""
+
+    id: RobotId
+    alive: bool
+    mode: Annotated[int, msgspec.Meta(ge=-1, le=2)]  # -1 unknown
+    position: Point2 = None
+    centroid_error: Magnitude = None  # |p_i - C_hat_i|
+    param_error: Magnitude = None  # |a_hat_i - a|
+    linf: Magnitude = None  # max |phi_hat_i - phi|
+    l2: Magnitude = None
+    linf_opt: Magnitude = None  # max |phi_hat_i - K^T a|
+    l2_opt: Magnitude = None
+
+
+class TruthMsg(Record, dict=True):
+    """World -> log: one ground-truth sample of the run. On the wire, one ``RobotTruth`` per robot, in id
+    order (a Foxglove message path: ``/world/truth.robots[3].centroid_error``); in memory also the per-robot
+    figures as (n,) arrays, NaN where unknown (``positions``, ``centroid_error``, ``errors.l2``, ...).
+    Build one with ``TruthMsg.of``."""
 
     SCHEMA: ClassVar[str] = "rac.Truth"
     KIND: ClassVar[str] = "truth"
     LARGE: ClassVar[bool] = True  # n robots' figures
     t: Seconds
     tick: Tick
-    positions: MaybePoints  # (n, 2)
-    cost: float | None  # H under the true phi
-    cost_model: float | None  # H under K^T a, the one the Lyapunov function is exact for
-    lyapunov: float | None  # eq 18 with H under K^T a
-    centroid_error: MaybeFloats  # |p_i - C_hat_i|
-    consensus: float | None  # max |a_i - a_j|
-    param_error: MaybeFloats  # |a_hat_i - a|
-    bound: float | None  # right side of (17)
-    min_eig_sum: float | None  # min eig(sum Lambda_j)
-    errors: ErrorSet
-    modes: Ints  # (n,) -1 unknown
-    alive: Flags  # (n,)
-    converged: bool = False
-    missed_ticks: Annotated[int, msgspec.Meta(ge=0)] = 0
+    robots: tuple[RobotTruth, ...]
+    converged: bool
+    missed_ticks: Annotated[int, msgspec.Meta(ge=0)]
+    cost: float = None  # H under the true phi
+    cost_model: float = None  # H under K^T a, the one the Lyapunov function is exact for
+    lyapunov: float = None  # eq 18 with H under K^T a
+    consensus: Magnitude = None  # max |a_i - a_j|
+    bound: float = None  # right side of (17)
+    min_eig_sum: float = None  # min eig(sum Lambda_j)
+
+    @classmethod
+    def of(
+        cls,
+        *,
+        positions: np.ndarray,
+        centroid_error: np.ndarray,
+        param_error: np.ndarray,
+        errors: ErrorSet,
+        modes: np.ndarray,
+        alive: np.ndarray,
+        **scalars: object,
+    ) -> TruthMsg:
+        """A sample from per-robot (n,) arrays (positions (n, 2)), NaN where unknown, and the scalar fields."""
+        columns = {"centroid_error": centroid_error, "param_error": param_error}
+        columns |= {name: getattr(errors, name) for name in ERROR_NAMES}
+        rows = {name: np.asarray(v, dtype=float).tolist() for name, v in columns.items()}
+        points = np.asarray(positions, dtype=float).tolist()
+        robots = []
+        for i, (x, y) in enumerate(points):
+            known = {name: float(v[i]) for name, v in rows.items() if np.isfinite(v[i])}
+            position = Point2(x, y) if np.isfinite(x) and np.isfinite(y) else None
+            robots.append(RobotTruth(id=i, alive=bool(alive[i]), mode=int(modes[i]), position=position, **known))
+        return cls(robots=tuple(robots), **scalars)
+
+    def with_robot(self, i: int, **changes: object) -> TruthMsg:
+        """This sample with robot ``i``'s figures changed (``mode=1``, ``centroid_error=0.2``)."""
+        robots = list(self.robots)
+        robots[i] = msgspec.structs.replace(robots[i], **changes)
+        return msgspec.structs.replace(self, robots=tuple(robots))
+
+    def _column(self, name: str) -> np.ndarray:
+        return np.array([getattr(r, name) for r in self.robots], dtype=float)  # None: NaN
+
+    @functools.cached_property
+    def positions(self) -> np.ndarray:
+        """(n, 2), NaN where unknown."""
+        out = np.full((len(self.robots), 2), np.nan)
+        for i, r in enumerate(self.robots):
+            if r.position is not None:
+                out[i] = (r.position.x, r.position.y)
+        return out
+
+    @functools.cached_property
+    def centroid_error(self) -> np.ndarray:
+        return self._column("centroid_error")
+
+    @functools.cached_property
+    def param_error(self) -> np.ndarray:
+        return self._column("param_error")
+
+    @functools.cached_property
+    def errors(self) -> ErrorSet:
+        return ErrorSet(**{name: self._column(name) for name in ERROR_NAMES})
+
+    @functools.cached_property
+    def modes(self) -> np.ndarray:
+        return np.array([r.mode for r in self.robots], dtype=np.int64)
+
+    @functools.cached_property
+    def alive(self) -> np.ndarray:
+        return np.array([r.alive for r in self.robots], dtype=bool)
 
     def check(self, limits: Limits) -> None:
-        for name in ("positions", "centroid_error", "param_error"):
-            limits.count(getattr(self, name), f"truth.{name}")
-        for name in ("linf", "l2", "linf_opt", "l2_opt"):
-            limits.count(getattr(self.errors, name), f"truth.errors.{name}")
-        limits.count(self.modes, "truth.modes")
-        limits.count(self.alive, "truth.alive")
-        if self.modes.size and (self.modes.min() < -1 or self.modes.max() > 2):
-            raise WireError(f"truth.modes: expected modes in [-1, 2], got {self.modes.tolist()}")
+        limits.count(self.robots, "truth.robots")
+        for k, r in enumerate(self.robots):
+            if r.id != k:
+                raise WireError(f"truth.robots[{k}].id: expected {k} (one entry per robot, in id order), got {r.id}")
 
 
-class WorldSummary(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+class WorldSummary(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True, omit_defaults=True):
     """The world's figures at the end of a run."""
 
     outcome: ShortText
@@ -266,11 +331,11 @@ class WorldSummary(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_o
     zeroed_commands: Annotated[int, msgspec.Meta(ge=0)]
     received: dict[ShortText, Annotated[int, msgspec.Meta(ge=0)]]
     alive: Annotated[int, msgspec.Meta(ge=0)]
-    cost: float | None = None
-    cost_ratio: float | None = None
-    l2: float | None = None
-    consensus: float | None = None
-    max_centroid_error: float | None = None
+    cost: float = None  # None: unknown, left out
+    cost_ratio: float = None
+    l2: float = None
+    consensus: float = None
+    max_centroid_error: float = None
 
 
 WorldStatus = Literal["waiting", "running", "done", "failed"]
@@ -283,10 +348,10 @@ class StatusMsg(Record):
     KIND: ClassVar[str] = "status"
     status: WorldStatus
     t: Seconds
-    expect: RobotId | None = None  # waiting: how many robots
-    start_unix_ns: UnixNs | None = None  # running
-    reason: ShortText | None = None  # done, failed: the outcome
-    summary: WorldSummary | None = None
+    expect: RobotId = None  # waiting: how many robots
+    start_unix_ns: UnixNs = None  # running
+    reason: ShortText = None  # done, failed: the outcome
+    summary: WorldSummary = None
 
 
 class StartMsg(Record):
@@ -314,9 +379,8 @@ LOST_REASONS: tuple[str, ...] = ("loss", "burst-loss", "partition", "collision")
 FaultKind = Literal["flood", "state"]
 
 
-class FaultDecision(msgspec.Struct, frozen=True, array_like=True, forbid_unknown_fields=True):
-    """What the fault layer did to one message at one receiver; on the wire
-    [t, kind, sender, receiver, seq, reason, delays]."""
+class FaultDecision(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What the fault layer did to one message at one receiver."""
 
     t: Seconds  # true time of the decision
     kind: FaultKind
@@ -359,127 +423,7 @@ class ProcessFaultMsg(Record):
     kind: ProcessFaultKind
     robot: RobotId
     t: Seconds  # true time
-    pid: Annotated[int, msgspec.Meta(ge=0)] | None = None
+    pid: Annotated[int, msgspec.Meta(ge=0)] = None
 
     def check(self, limits: Limits) -> None:
         limits.robot(self.robot, "process fault.robot")
-
-
-# ----------------------------------------------------------------------------- the log's own records
-
-
-class GridF64(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False):
-    """A (rows, cols) float64 grid (rows = y), flattened row-major."""
-
-    rows: Annotated[int, msgspec.Meta(ge=0, le=4096)]
-    cols: Annotated[int, msgspec.Meta(ge=0, le=4096)]
-    data: F64
-
-    def __post_init__(self) -> None:
-        data = self.data
-        if isinstance(data, bytes):  # decoded: base64 on the wire
-            force_setattr(self, "data", f64_from_bytes(data, "grid.data"))
-        else:
-            force_setattr(self, "data", as_array(FLOAT64, np.asarray(data, dtype=float).ravel(), "grid.data"))
-        if self.data.size != self.rows * self.cols:
-            raise WireError(f"grid.data: expected {self.rows} x {self.cols} values, got {self.data.size}")
-
-    @classmethod
-    def of(cls, array: np.ndarray) -> GridF64:
-        a = np.asarray(array, dtype=float)
-        return cls(rows=a.shape[0], cols=a.shape[1], data=a.ravel())
-
-    @property
-    def array(self) -> np.ndarray:
-        return np.asarray(self.data).reshape(self.rows, self.cols)
-
-
-class BasisInfo(Record):
-    """The basis (eq 4), the integration grid, Q and the optimal reconstruction: ``basis.json`` in the log."""
-
-    SCHEMA: ClassVar[str] = "rac.BasisInfo"
-    KIND: ClassVar[str] = "basis"
-    LARGE: ClassVar[bool] = True
-    cx: F64
-    cy: F64
-    sigma: Annotated[float, msgspec.Meta(gt=0)]
-    scale: float
-    grid_x: F64
-    grid_y: F64
-    region: Points
-    a_optimal: F64
-    phi_eps_max: Annotated[float, msgspec.Meta(ge=0)]
-    optimal_l2: Annotated[float, msgspec.Meta(ge=0)]
-    kmeans_cost: float | None = None
-    kmeans_restarts: Annotated[int, msgspec.Meta(ge=1)] | None = None  # done ...
-    kmeans_restarts_asked: Annotated[int, msgspec.Meta(ge=1)] | None = None  # ... of truth.kmeans_restarts
-
-    @property
-    def m(self) -> int:
-        return self.cx.size * self.cy.size
-
-    def check(self, limits: Limits) -> None:
-        if self.a_optimal.size != self.m:
-            raise WireError(f"basis.a_optimal: expected {self.m} values, got {self.a_optimal.size}")
-        if len(self.region) < 3:
-            raise WireError("basis.region: expected a polygon of 3 or more vertices")
-
-
-class RunContext(Record):
-    """World -> recorder (a queryable): what the log attaches, the true field and the basis."""
-
-    SCHEMA: ClassVar[str] = "rac.RunContext"
-    KIND: ClassVar[str] = "context"
-    LARGE: ClassVar[bool] = True
-    basis: BasisInfo
-    phi: GridF64  # true phi on the integration grid
-    phi_optimal: GridF64  # K^T a with the optimal a
-
-    def check(self, limits: Limits) -> None:
-        self.basis.check(limits)
-        want = (self.basis.grid_y.size, self.basis.grid_x.size)
-        for name in ("phi", "phi_optimal"):
-            grid = getattr(self, name)
-            if (grid.rows, grid.cols) != want:
-                raise WireError(f"context.{name}: expected a {want[0]} x {want[1]} grid, got {grid.rows} x {grid.cols}")
-
-
-class RejectedPayload(Record):
-    """Recorder -> log: a payload it could not record on its topic, kept whole with the reason."""
-
-    SCHEMA: ClassVar[str] = "rac.Rejected"
-    KIND: ClassVar[str] = "rejected"
-    LARGE: ClassVar[bool] = True
-    key: Annotated[str, msgspec.Meta(max_length=4096)]
-    reason: Annotated[str, msgspec.Meta(max_length=1000)]
-    payload: bytes  # base64 on the wire
-    seq: int | None = None
-    stamp_ns: int | None = None
-
-
-class SequenceCounts(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
-    """Per-topic sequence bookkeeping of a log: missing numbers, duplicates, reorderings, restarts."""
-
-    last: dict[str, int] = {}  # the last sequence number seen per topic
-    gaps: dict[str, int] = {}
-    total_gaps: int = 0
-    before_join: dict[str, int] = {}  # sent before the recorder subscribed: not a loss
-    duplicates: dict[str, int] = {}
-    reordered: dict[str, int] = {}
-    restarts: dict[str, int] = {}
-
-
-class RecorderSummary(Record):
-    """The recorder's closing counts, in the log's ``recorder`` metadata and on ``recorder/status``."""
-
-    SCHEMA: ClassVar[str] = "rac.RecorderSummary"
-    KIND: ClassVar[str] = "recorder summary"
-    status: Literal["recording", "finished", "failed"]
-    messages: Annotated[int, msgspec.Meta(ge=0)] = 0
-    bytes: Annotated[int, msgspec.Meta(ge=0)] = 0
-    rejected: Annotated[int, msgspec.Meta(ge=0)] = 0
-    per_topic: dict[str, int] = {}
-    sequences: SequenceCounts = SequenceCounts()
-    error: ShortText | None = None  # why it failed (a write error: ENOSPC, EIO, ...)
-    flushed_until_ns: int | None = None  # log_time of the last message safely on disk
-    path: Annotated[str, msgspec.Meta(max_length=4096)] | None = None

@@ -6,12 +6,13 @@ unknown field, malformed or non-UTF-8 JSON and out-of-range numbers with a path-
 (``$.a_hat``); a record's ``check(limits)`` then rejects what only the run's size can tell (robot ids,
 the length of a_hat, positions outside Q's box). ``decode`` raises :class:`WireError` and nothing else,
 whatever the bytes. The JSON Schemas written into the MCAP log come from the same definitions
-(``json_schema``).
+(``protocol.schema``), in the forms Foxglove and Lichtblick read.
 
 Numeric arrays are numpy arrays in memory. On the wire a parameter vector is base64 of its
-little-endian float64 bytes (exact, and ten times cheaper than a list of numbers); points and sample
-rows are JSON lists. Arrays that may hold unknown values carry NaN in memory and null on the wire; every
-other number must be finite, and a record refuses to be built with one that is not.
+little-endian float64 bytes (exact, and ten times cheaper than a list of numbers); a point is
+``{"x", "y"}``; sample rows are parallel columns. Every number must be finite, and a record refuses to be
+built with one that is not. A value that may be unknown is a field whose default is None: it is left out
+of the message when unknown (never null, which no schema reader takes for a number).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import functools
 import json
 import math
 import threading
-import types
 import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
@@ -32,51 +32,138 @@ from msgspec.structs import force_setattr
 from protocol.errors import WireError
 
 # ----------------------------------------------------------------------------- array field types
-# An array field is declared with its JSON shape (a tuple type msgspec validates natively, in C) and an
-# ``ArraySpec`` in its Annotated metadata; a record's ``__post_init__`` turns the decoded tuples, or
-# whatever it was built with, into a checked numpy array. Parameter vectors (``F64``) are bytes to
-# msgspec, which decodes their base64 in C; ``__post_init__`` makes them float64 arrays.
+# An array field is declared with its JSON shape (a type msgspec validates natively, in C) and an
+# ``ArraySpec`` in its Annotated metadata; a record's ``__post_init__`` turns the decoded value, or
+# whatever it was built with, into a checked numpy array of the spec's class, and that class says how the
+# array goes back on the wire (``to_wire``). The JSON shapes are the ones Foxglove's and Lichtblick's
+# schema reader accepts (``protocol.schema``): a point is ``{"x", "y"}`` as Foxglove's Point2 is, a list
+# of points is a list of those, samples are parallel columns, and a parameter vector is base64.
+
+
+class WireArray(np.ndarray):
+    """An array a record holds, encoded as its class says. What is computed from one is a plain ndarray
+    (``__array_wrap__``), so a derived array never goes on the wire in a shape it does not have."""
+
+    def __array_wrap__(self, obj: np.ndarray, context: Any = None, return_scalar: bool = False) -> Any:
+        plain = obj.view(np.ndarray)
+        return plain[()] if return_scalar else plain
+
+    def to_wire(self) -> Any:
+        return self.tolist()
+
+
+class F64Array(WireArray):
+    """A decoded or checked ``F64`` field: (k,) float64, finite; encoded as base64 of its little-endian bytes."""
+
+    def to_wire(self) -> Any:
+        return np.ascontiguousarray(self, dtype="<f8").tobytes()  # msgspec writes bytes as base64
+
+
+class XYArray(WireArray):
+    """A ``Vec2`` field: (2,) float64; ``{"x": .., "y": ..}`` on the wire."""
+
+    def to_wire(self) -> Any:
+        if self.shape != (2,):
+            return self.tolist()
+        x, y = self.tolist()
+        return {"x": x, "y": y}
+
+
+class PointsArray(WireArray):
+    """A ``Points`` field: (k, 2) float64; ``[{"x", "y"}, ...]`` on the wire."""
+
+    def to_wire(self) -> Any:
+        if self.ndim != 2 or self.shape[1] != 2:
+            return self.tolist()
+        return [{"x": x, "y": y} for x, y in self.tolist()]
+
+
+class SamplesArray(WireArray):
+    """A ``Samples`` field: (k, 3) float64 rows of x, y, reading; parallel columns on the wire."""
+
+    def to_wire(self) -> Any:
+        if self.ndim != 2 or self.shape[1] != len(SAMPLE_COLUMNS):
+            return self.tolist()
+        return dict(zip(SAMPLE_COLUMNS, self.T.tolist()))
 
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """What an array field holds in memory: dtype, shape (-1: any length), and whether every value must be
-    finite (else NaN stands for unknown, null on the wire)."""
+    """What an array field holds in memory: dtype, shape (-1: any length), its class (how it is encoded)
+    and whether every value must be finite."""
 
     dtype: str
     shape: tuple[int, ...]
     finite: bool = False
+    cls: type[np.ndarray] = WireArray
 
-
-class F64Array(np.ndarray):
-    """A decoded or checked ``F64`` field: (k,) float64, finite; encoded as base64 of its little-endian bytes."""
-
-
-FLOAT64 = ArraySpec("f8", (-1,), finite=True)
-F64 = Annotated[bytes, FLOAT64, msgspec.Meta(description="little-endian float64 array")]
-"""A parameter vector: base64 of little-endian float64 on the wire, an ``F64Array`` in memory."""
-VEC2 = ArraySpec("f8", (2,), finite=True)
-POINTS = ArraySpec("f8", (-1, 2), finite=True)
-SAMPLES = ArraySpec("f8", (-1, 3), finite=True)
-MAYBE_FLOATS = ArraySpec("f8", (-1,))
-MAYBE_POINTS = ArraySpec("f8", (-1, 2))
-FLAGS = ArraySpec("bool", (-1,))
-INTS = ArraySpec("i8", (-1,))
 
 Finite = Annotated[float, msgspec.Meta(ge=-1.0e308, le=1.0e308)]  # msgspec refuses an overflow (1e999) itself
-Vec2 = Annotated[tuple[Finite, Finite], VEC2]  # [x, y]
-Points = Annotated[tuple[tuple[Finite, Finite], ...], POINTS]  # [[x, y], ...]
-Samples = Annotated[tuple[tuple[Finite, Finite, Finite], ...], SAMPLES]  # [[x, y, reading], ...]
-MaybeFloats = Annotated[tuple[Finite | None, ...], MAYBE_FLOATS]  # null: unknown
-MaybePoints = Annotated[tuple[tuple[Finite | None, Finite | None], ...], MAYBE_POINTS]
-Flags = Annotated[tuple[bool, ...], FLAGS]
-Ints = Annotated[tuple[int, ...], INTS]
+SAMPLE_COLUMNS = ("x", "y", "phi")
+
+
+class Point2(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A point or vector of the plane on the wire, as Foxglove's Point2 and Vector2 are. It is also the
+    pair (x, y), so the log tools' lean records (``world.analysis.lean``) read it as they read a tuple."""
+
+    x: Finite
+    y: Finite
+
+    def __iter__(self) -> Any:
+        return iter((self.x, self.y))
+
+    def __getitem__(self, k: int) -> float:
+        return (self.x, self.y)[k]
+
+    def __len__(self) -> int:
+        return 2
+
+
+class SampleColumns(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Sensor readings along a path on the wire: x, y and the reading phi, one column each, of one length."""
+
+    x: tuple[Finite, ...]
+    y: tuple[Finite, ...]
+    phi: tuple[Finite, ...]
+
+
+FLOAT64 = ArraySpec("f8", (-1,), finite=True, cls=F64Array)
+F64 = Annotated[bytes, FLOAT64, msgspec.Meta(description="little-endian float64 array, base64")]
+"""A parameter vector: base64 of little-endian float64 on the wire, an ``F64Array`` in memory."""
+VEC2 = ArraySpec("f8", (2,), finite=True, cls=XYArray)
+POINTS = ArraySpec("f8", (-1, 2), finite=True, cls=PointsArray)
+SAMPLES = ArraySpec("f8", (-1, 3), finite=True, cls=SamplesArray)
+
+Vec2 = Annotated[Point2, VEC2]  # {"x", "y"}
+Points = Annotated[tuple[Point2, ...], POINTS]  # [{"x", "y"}, ...]
+Samples = Annotated[SampleColumns, SAMPLES]  # {"x": [...], "y": [...], "phi": [...]}
+
+
+def _sample_rows(value: SampleColumns) -> np.ndarray:
+    """(k, 3) rows of decoded columns (a transposed view: the columns are what JSON held)."""
+    x, y, phi = value.x, value.y, value.phi
+    if not len(x) == len(y) == len(phi):
+        raise WireError(
+            f"samples: expected columns x, y and phi of one length, got lengths {len(x)}, {len(y)}, {len(phi)}"
+        )
+    return np.array((x, y, phi), dtype=float).T if x else np.zeros((0, 3))
+
+
+def _struct_rows(value: Any) -> Any:
+    """A wire struct (or a tuple of them) as the rows numpy takes; anything else as it is."""
+    if isinstance(value, Point2):
+        return (value.x, value.y)
+    if isinstance(value, SampleColumns):
+        return _sample_rows(value)
+    if isinstance(value, tuple | list) and value and isinstance(value[0], Point2):
+        return [(p.x, p.y) for p in value]
+    return value
 
 
 def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
-    """``value`` as an array of ``spec``'s dtype and shape (FLOAT64: an F64Array), or WireError."""
+    """``value`` as an array of ``spec``'s dtype, shape and class, or WireError."""
     try:
-        a = np.asarray(value, dtype=spec.dtype)
+        a = np.asarray(_struct_rows(value), dtype=spec.dtype)
     except (TypeError, ValueError, OverflowError) as exc:
         raise WireError(f"{where}: expected an array of {spec.dtype}, got {type(value).__name__} ({exc})") from None
     if a.size == 0 and len(spec.shape) == 2:
@@ -88,7 +175,7 @@ def as_array(spec: ArraySpec, value: Any, where: str) -> np.ndarray:
         raise WireError(
             f"{where}: expected finite numbers, got {int(np.count_nonzero(~np.isfinite(a)))} NaN or infinite"
         )
-    return a.view(F64Array) if spec is FLOAT64 else a
+    return a.view(spec.cls)
 
 
 def f64_from_bytes(raw: bytes, where: str) -> F64Array:
@@ -103,21 +190,26 @@ def f64_from_bytes(raw: bytes, where: str) -> F64Array:
 
 
 def _from_wire(spec: ArraySpec, value: Any) -> np.ndarray:
-    """A decoded tuple field as an array: msgspec has already checked its types, shape and finiteness."""
-    a = np.asarray(value, dtype=spec.dtype)
+    """A decoded field as an array: msgspec has already checked its types and finiteness."""
+    cls = spec.cls
+    if cls is XYArray:
+        return np.array((value.x, value.y)).view(XYArray)
+    if cls is SamplesArray:
+        return _sample_rows(value).view(SamplesArray)
+    a = np.asarray(_struct_rows(value), dtype=spec.dtype)
     if a.size == 0 and len(spec.shape) == 2:
         a = a.reshape(0, spec.shape[1])
-    return a
+    return a.view(cls)
 
 
 _decoding = threading.local()  # set while ``decode`` runs: values come from msgspec, already validated
 
 
 def _enc_hook(obj: Any) -> Any:
-    if isinstance(obj, F64Array):
-        return np.ascontiguousarray(obj, dtype="<f8").tobytes()  # msgspec writes bytes as base64
+    if isinstance(obj, WireArray):
+        return obj.to_wire()
     if isinstance(obj, np.ndarray):
-        return obj.tolist()  # NaN (only where unknown is allowed) is written as null
+        return obj.tolist()  # NaN is written as null (only ``to_builtins`` meets one: records refuse them)
     if isinstance(obj, np.generic):
         return obj.item()
     raise NotImplementedError(f"cannot encode {type(obj).__name__}")
@@ -239,9 +331,10 @@ class Limits:
 # ----------------------------------------------------------------------------- the base
 
 
-class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, kw_only=True):
+class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, kw_only=True, omit_defaults=True):
     """A payload kind. Built with arrays or anything array-like; checked and converted on construction
-    and on decoding, so a record in hand is always well-formed."""
+    and on decoding, so a record in hand is always well-formed. A field whose default is None is unknown
+    when None, and then left out of the message (decoding refuses an explicit null)."""
 
     SCHEMA: ClassVar[str] = ""  # the schema name in the log: rac.<Name> or a foxglove.* type
     LARGE: ClassVar[bool] = False  # may be megabytes (pictures): see Limits.max_bytes
@@ -271,7 +364,7 @@ class Record(msgspec.Struct, frozen=True, forbid_unknown_fields=True, eq=False, 
                 continue
             if not optional:
                 raise WireError(f"{type(self).__name__}.{name}: refusing a non-finite number ({value})")
-            force_setattr(self, name, None)  # unknown: null on the wire
+            force_setattr(self, name, None)  # unknown: left out on the wire
 
     def check(self, limits: Limits) -> None:
         """What only the run's size can tell; raises WireError."""
@@ -281,18 +374,15 @@ _FIELD_CACHE: dict[type, tuple[tuple[tuple[str, ArraySpec, bool], ...], tuple[tu
 
 
 def _field_kinds(cls: type) -> tuple[tuple[tuple[str, ArraySpec, bool], ...], tuple[tuple[str, bool], ...]]:
-    """(name, array spec, optional) of a record's array fields and (name, optional) of its float fields."""
+    """(name, array spec, optional) of a record's array fields and (name, optional) of its float fields;
+    optional: its default is None (unknown)."""
     cached = _FIELD_CACHE.get(cls)
     if cached is None:
         arrays, floats = [], []
         hints = typing.get_type_hints(cls, include_extras=True)
-        for name in cls.__struct_fields__:
-            tp = hints[name]
-            optional = False
-            if typing.get_origin(tp) in (typing.Union, types.UnionType):
-                members = [a for a in typing.get_args(tp) if a is not type(None)]
-                optional = len(members) < len(typing.get_args(tp))
-                tp = members[0] if len(members) == 1 else tp
+        for info in msgspec.structs.fields(cls):
+            name, tp = info.name, hints[info.name]
+            optional = info.default is None
             spec = array_spec(tp)
             if spec is not None:
                 arrays.append((name, spec, optional))
@@ -368,26 +458,6 @@ def _prefixed(what: str, text: str) -> str:
         text = text[:1].lower() + text[1:]
     text = text.replace("expected `bytes`", "expected a base64 string")
     return text if text.startswith(f"{what}.") else f"{what}: {text}"
-
-
-def json_schema(kind: Any) -> dict[str, Any]:
-    """The JSON Schema of a record kind, with every reference inlined (Foxglove reads inline schemas)."""
-    (root,), components = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
-    return _inline(root, components)
-
-
-def _inline(node: Any, components: dict[str, Any]) -> Any:
-    if isinstance(node, dict):
-        ref = node.get("$ref")
-        if isinstance(ref, str) and ref.startswith("#/$defs/"):
-            return _inline(components[ref.removeprefix("#/$defs/")], components)
-        out = {k: _inline(v, components) for k, v in node.items()}
-        if "discriminator" in out and "mapping" in out["discriminator"]:
-            out["discriminator"] = {"propertyName": out["discriminator"]["propertyName"]}
-        return out
-    if isinstance(node, list):
-        return [_inline(v, components) for v in node]
-    return node
 
 
 def to_builtins(obj: Any) -> Any:

@@ -13,25 +13,28 @@ from hypothesis import strategies as st
 
 from protocol import foxglove
 from protocol.errors import WireError
-from protocol.keys import TOPICS, decode_topic
-from protocol.records import (
+from protocol.keys import TOPICS, decode_topic, schema_name
+from protocol.log_records import (
     BasisInfo,
+    GridF64,
+    RecorderSummary,
+    RejectedPayload,
+    RunContext,
+    SequenceCounts,
+)
+from protocol.records import (
     CommandMsg,
     ErrorSet,
     FaultBatch,
     FaultDecision,
     FloodMsg,
-    GridF64,
     ModeEvent,
     Observation,
     PhaseEvent,
     ProcessFaultMsg,
-    RecorderSummary,
     RejectedEvent,
-    RejectedPayload,
     RobotEvent,
     RobotStateMsg,
-    RunContext,
     StartMsg,
     StatusMsg,
     StopMsg,
@@ -39,7 +42,8 @@ from protocol.records import (
     TruthMsg,
     WorldSummary,
 )
-from protocol.wire import Limits, decode, dumps, encode, f64_from_bytes, json_schema, to_builtins
+from protocol.schema import json_schema
+from protocol.wire import Limits, decode, dumps, encode, f64_from_bytes, to_builtins
 
 LIMITS = Limits(n=5, m=4, a_min=1e-3, a_max=1.0, bounds=(0.0, 1.0, 0.0, 1.0))
 
@@ -67,7 +71,7 @@ def state(**changes) -> RobotStateMsg:
 
 def truth(n: int = 5) -> TruthMsg:
     nan = np.full(n, np.nan)
-    return TruthMsg(
+    return TruthMsg.of(
         t=1.0,
         tick=20,
         positions=np.full((n, 2), 0.5),
@@ -80,8 +84,10 @@ def truth(n: int = 5) -> TruthMsg:
         bound=None,
         min_eig_sum=1e-6,
         errors=ErrorSet(linf=nan, l2=nan, linf_opt=nan, l2_opt=nan),
-        modes=np.array([-1, 0, 1, 2, 2]),
+        modes=np.array([-1, 0, 1, 2, 2])[:n],
         alive=np.ones(n, bool),
+        converged=False,
+        missed_ticks=0,
     )
 
 
@@ -158,7 +164,9 @@ def every_record() -> list:
         ProcessFaultMsg(kind="crash", robot=3, t=4.0, pid=1234),
         RunContext(basis=basis, phi=grid, phi_optimal=grid),
         RejectedPayload(key="rac/x/y", reason="r", payload=b"\x00\xff", seq=None, stamp_ns=5),
-        RecorderSummary(status="finished", messages=3),
+        RecorderSummary(
+            status="finished", messages=3, bytes=30, rejected=0, per_topic={"/x": 3}, sequences=SequenceCounts()
+        ),
         foxglove.log_line(1_700_000_000_000_000_000, "warning", "hello", name="world"),
         foxglove.grid(1, np.ones((2, 3)), origin=(0, 0), cell_size=(0.1, 0.1)),
         foxglove.scene_update(
@@ -179,15 +187,47 @@ def test_every_record_round_trips_exactly_and_matches_its_schema(record):
     back = decode(kind, encode(record), LIMITS if not isinstance(record, RunContext) else None)
     assert type(back) is type(record)
     assert encode(back) == encode(record)  # floats survive JSON bit for bit; arrays come back exact
-    jsonschema.validate(json.loads(encode(record)), json_schema(kind))  # the log's schema says what is sent
+    schema = json_schema(kind, schema_name(kind))  # the log's schema says what is sent, under either draft
+    for validator in (jsonschema.Draft7Validator, jsonschema.Draft202012Validator):
+        validator(schema).validate(json.loads(encode(record)))
 
 
-def test_parameter_vectors_are_exact_and_unknowns_are_null():
+def test_parameter_vectors_are_exact_and_unknowns_are_left_out():
     s = state(a_hat=np.array([0.1, 1 / 3, 2 / 7, 1e-3]))
     assert np.array_equal(decode(RobotStateMsg, encode(s), LIMITS).a_hat, s.a_hat)
     assert json.loads(encode(s))["a_hat"] == f64(s.a_hat)  # standard base64 of the little-endian bytes
     wire = json.loads(encode(truth()))
-    assert wire["centroid_error"] == [None] * 5 and wire["lyapunov"] is None and wire["cost_model"] is None
+    assert {"lyapunov", "cost_model", "bound"}.isdisjoint(wire) and wire["cost"] == 0.01
+    assert [sorted(r) for r in wire["robots"][:2]] == [
+        ["alive", "id", "mode", "param_error", "position"],
+        ["alive", "id", "mode", "param_error", "position"],
+    ]  # centroid_error and the reconstruction errors are unknown
+    back = decode(TruthMsg, encode(truth()), LIMITS)
+    assert np.isnan(back.centroid_error).all() and back.lyapunov is None
+    np.testing.assert_array_equal(back.param_error, np.arange(5) / 10)
+    np.testing.assert_array_equal(back.positions, np.full((5, 2), 0.5))
+    assert back.modes.tolist() == [-1, 0, 1, 2, 2] and back.alive.all()
+
+
+def test_points_are_objects_and_samples_are_columns_on_the_wire():
+    (obs, *_), wire = every_record(), None
+    wire = json.loads(encode(obs))
+    assert wire["position"] == {"x": 0.5, "y": 0.25}
+    assert wire["samples"] == {"x": [0.45, 0.5], "y": [0.2, 0.25], "phi": [0.3, 0.31]}
+    back = decode(Observation, encode(obs), LIMITS)
+    assert back.samples.shape == (2, 3)
+    np.testing.assert_array_equal(back.samples, obs.samples)
+    moved = back.position + 0.1  # what is computed from a record's array is a plain array
+    assert type(moved) is np.ndarray and type(back.samples[:, 2] * 2) is np.ndarray
+
+
+def test_an_explicit_null_is_refused_where_a_value_may_be_left_out():
+    wire = json.loads(encode(truth()))
+    with pytest.raises(WireError, match="expected `float`, got `null` - at `\\$.lyapunov`"):
+        decode(TruthMsg, json.dumps({**wire, "lyapunov": None}).encode(), LIMITS)
+    wire["robots"][0]["centroid_error"] = None
+    with pytest.raises(WireError, match="got `null` - at `\\$.robots\\[0\\].centroid_error`"):
+        decode(TruthMsg, json.dumps(wire).encode(), LIMITS)
 
 
 @given(st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=12))
@@ -228,8 +268,9 @@ def f64(values) -> str:
         (patched(seq=1.5), "expected `int`, got `float` - at `$.seq`"),
         (patched(seq=2**60), "expected `int` <= 9007199254740991 - at `$.seq`"),
         (patched(stamp="now"), "expected `float`, got `str` - at `$.stamp`"),
-        (patched(position=[0.1]), "expected `array` of length 2 - at `$.position`"),
-        (patched(position=[0.1, 7.0]), "state.position: expected a point in Q's box"),
+        (patched(position=[0.1, 0.2]), "expected `object`, got `array` - at `$.position`"),
+        (patched(position={"x": 0.1}), "object missing required field `y` - at `$.position`"),
+        (patched(position={"x": 0.1, "y": 7.0}), "state.position: expected a point in Q's box"),
         (patched(a_hat=[0.1, 0.2, 0.3, 0.4]), "state: expected a base64 string, got `array` - at `$.a_hat`"),
         (patched(a_hat="not base64!"), "state: invalid base64 encoded string - at `$.a_hat`"),
         (patched(a_hat="AAAAAAA="), "state.a_hat: expected a whole number of float64, got 5 bytes"),
@@ -260,11 +301,11 @@ def test_bad_state_payloads_are_rejected_with_a_reason(payload, message):
 
 
 def test_deep_nesting_inside_an_object_is_a_wire_error_not_a_recursion_error():
-    bomb = b'{"robot": 0, "seq": 0, "stamp": 0, "event": "rejected", "key": ' + b"[" * 20000 + b"]" * 20000 + b"}"
+    bomb = b'{"robot": 0, "seq": 0, "stamp": 0, "kind": "rejected", "key": ' + b"[" * 20000 + b"]" * 20000 + b"}"
     with pytest.raises(WireError):
         decode(RobotEvent, bomb, Limits(n=5, m=4))
     with pytest.raises(WireError):
-        decode(TruthMsg, b'{"t": 0, "positions": ' + b"[" * 200000 + b"}", LIMITS)
+        decode(TruthMsg, b'{"t": 0, "robots": ' + b"[" * 200000 + b"}", LIMITS)
 
 
 def test_a_huge_message_is_rejected_before_parsing():
@@ -273,37 +314,56 @@ def test_a_huge_message_is_rejected_before_parsing():
         decode(FloodMsg, huge, LIMITS)
 
 
+def observation(**samples) -> bytes:
+    return json.dumps(
+        {
+            "robot": 1,
+            "seq": 0,
+            "stamp": 0,
+            "tick": 0,
+            "position": {"x": 0, "y": 0},
+            "samples": samples,
+            "neighbours": [],
+        }
+    ).encode()
+
+
 @pytest.mark.parametrize(
     "kind, payload, message",
     [
         (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1]}', "flood.modes: expected 5 entries"),
         (FloodMsg, b'{"robot": 0, "seq": 0, "stamp": 0, "modes": [0, 1, 2, 3, 0]}', "expected `int` <= 2"),
+        (Observation, observation(x=[], y=[], phi=[]), "1 to 64"),
         (
             Observation,
-            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [], "neighbours": []}',
-            "1 to 64",
+            observation(x=[0], y=[0], phi=[]),
+            "expected columns x, y and phi of one length, got lengths 1, 1, 0",
         ),
-        (
-            Observation,
-            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0]], "neighbours": []}',
-            "expected `array` of length 3 - at `$.samples[0]`",
-        ),
-        (
-            Observation,
-            b'{"robot": 1, "seq": 0, "stamp": 0, "tick": 0, "position": [0, 0], "samples": [[0, 0, "x"]], '
-            b'"neighbours": []}',
-            "expected `float`, got `str` - at `$.samples[0][2]`",
-        ),
-        (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "event": "dance"}', "invalid value 'dance' - at `$.event`"),
+        (Observation, observation(x=[0], y=[0], phi=["x"]), "expected `float`, got `str` - at `$.samples.phi[0]`"),
+        (Observation, observation(x=[0], y=[0]), "object missing required field `phi` - at `$.samples`"),
+        (Observation, observation(x=[[0]], y=[0], phi=[0]), "expected `float`, got `array` - at `$.samples.x[0]`"),
+        (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "kind": "dance"}', "invalid value 'dance' - at `$.kind`"),
+        (RobotEvent, b'{"robot": 0, "seq": 0, "stamp": 0, "event": "phase"}', "missing required field `kind`"),
         (StartMsg, b'{"start_unix_ns": 0, "speedup": 1, "run_id": "x"}', "expected `int` >= 1 - at `$.start_unix_ns`"),
         (StartMsg, b'{"start_unix_ns": 5, "speedup": 1000, "run_id": "x"}', "expected `float` <= 100"),
         (StopMsg, b"\x00garbage", "JSON is malformed"),
         (StopMsg, b'{"reason": 5}', "expected `str`, got `int`"),
-        (TruthMsg, encode(truth(3)), "truth.positions: expected 5 entries (one per robot), got 3"),
+        (TruthMsg, encode(truth(3)), "truth.robots: expected 5 entries (one per robot), got 3"),
+        (
+            TruthMsg,
+            encode(truth()).replace(b'"id":1', b'"id":4'),
+            "truth.robots[1].id: expected 1 (one entry per robot, in id order), got 4",
+        ),
+        (
+            FaultBatch,
+            b'{"receiver": 1, "decisions": [{"t": 0.0, "kind": "flood", "sender": 1, "receiver": 2, "seq": 0, '
+            b'"reason": "loss", "delays": []}]}',
+            "faults.decisions[0].receiver: expected 1, got 2",
+        ),
         (
             FaultBatch,
             b'{"receiver": 1, "decisions": [[0.0, "flood", 1, 2, 0, "loss", []]]}',
-            "faults.decisions[0].receiver: expected 1, got 2",
+            "expected `object`, got `array` - at `$.decisions[0]`",
         ),
     ],
 )
@@ -328,13 +388,6 @@ def test_a_key_names_the_sender_and_the_record_must_agree():
         decode_topic("/robot/3/state", payload, LIMITS)
     with pytest.raises(WireError, match="not a topic"):
         decode_topic("/robot/\u00b2/state", payload, LIMITS)
-
-
-def test_every_topic_has_a_schema_that_generates():
-    for topic in TOPICS:
-        schema = json_schema(topic.kind)
-        assert "$ref" not in json.dumps(schema)  # inlined: Foxglove reads inline schemas
-        assert schema.get("type") == "object" or "anyOf" in schema
 
 
 def test_the_strict_json_helper_writes_nan_as_null():

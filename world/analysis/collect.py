@@ -24,10 +24,13 @@ from protocol import foxglove
 from protocol.config import scenario_from_dict
 from protocol.errors import ConfigError, WireError
 from protocol.keys import REJECTED_TOPIC, decode_topic, topic_of
+from protocol.log_records import (
+    BasisInfo,
+    RunContext,
+)
 from protocol.reading import Damage, LogFile, RawMessage
 from protocol.recording import SequenceTracker
 from protocol.records import (
-    BasisInfo,
     EventMsg,
     FaultBatch,
     FloodMsg,
@@ -35,7 +38,6 @@ from protocol.records import (
     ProcessFaultMsg,
     RobotEvent,
     RobotStateMsg,
-    RunContext,
     StartMsg,
     StatusMsg,
     TruthMsg,

@@ -33,13 +33,15 @@ import numpy as np
 from agents.basis import GaussianBasis
 from protocol.clock import clock_models
 from protocol.errors import LogReadError, WireError
-from protocol.reading import Damage, LogFile, RawMessage, scan_log
-from protocol.records import (
+from protocol.log_records import (
     BasisInfo,
-    ModeEvent,
-    PhaseEvent,
     RecorderSummary,
     SequenceCounts,
+)
+from protocol.reading import Damage, LogFile, RawMessage, scan_log
+from protocol.records import (
+    ModeEvent,
+    PhaseEvent,
     StatusMsg,
     TourEvent,
     TruthMsg,
@@ -101,6 +103,8 @@ class RunLog:
         self.damage: Damage = b.file.damage
         self.metadata = b.file.metadata
         self.profile = b.file.profile
+        self.writer = b.file.library  # "rac 0.2.0"
+        self.log_format = b.file.log_format
         self.scenario = b.scenario
         self.basis: BasisInfo | None = b.basis
         self.grids = b.grids

@@ -79,6 +79,8 @@ def _run_section(run: RunLog) -> dict[str, Any]:
     return {
         "run_id": run.run_id,
         "path": str(run.path),
+        "writer": run.writer,
+        "log_format": run.log_format,
         "file_bytes": run.file_bytes,
         "messages": sum(c.count for c in run.channels.values()),
         "scenario": scenario,

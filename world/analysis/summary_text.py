@@ -194,7 +194,10 @@ def _render_checkers(c: dict[str, Any]) -> list[str]:
 def render(summary: Summary, *, everything: bool = False) -> str:
     """The summary as text that fits a terminal (``everything``: every topic, robot and link)."""
     r = summary.run
-    lines = [f"run {r['run_id']}  {r['path']}  ({_size(r['file_bytes'])}, {r['messages']} messages)"]
+    lines = [
+        f"run {r['run_id']}  {r['path']}  ({_size(r['file_bytes'])}, {r['messages']} messages)",
+        f"written by {r['writer'] or 'an unnamed writer'}, log format {r['log_format']}",
+    ]
     s = r["scenario"]
     if s is None:
         lines.append("scenario: not in the log")

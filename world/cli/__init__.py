@@ -145,8 +145,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from protocol.version import LOG_FORMAT, VERSION
+
     parser = argparse.ArgumentParser(prog="rac", description="Robust adaptive coverage for robot networks.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
+    parser.add_argument("--version", action="version", version=f"rac {VERSION} (log format {LOG_FORMAT})")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("config", help="print the resolved scenario as documented TOML")

@@ -158,6 +158,7 @@ def bench_processes(
             "recorder_cpu_s": report.usage["recorder"].cpu_s if "recorder" in report.usage else None,
             "router_cpu_s": report.usage["router"].cpu_s if "router" in report.usage else None,
             "messages": r.messages if r else None,
+            "bytes_per_message": r.bytes / r.messages if r and r.messages else None,
             "sequence_gaps": r.sequences.total_gaps if r else None,
             "cost_ratio": w.cost_ratio if w else None,
             "log": str(report.log_path),

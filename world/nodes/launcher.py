@@ -28,7 +28,11 @@ from protocol.errors import ConfigError, RuntimeFailure
 from protocol.keys import Keys
 from protocol.lifecycle import LEASE_ENV, ExitStatus, lease_for
 from protocol.log_end import last_log_time, recorder_summary
-from protocol.records import RecorderSummary, StopMsg, WorldSummary
+from protocol.log_records import RecorderSummary
+from protocol.records import (
+    StopMsg,
+    WorldSummary,
+)
 from protocol.scenario import Scenario
 from protocol.transport import wall_ns
 from protocol.wire import encode

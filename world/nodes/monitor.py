@@ -19,7 +19,12 @@ from protocol import foxglove
 from protocol.clock import RunClock
 from protocol.errors import WireError
 from protocol.keys import Keys
-from protocol.records import RecorderSummary, StartMsg, StatusMsg, TruthMsg
+from protocol.log_records import RecorderSummary
+from protocol.records import (
+    StartMsg,
+    StatusMsg,
+    TruthMsg,
+)
 from protocol.scenario import Scenario
 from protocol.transport import AsyncInbox, Envelope, Transport
 from protocol.wire import Limits, decode

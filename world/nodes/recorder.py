@@ -25,8 +25,12 @@ from protocol.config import decode_scenario, scenario_to_json, scenario_to_toml
 from protocol.errors import WireError
 from protocol.keys import Keys
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
+from protocol.log_records import (
+    RecorderSummary,
+    RunContext,
+)
 from protocol.recording import RunLogWriter
-from protocol.records import RecorderSummary, RunContext, StopMsg
+from protocol.records import StopMsg
 from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, fetch_when_served, wall_ns
 from protocol.wire import Limits, decode, encode
 
@@ -114,7 +118,7 @@ class RecorderProcess:
             self.summary = (
                 writer.summary("failed", error=str(exc), path=str(self.path))
                 if writer is not None
-                else RecorderSummary(status="failed", error=str(exc), path=str(self.path))
+                else RecorderSummary.failed(str(exc), str(self.path))
             )
             log.error("%s", exc)
             self._announce(self.summary)

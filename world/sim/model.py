@@ -13,13 +13,12 @@ import numpy as np
 
 from agents.core import PHASE_MODE
 from agents.geometry import Cell
-from protocol.records import CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
+from protocol.records import ERROR_NAMES, CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
 from protocol.scenario import Scenario
 from world.sim.bound import theorem_bound
 from world.sim.topology import voronoi_cells, voronoi_neighbours
 from world.sim.truth import Truth, coverage_costs, reconstruction_errors
 
-ERROR_KEYS = ("linf", "l2", "linf_opt", "l2_opt")
 _PENDING_POINTS_MAX = 4096  # path points held for the world's Lambda_j before they are added (K: 7 MB at m = 225)
 
 
@@ -241,7 +240,7 @@ class WorldModel:
         nan = np.full(n, math.nan)
         centroid_error, param_error = nan.copy(), nan.copy()
         modes = np.full(n, -1)
-        errors = {k: nan.copy() for k in ERROR_KEYS}
+        errors = {k: nan.copy() for k in ERROR_NAMES}
         a_opt = truth.optimal.a
         states = {i: self.latest[i] for i in ids if i in self.latest}
         for i, s in states.items():
@@ -269,7 +268,7 @@ class WorldModel:
                 lambda0=e.lambda0,
                 a_max=e.a_max,
             )
-        return TruthMsg(
+        return TruthMsg.of(
             t=self.t,
             tick=self.tick,
             positions=self.positions.copy(),

@@ -24,7 +24,11 @@ from scipy.spatial import cKDTree
 from agents.basis import GaussianBasis
 from agents.geometry import Geometry, Region, make_geometry, make_region
 from protocol.errors import WireError
-from protocol.records import BasisInfo, GridF64, RunContext
+from protocol.log_records import (
+    BasisInfo,
+    GridF64,
+    RunContext,
+)
 from protocol.scenario import Scenario
 from protocol.wire import decode
 from world.sim.basis_fit import resolve_basis

@@ -9,7 +9,6 @@ import json
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import pytest
 from conftest import rac_in_process, small_scenario
 from msgspec.structs import replace
@@ -80,9 +79,7 @@ def _last_truth_changed(clean, edit: Callable[[TruthMsg], TruthMsg], extra: Call
 
 
 def _modes_with(truth: TruthMsg, robot: int, mode: int) -> TruthMsg:
-    modes = truth.modes.copy()
-    modes[robot] = mode
-    return replace(truth, modes=modes)
+    return truth.with_robot(robot, mode=mode)
 
 
 def _no_cover_event(robot: int):
@@ -158,14 +155,7 @@ def test_flood_latency_fails_when_a_robot_learns_too_late(clean):
 
 def test_convergence_checkers_fail_on_planted_final_values(clean):
     assert verdict(_last_truth_changed(clean, lambda t: replace(t, consensus=0.1)), "consensus").status == FALSE
-    errors = lambda t: replace(
-        t,
-        centroid_error=np.where(
-            np.arange(t.centroid_error.size) == 0,
-            0.2,  # noqa: E731
-            t.centroid_error,
-        ),
-    )
+    errors = lambda t: t.with_robot(0, centroid_error=0.2)  # noqa: E731
     assert verdict(_last_truth_changed(clean, errors), "centroids").status == FALSE
     assert verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1e-3)), "bound-17").status == FALSE
     informative = verdict(_last_truth_changed(clean, lambda t: replace(t, bound=1.0)), "bound-17")

@@ -1,5 +1,6 @@
-"""Foxglove: every ``foxglove.*`` message of a real log against the official JSON schemas (npm package
-``@foxglove/schemas``, pinned), and the layout that ships with the project."""
+"""Foxglove and Lichtblick: every channel of a real log read the way the apps read it (``foxglove_reader``),
+every message validated under drafts 7 and 2020-12, every ``foxglove.*`` message against the official
+JSON schemas (npm package ``@foxglove/schemas``, pinned), and the layout that ships with the project."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from foxglove_reader import datatypes, field_type
 from mcap.reader import make_reader
 
 from protocol import foxglove
@@ -80,10 +82,14 @@ class RawLog:
     def __init__(self, path: Path) -> None:
         self.run = read_run(path)
         self.schemas: dict[str, str] = {}
+        self.schema_data: dict[str, dict] = {}  # schema name -> its JSON Schema
         self.messages: dict[str, list] = {}
         with path.open("rb") as f:
-            for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            reader = make_reader(f)
+            self.header = reader.get_header()
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
                 self.schemas[channel.topic] = schema.name
+                self.schema_data[schema.name] = json.loads(schema.data)
                 self.messages.setdefault(channel.topic, []).append(json.loads(message.data))
 
     def json(self, topic: str) -> list:
@@ -95,6 +101,41 @@ def clean(real_run):
     code, _logs, _pids, mcap, output = real_run
     assert mcap.is_file(), f"the real run wrote no log (exit {code}):\n{output[-2000:]}"
     return RawLog(mcap)
+
+
+@pytest.fixture(scope="module")
+def lockstep(lockstep_log):
+    return RawLog(lockstep_log)
+
+
+def _every_channel_reads_and_every_message_validates(log: RawLog) -> dict[str, int]:
+    validated: dict[str, int] = {}
+    for name, schema in log.schema_data.items():
+        datatypes(schema, name)  # Refused: the app would show an error instead of the channel
+        validators = [jsonschema.Draft7Validator(schema), jsonschema.Draft202012Validator(schema)]
+        for topic in (t for t, n in log.schemas.items() if n == name):
+            for k, message in enumerate(log.json(topic)):
+                for v in validators:
+                    errors = list(v.iter_errors(message))
+                    assert not errors, f"{topic} message {k} ({type(v).__name__}): {errors[0].message}"
+                validated[name] = validated.get(name, 0) + 1
+    return validated
+
+
+def test_every_channel_of_a_lockstep_log_reads_in_the_apps_and_validates_under_both_drafts(lockstep):
+    validated = _every_channel_reads_and_every_message_validates(lockstep)
+    assert {"rac.RobotState", "rac.Observation", "rac.Command", "rac.Truth", "rac.Event", "rac.Status"} <= set(
+        validated
+    )
+    assert sum(validated.values()) == sum(len(v) for v in lockstep.messages.values())
+
+
+@pytest.mark.processes
+def test_every_channel_of_a_real_log_reads_in_the_apps_and_validates_under_both_drafts(clean):
+    validated = _every_channel_reads_and_every_message_validates(clean)
+    assert len(validated) == len(set(clean.schemas.values())) >= 11  # every schema of a default run
+    assert sum(validated.values()) == sum(len(v) for v in clean.messages.values())
+    assert clean.header.library.startswith("rac 0.") and clean.header.profile == "rac"
 
 
 def built_messages() -> dict[str, list[dict]]:
@@ -223,16 +264,42 @@ def test_the_3d_panel_shows_the_scene_and_the_estimate_of_a_real_log(clean):
     assert grid["colorMode"] == "colormap" and "colorField" not in grid  # Foxglove picks the grid's one field
 
 
-@pytest.mark.processes
-def test_the_plot_panels_plot_cost_and_consensus_fields_of_a_real_log(clean):
-    paths = [p["value"] for pid, cfg in layout()["configById"].items() if pid.startswith("Plot!") for p in cfg["paths"]]
-    assert "/world/truth.cost" in paths and "/world/truth.consensus" in paths
-    truth = clean.json("/world/truth")
+def plot_paths() -> list[str]:
+    return [p["value"] for pid, cfg in layout()["configById"].items() if pid.startswith("Plot!") for p in cfg["paths"]]
+
+
+def value_at(message: dict, path: str):
+    """What a message path's field path names in one message (None where it is left out)."""
+    node = message
+    for step in path.split("."):
+        name, _, index = step.partition("[")
+        node = node.get(name) if isinstance(node, dict) else None
+        if index and node is not None:
+            k = int(index.rstrip("]"))
+            node = node[k] if k < len(node) else None
+    return node
+
+
+def test_every_plot_path_of_the_layout_names_a_number_in_its_topics_schema():
+    from protocol.keys import topic_of
+    from protocol.recording import topic_schema
+
+    paths = plot_paths()
+    assert {"/robot/0/state.position.x", "/robot/0/cmd.velocity.x", "/world/truth.cost"} <= set(paths)
+    assert "/world/truth.consensus" in paths
     for path in paths:
-        topic, name = path.split(".", 1)
-        assert clean.schemas[topic] == "rac.Truth"
-        values = [row[name] for row in truth]
-        assert all(v is None or isinstance(v, float) for v in values) and sum(v is not None for v in values) > 10
+        topic, field = path.split(".", 1)
+        name, data = topic_schema(topic_of(topic)[0].kind)
+        assert field_type(datatypes(json.loads(data), name), name, field) in {("float64", False), ("uint32", False)}
+
+
+@pytest.mark.processes
+def test_the_plot_panels_plot_position_command_cost_and_consensus_of_a_real_log(clean):
+    for path in plot_paths():
+        topic, field = path.split(".", 1)
+        values = [value_at(m, field) for m in clean.json(topic)]
+        assert all(v is None or isinstance(v, float | int) for v in values), path
+        assert sum(v is not None for v in values) > 10, path
     (log_panel,) = [cfg for pid, cfg in layout()["configById"].items() if pid.startswith("RosOut!")]
     found = topic_of(log_panel["topicToRender"])  # warnings only: a smooth run has none
     assert found is not None and schema_name(found[0].kind) == "foxglove.Log"

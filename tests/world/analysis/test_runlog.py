@@ -438,7 +438,7 @@ def test_fault_batches_and_process_faults_become_arrays(tmp_path):
 def _truth(n: int, t: float, cost: float, *, consensus: float | None = None, alive=None) -> TruthMsg:
     """A ground-truth sample that knows only the cost (and what is given)."""
     nan = np.full(n, np.nan)
-    return TruthMsg(
+    return TruthMsg.of(
         t=t,
         tick=round(t * 20),
         positions=np.full((n, 2), 0.5),
@@ -453,6 +453,8 @@ def _truth(n: int, t: float, cost: float, *, consensus: float | None = None, ali
         errors=ErrorSet(nan, nan, nan, nan),
         modes=np.full(n, -1),
         alive=np.ones(n, bool) if alive is None else np.array(alive),
+        converged=False,
+        missed_ticks=0,
     )
 
 

@@ -12,6 +12,7 @@ from conftest import rac_in_process as rac
 from test_runlog import SYNTHETIC, LogBuilder, _truth, chunk_indexes, copy_log, library_counts, stream_count
 
 from protocol.records import FaultBatch, FaultDecision, FloodMsg, ProcessFaultMsg
+from protocol.version import LOG_FORMAT, VERSION
 from world.analysis import summary as summary_module
 from world.analysis.checkers import Verdict
 from world.analysis.runlog import read_run
@@ -59,6 +60,7 @@ def test_the_json_form_is_the_summary(clean):
     data = json.loads(done.stdout)
     expected = summarize(read_run(clean)).as_json()
     assert data == expected
+    assert (data["run"]["writer"], data["run"]["log_format"]) == (f"rac {VERSION}", LOG_FORMAT)
     assert set(data) == {
         "run",
         "robots",
@@ -85,6 +87,7 @@ def test_the_text_fits_a_terminal_and_says_what_happened(clean):
     assert f"scenario 'default', seed 0: {n} robots" in text
     assert f"outcome: {run.final_status.reason}" in text
     assert "damage: intact" in text
+    assert f"written by rac {VERSION}, log format {LOG_FORMAT}" in lines
     assert f"robots ({n}), final modes: " + "  ".join(f"{i} cover" for i in range(n)) in text
     for i in range(n):
         assert any(line.startswith(f"  robot {i:>2}    0.00 partition") and line.endswith("cover") for line in lines)
@@ -306,6 +309,8 @@ def test_many_robots_are_condensed_in_the_terminal():
         run={
             "run_id": "x",
             "path": "x.mcap",
+            "writer": "rac 0.2.0",
+            "log_format": 2,
             "file_bytes": 10,
             "messages": 0,
             "scenario": None,

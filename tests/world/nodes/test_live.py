@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REAL_RUN
+from foxglove_reader import datatypes
 from mcap.reader import make_reader
 from procs import Spawned
 
@@ -144,6 +145,8 @@ def test_a_foxglove_client_watches_the_run_live_and_a_late_one_gets_the_latest_s
         assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
         assert (channel["schemaName"], channel["schema"].encode()) == (in_log[name].name, in_log[name].data)
     assert topic_schema(TruthMsg)[0] == in_log["/world/truth"].name == "rac.Truth"
+    for channel in seen["channels"].values():  # every channel advertised is one the apps read
+        datatypes(json.loads(channel["schema"]), channel["schemaName"])
     # the shipped layout's topics, live and in the file
     layout_topics = {t.split(".")[0] for t in _layout_topics(json.loads(LAYOUT.read_text()))} - {"/clicked_point"}
     assert {"/viz/scene", "/viz/phi_hat", "/world/truth", "/world/log"} <= layout_topics

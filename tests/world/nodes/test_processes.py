@@ -166,7 +166,7 @@ def test_fidelity_with_the_lockstep_runner(clean_run):
     scenario = load_scenario(None, RUN)
     truth = compute_truth(scenario)
     lock = summary(run_lockstep(scenario, truth), truth)
-    l2 = float(np.mean([e for e in final["errors"]["l2"] if e is not None]))
+    l2 = float(np.mean([r["l2"] for r in final["robots"] if "l2" in r]))
     assert final["cost"] == pytest.approx(lock["cost"], rel=0.02)
     assert l2 <= 1.05 * lock["l2"]
 
