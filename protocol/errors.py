@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 
+def one_line(text: str) -> str:
+    """``text`` as one printable line: a newline or another control character in what a user gave is
+    shown escaped (``\\n``), so every error stays one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class RacError(Exception):
     """Base of every error this project raises on purpose."""
 

@@ -57,7 +57,7 @@ REJECTED_TOPIC = "/_recorder/rejected"
 
 def valid_run_id(run_id: str) -> bool:
     """Run ids are one key chunk: letters, digits, '-' and '_' only."""
-    return bool(_RUN_ID.match(run_id))
+    return bool(_RUN_ID.fullmatch(run_id))  # match would take "abc\n": $ matches before a final newline
 
 
 def parse_id(chunk: str) -> int | None:

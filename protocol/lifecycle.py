@@ -38,9 +38,10 @@ class ExitStatus(enum.IntEnum):
     """Exit status of every command and process of the project."""
 
     OK = 0  # done; for runs: converged; for rac check: every property holds
-    FAILED = 1  # a run, a process or a property failed
-    USAGE = 2  # bad input: scenario, files, arguments (rac check: some property undecided)
+    FAILED = 1  # a run, a process or a property failed; an error met once the work had started
+    USAGE = 2  # bad input or usage (scenario, files, arguments, paths), found before any work; only that
     NOT_CONVERGED = 3  # a run reached its time limit without converging
+    UNDECIDED = 4  # rac check: some property could not be decided, none is false
     INTERRUPTED = 130  # Ctrl-C or SIGTERM
 
 
@@ -58,11 +59,17 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def configure_logging(role: str, *, verbose: bool = False) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s",
-    )
+LOG_LEVEL_VARIABLE = "RAC_LOG_LEVEL"  # DEBUG, INFO or WARNING: what ``rac -v`` and ``-q`` hand to the processes
+
+
+def configure_logging(role: str, *, verbose: bool = False, quiet: bool = False) -> None:
+    """Log lines on stderr: debug with ``verbose``, warnings only with ``quiet``, else $RAC_LOG_LEVEL's
+    level (info when unset or not a level). The choice is handed to the processes this one starts."""
+    if verbose or quiet:
+        os.environ[LOG_LEVEL_VARIABLE] = "DEBUG" if verbose else "WARNING"
+    name = os.environ.get(LOG_LEVEL_VARIABLE, "INFO")
+    level = {"DEBUG": logging.DEBUG, "INFO": logging.INFO, "WARNING": logging.WARNING}.get(name, logging.INFO)
+    logging.basicConfig(level=level, format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s")
 
 
 def on_stop_signals(callback: Callable[[], None]) -> None:

@@ -15,6 +15,7 @@ is the caller's business (``protocol.keys.decode_topic``), with every failure co
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections.abc import Callable
@@ -23,7 +24,8 @@ from pathlib import Path
 from typing import BinaryIO
 
 from protocol.errors import LogReadError
-from protocol.version import LOG_FORMAT, VERSION
+from protocol.files import open_regular
+from protocol.version import refuse_format
 
 MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "rac"
@@ -210,7 +212,7 @@ class _Pass:
     def message(self, channel: int, sequence: int, log_time: int, publish_time: int, data: bytes) -> None:
         if self.log.log_format is None and self.log.profile == PROFILE:  # a writer always names it first
             self.log.log_format = -1
-            _refuse_format(self.log, -1, self.log.library)
+            refuse_format(self.log.path, -1, self.log.library)
         known = self.channels.get(channel)
         if known is None:
             if len(self.held) < MAX_HELD:
@@ -301,29 +303,13 @@ class _Pass:
             text = values.get("log_format", "")
             found = int(text) if text.isascii() and text.isdigit() and len(text) < 6 else -1
             self.log.log_format = found
-            _refuse_format(self.log, found, values.get("writer", self.log.library))
+            refuse_format(self.log.path, found, values.get("writer", self.log.library))
 
     def header(self, content: memoryview) -> None:
         self.log.profile, p = _string(content, 0)
         self.log.library, _ = _string(content, p)
         if self.log.profile == PROFILE and self.log.library == "rac":  # rac 0.1 named no version
-            _refuse_format(self.log, 1, "rac 0.1")
-
-
-def _refuse_format(log: LogFile, found: int, writer: str) -> None:
-    """LogReadError, in one line naming both formats, unless ``found`` is the format this rac reads."""
-    if found == LOG_FORMAT:
-        return
-    writer = "".join(c if c.isprintable() else "?" for c in writer[:60]) or "an unnamed writer"
-    shown = f"format {found}" if found >= 0 else "a format it does not name"
-    advice = (
-        "record the run again, or read it with the rac that wrote it"
-        if 0 <= found < LOG_FORMAT
-        else "read it with a rac that reads its format"
-    )
-    raise LogReadError(
-        f"{log.path}: a rac log in {shown} (written by {writer}); rac {VERSION} reads log format {LOG_FORMAT}: {advice}"
-    )
+            refuse_format(self.log.path, 1, "rac 0.1")
 
 
 class _Crc:
@@ -434,22 +420,36 @@ def _footer(content: memoryview, head: bytes, summary_crc: _Crc | None, state: _
         )
 
 
+class _Enough(Exception):
+    """``probe_log`` has what it wanted: the records before the first message."""
+
+
+def probe_log(path: str | Path) -> LogFile:
+    """The log's header and the records before its first message: enough to know it is a rac log in the
+    format this version reads (LogReadError, else), without reading it all."""
+
+    def stop(message: RawMessage, log: LogFile) -> None:
+        raise _Enough
+
+    return scan_log(path, stop)
+
+
 def scan_log(
     path: str | Path, on_message: Callable[[RawMessage, LogFile], None], *, check_crcs: bool = True
 ) -> LogFile:
     """One pass over a log, handing every readable message to ``on_message`` in file order, with what the
     pass has found so far (metadata and attachments come before a run's first message).
 
-    Raises LogReadError when the file cannot be opened or is not an MCAP file at all; any other damage is
-    described in the result's ``damage``."""
+    Raises LogReadError when the file cannot be opened (or is not a regular file) or is not an MCAP file at
+    all; any other damage is described in the result's ``damage``."""
     path = Path(path)
     try:
-        handle = path.open("rb")
+        handle = open_regular(path)
     except OSError as exc:
         raise LogReadError(f"{path}: expected a readable MCAP file, got {exc.strerror or exc}") from None
     with handle:
         try:
-            size = path.stat().st_size
+            size = os.fstat(handle.fileno()).st_size
             magic = handle.read(len(MAGIC))
         except OSError as exc:
             raise LogReadError(f"{path}: expected a readable MCAP file, got {exc.strerror or exc}") from None
@@ -468,6 +468,8 @@ def scan_log(
             _scan(handle, size, state)
         except OSError as exc:
             log.damage.error = f"read error: {exc.strerror or exc}"
+        except _Enough:
+            return log
         state.release_held()
         # a pass stopped early by a damaged record, in a file that does end like an MCAP file, is not a
         # truncation: the footer is there, the pass could not reach it

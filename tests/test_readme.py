@@ -56,7 +56,7 @@ def covered(command: str) -> str:
         return "hosts"
     if words[0] != "rac":
         return ""
-    if words[1] in ("router", "world", "recorder", "robot") or (words[1] == "run" and "--robots" in words):
+    if words[1] in ("router", "world", "recorder", "robot") or (words[1] == "run" and "--local-robots" in words):
         return "hosts"
     return words[1] if words[1] in RUNNERS else ""
 
@@ -209,6 +209,8 @@ def test_the_lockstep_commands(workspace):
     commands = by("lockstep")
     assert commands
     for command in commands:
+        for log in re.findall(r"--log (\S+)", command):  # a log is never replaced: the workspace's copy goes
+            (workspace / log).unlink(missing_ok=True)
         assert_clean(run(command, workspace, *small(), "-s", "run.duration=10"), (0, 3))
         for log in re.findall(r"--log (\S+)", command):
             assert (workspace / log).stat().st_size > 10_000

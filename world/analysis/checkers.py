@@ -20,6 +20,7 @@ import numpy as np
 from agents.geometry import make_geometry
 from protocol.faults import network_fault_end
 from protocol.flooding import Mode
+from protocol.lifecycle import ExitStatus
 from protocol.records import ModeEvent, TourEvent
 from world.analysis.runlog import RunLog
 from world.sim.bound import largest_param_error
@@ -81,7 +82,7 @@ def _tail(run: RunLog) -> float:
 
 def _alive_at_end(run: RunLog) -> list[int]:
     dead = dead_robots(run)
-    alive = run.truth.alive
+    alive = run.truth_series.alive
     if len(alive):
         return [i for i in range(run.n) if alive[-1][i] and i not in dead]
     return [i for i in range(run.n) if i not in dead]
@@ -105,8 +106,8 @@ def check_reach_cover(run: RunLog) -> Verdict:
     robots = _alive_at_end(run)
     if not _robust(run):  # the baselines cover from the start
         return Verdict("reach-cover", prop, TRUE, "baseline algorithm: every robot covers from t = 0")
-    last = {e.event.robot: e.t for e in run.events if isinstance(e.event, ModeEvent) and e.event.mode == "cover"}
-    modes = run.truth.modes
+    last = {e.event.robot: e.t for e in run.event_records if isinstance(e.event, ModeEvent) and e.event.mode == "cover"}
+    modes = run.truth_series.modes
     missing = [i for i in robots if i not in last and not (len(modes) and modes[-1][i] == Mode.COVER)]
     stats = {"robots": len(robots), "latest_cover_s": max(last.values(), default=math.nan)}
     if not missing:
@@ -138,7 +139,7 @@ def check_reach_cover(run: RunLog) -> Verdict:
 
 def check_stopped_at_tour(run: RunLog) -> Verdict:
     prop = "when any robot computes its tour, every other robot is stopped"
-    tours = [e for e in run.events if isinstance(e.event, TourEvent)]
+    tours = [e for e in run.event_records if isinstance(e.event, TourEvent)]
     if not tours:
         return Verdict("stopped-at-tour", prop, UNKNOWN, "no tour was planned")
     traj = run.trajectories
@@ -168,7 +169,7 @@ def check_tours_cover_centres(run: RunLog) -> Verdict:
     if not _robust(run):
         return Verdict("tours-cover-centres", prop, UNKNOWN, "the baselines do not explore")
     toured: defaultdict[int, int] = defaultdict(int)
-    for e in run.events:
+    for e in run.event_records:
         if isinstance(e.event, TourEvent):
             for c in e.event.centres:
                 toured[int(c)] += 1
@@ -202,7 +203,7 @@ def _lives(seq: np.ndarray) -> np.ndarray:
 def check_modes_forward(run: RunLog) -> Verdict:
     prop = "modes and tuple entries only move forward"
     bad = []
-    s = run.states
+    s = run.state_table
     for i in range(run.n):
         on = s.of(i)
         modes, seq, tick = s.mode[on].astype(int), s.seq[on], s.tick[on]
@@ -210,7 +211,7 @@ def check_modes_forward(run: RunLog) -> Verdict:
         modes, seq, tick, lives = modes[order], seq[order], tick[order], _lives(seq)[order]
         back = np.flatnonzero((np.diff(modes) < 0) & (np.diff(lives) == 0)) + 1
         bad += [{"robot": i, "tick": int(tick[k]), "from": int(modes[k - 1]), "to": int(modes[k])} for k in back]
-    f = run.floods
+    f = run.flood_table
     tuples = 0
     for i in range(run.n):
         on = np.flatnonzero(f.robot == i)
@@ -235,7 +236,7 @@ def check_own_slot(run: RunLog) -> Verdict:
     T, n = run.scenario.control.tdma_period, run.n
     allow = 3.0 * run.scenario.clocks.jitter  # true send times ignore a reading's noise
     slot = T / n
-    f = run.floods
+    f = run.flood_table
     bad, dev = [], []
     for robot, seq, t in zip(f.robot.tolist(), f.seq.tolist(), f.t.tolist()):
         ok = False
@@ -269,7 +270,7 @@ def flood_latencies(run: RunLog) -> tuple[float | None, dict[int, float], int]:
     entered explore, each robot's delay from then to its (first) tour plan, and how many robots explored."""
     explore: dict[int, float] = {}
     tours: dict[int, float] = {}
-    for e in run.events:
+    for e in run.event_records:
         if isinstance(e.event, ModeEvent) and e.event.mode == "explore":
             explore.setdefault(e.event.robot, e.t)
         elif isinstance(e.event, TourEvent):
@@ -318,11 +319,11 @@ def _final(run: RunLog, values: np.ndarray) -> np.ndarray:
 def check_consensus(run: RunLog) -> Verdict:
     prop = "parameter consensus: final spread, and bias against the optimal parameters"
     tol = run.scenario.run.convergence.consensus_tol
-    spreads = run.truth.consensus
+    spreads = run.truth_series.consensus
     if not len(spreads) or not math.isfinite(spreads[-1]):
         return Verdict("consensus", prop, UNKNOWN, "no parameter samples (or a non-finite spread)")
     spread = float(spreads[-1])
-    bias = _final(run, run.truth.param_error)
+    bias = _final(run, run.truth_series.param_error)
     finite = bias[np.isfinite(bias)]
     stats = {
         "final_spread": spread,
@@ -347,7 +348,7 @@ def check_consensus(run: RunLog) -> Verdict:
 def check_centroids(run: RunLog) -> Verdict:
     prop = "every robot converges to its estimated centroid"
     tol = run.scenario.run.convergence.position_tol
-    final = _final(run, run.truth.centroid_error)
+    final = _final(run, run.truth_series.centroid_error)
     if not len(final) or not np.isfinite(final).all():
         return Verdict("centroids", prop, UNKNOWN, "no centroid samples for every live robot")
     worst = float(final.max())
@@ -365,7 +366,7 @@ def check_centroids(run: RunLog) -> Verdict:
 def _rises_while_covering(run: RunLog, values: np.ndarray, rtol: float) -> tuple[int, list[dict], float]:
     """Relative rises of ``values`` (T,) between consecutive samples in the fault-free tail where every live
     robot covers and no robot came or went: (samples considered, rises above rtol, largest rise)."""
-    tr, start = run.truth, fault_free_from(run)
+    tr, start = run.truth_series, fault_free_from(run)
     rows = [
         k
         for k in range(len(tr.t))
@@ -402,7 +403,7 @@ def check_cost_monotone(run: RunLog) -> Verdict:
         "cost-monotone",
         "the true cost does not increase once all robots cover (in the fault-free tail)",
         run,
-        run.truth.cost,
+        run.truth_series.cost,
         COST_RTOL,
     )
 
@@ -412,7 +413,7 @@ def check_lyapunov(run: RunLog) -> Verdict:
         "lyapunov",
         "the Lyapunov function (18), with H under K^T a, does not increase once all robots cover",
         run,
-        run.truth.lyapunov,
+        run.truth_series.lyapunov,
         LYAPUNOV_RTOL,
     )
 
@@ -430,11 +431,11 @@ def check_neighbours_only(run: RunLog) -> Verdict:
 
 def check_bound(run: RunLog) -> Verdict:
     prop = "the parameter error stays within bound (17) at the end"
-    bounds = run.truth.bound
+    bounds = run.truth_series.bound
     if not len(bounds) or not math.isfinite(bounds[-1]):
         return Verdict("bound-17", prop, UNKNOWN, "no bound samples")
     bound = float(bounds[-1])
-    errors = _final(run, run.truth.param_error)
+    errors = _final(run, run.truth_series.param_error)
     if not errors.size or not np.isfinite(errors).all():
         return Verdict("bound-17", prop, UNKNOWN, "no parameter error for every live robot")
     worst = float(errors.max())
@@ -484,9 +485,9 @@ def run_checks(run: RunLog, *, only: list[str] | None = None) -> list[Verdict]:
 
 
 def exit_status(verdicts: list[Verdict]) -> int:
-    """0 every property holds, 1 some property is false, 2 undecided (some unknown, none false)."""
+    """0 every property holds, 1 some property is false, 4 undecided (some unknown, none false)."""
     if any(v.status == FALSE for v in verdicts):
-        return 1
+        return ExitStatus.FAILED
     if any(v.status == UNKNOWN for v in verdicts):
-        return 2
-    return 0
+        return ExitStatus.UNDECIDED
+    return ExitStatus.OK

@@ -14,7 +14,7 @@ import io
 import math
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ from protocol.log_records import (
 from protocol.reading import Damage, LogFile, RawMessage
 from protocol.recording import SequenceTracker
 from protocol.records import (
+    CommandMsg,
     EventMsg,
     FaultBatch,
     FloodMsg,
@@ -46,9 +47,9 @@ from protocol.scenario import Scenario
 from protocol.wire import Limits, decode
 from world.analysis.lean import LEAN, decode_lean
 from world.analysis.tables import (
+    CommandColumns,
     FaultColumns,
     FloodColumns,
-    NeighbourCheck,
     ObservationColumns,
     StateColumns,
     TruthColumns,
@@ -150,6 +151,7 @@ class Collector:
         self.last_state: dict[int, RobotStateMsg] = {}
         self.events: list[EventRecord] = []
         self.floods = FloodColumns()
+        self.commands = CommandColumns()
         self.observations = ObservationColumns()
         self.neighbour_check = NeighbourCheck()
         self.faults = FaultColumns()
@@ -166,6 +168,7 @@ class Collector:
             TruthMsg: self._truth,
             RobotEvent: self._event,
             FloodMsg: lambda r, log_time, _p: self.floods.add(r, log_time),
+            CommandMsg: lambda r, log_time, _p: self.commands.add(r, log_time),
             FaultBatch: lambda r, _l, _p: self.faults.add(r),
             ProcessFaultMsg: lambda r, _l, _p: self.process_faults.append(r),
             foxglove.LogLine: self._log_line,
@@ -291,3 +294,38 @@ class Collector:
                     continue
                 if grid.ndim == 2 and grid.dtype.kind == "f":
                     self.grids[name] = grid
+
+
+@dataclass
+class NeighbourCheck:
+    """Every state's ``used`` against the neighbours its robot was told for that tick, as the log streams
+    by: states whose observation is not yet in are held until it is (or the end)."""
+
+    checked: int = 0
+    violations: list[dict] = field(default_factory=list)
+    count: int = 0  # violations (only the first ones are kept whole)
+    pending: list[tuple[int, int, tuple[int, ...]]] = field(default_factory=list)
+
+    def add(self, msg: RobotStateMsg, observations: ObservationColumns) -> None:
+        if observations.last_tick(msg.robot) < msg.tick:
+            self.pending.append((msg.robot, msg.tick, msg.used))
+            if len(self.pending) > 10_000:  # observations never came: judge what we can, keep memory bounded
+                self.settle(observations)
+            return
+        self._judge(msg.robot, msg.tick, msg.used, observations)
+
+    def _judge(self, robot: int, tick: int, used: tuple[int, ...], observations: ObservationColumns) -> None:
+        told = observations.neighbours_at(robot, tick)
+        if told is None:
+            return
+        self.checked += 1
+        extra = set(used) - set(told)
+        if extra:
+            self.count += 1
+            if len(self.violations) < 100:
+                self.violations.append({"robot": robot, "tick": tick, "used": sorted(extra)})
+
+    def settle(self, observations: ObservationColumns) -> None:
+        pending, self.pending = self.pending, []
+        for robot, tick, used in pending:
+            self._judge(robot, tick, used, observations)

@@ -12,7 +12,7 @@ from world.analysis.runlog import RunLog
 def runtime_costs(run: RunLog) -> dict[str, Any] | None:
     """Per robot process, while the clock ran: CPU per tick (all its threads), the control step's median
     CPU, and their ratio (1 would be a runtime that costs nothing); None if no robot reported."""
-    events = {e.event.robot: e.event for e in run.events if isinstance(e.event, RuntimeEvent) and e.event.steps}
+    events = {e.event.robot: e.event for e in run.event_records if isinstance(e.event, RuntimeEvent) and e.event.steps}
     if not events:
         return None
     reports = list(events.values())

@@ -132,7 +132,7 @@ def plot_trajectories(run: RunLog, path: Path) -> Path:
     final = traj[-1]
     traj = traj[by_travel(traj)]  # the picture needs no more points than it has pixels
     alive = np.isfinite(final[:, 0])
-    last_alive = run.truth.alive[-1] if run.truth.alive.size else None
+    last_alive = run.truth_series.alive[-1] if run.truth_series.alive.size else None
     if last_alive is not None and last_alive.shape == alive.shape:
         alive &= last_alive
     centre = region.vertices.mean(axis=0)
@@ -150,7 +150,7 @@ def plot_trajectories(run: RunLog, path: Path) -> Path:
 
 def plot_cost(run: RunLog, path: Path) -> Path:
     """H(t) under the true phi and under K^T a, against the clairvoyant (k-means) reference."""
-    tr = run.truth
+    tr = run.truth_series
     if not tr.t.size:
         raise Skip("no ground-truth samples (/world/truth)")
     fig, ax = _figure((6.4, 3.8))
@@ -187,7 +187,7 @@ def _positive(a: np.ndarray) -> np.ndarray:
 
 def plot_convergence(run: RunLog, path: Path) -> Path:
     """Consensus spread, max |p_i - C_hat_i| and max |a_hat_i - a| against bound (17), on a log scale."""
-    tr = run.truth
+    tr = run.truth_series
     if not tr.t.size:
         raise Skip("no ground-truth samples (/world/truth)")
     alive = tr.alive if tr.alive.shape == tr.centroid_error.shape else np.ones_like(tr.centroid_error, bool)
@@ -219,7 +219,7 @@ def plot_modes(run: RunLog, path: Path) -> Path:
     if not any(rows.values()):
         raise Skip("no robot state messages in the log")
     periods = fault_periods(run)
-    table = run.faults
+    table = run.fault_table
     n = run.n
     fig, ax = _figure((7.5, max(2.5, 0.28 * n + 1.4)))
     for i, intervals in rows.items():

@@ -11,12 +11,12 @@ length at a few percent of its bytes (``world.analysis.collect``).
 >>> run = read_run("logs/<run-id>.mcap")                    # doctest: +SKIP
 >>> run.damage.describe()                                    # doctest: +SKIP
 'intact (85 chunks, CRCs checked)'
->>> t, cost = run.truth.t, run.truth.cost                    # (T,) ground truth  # doctest: +SKIP
+>>> t, cost = run.truth_series.t, run.truth_series.cost                    # (T,) ground truth  # doctest: +SKIP
 >>> p = run.trajectories.positions                           # (ticks, n, 2)  # doctest: +SKIP
->>> s = run.states; s.tick[s.of(0)]                          # robot 0's states  # doctest: +SKIP
+>>> s = run.state_table; s.tick[s.of(0)]                          # robot 0's states  # doctest: +SKIP
 >>> phi_hat = run.phi_hat(0)                                 # (Ny, Nx) its final estimate  # doctest: +SKIP
 >>> run.phase_intervals(0)                                   # [(start, end, phase), ...]  # doctest: +SKIP
->>> f = run.faults                                           # fault decisions as (F,) arrays  # doctest: +SKIP
+>>> f = run.fault_table                                           # fault decisions as (F,) arrays  # doctest: +SKIP
 
 Times: ``log_time`` is the recorder's receive time (Unix ns); ``run_time(log_time)`` converts it to run
 seconds; events and observations carry their tick, and tick * dt is the true (world) time.
@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -48,7 +49,11 @@ from protocol.records import (
 )
 from protocol.wire import MODE_NAMES, decode
 from world.analysis.collect import ChannelStats, Collector, EventRecord
-from world.analysis.tables import FaultTable, FloodTable, StateTable, Trajectories, TruthSeries
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+from world.analysis.tables import CommandTable, FaultTable, FloodTable, StateTable, Trajectories, TruthSeries
 
 __all__ = [
     "MODE_NAMES",
@@ -95,9 +100,11 @@ class RunLogBuilder(Collector):
 
 
 class RunLog:
-    """A recorded run (see the module's docstring)."""
+    """A recorded run (see the module's docstring): ``RunLog("logs/<run-id>.mcap")`` reads one, as
+    ``read_run`` does."""
 
-    def __init__(self, b: RunLogBuilder) -> None:
+    def __init__(self, source: RunLogBuilder | str | Path, *, strict: bool = False) -> None:
+        b = source if isinstance(source, RunLogBuilder) else _read(source, check_crcs=True, strict=strict)
         self.path = b.file.path
         self.file_bytes = b.file.file_bytes
         self.damage: Damage = b.file.damage
@@ -113,21 +120,66 @@ class RunLog:
         self.sequences: SequenceCounts = b.sequences.counts()
         self.records = b.records
         self.rejected = b.rejected
-        self.truth: TruthSeries = b.truth.series(self.n)
+        self.truth_series: TruthSeries = b.truth.series(self.n)
         self.last_truth: TruthMsg | None = b.last_truth
-        self.states: StateTable = b.states.table()
+        self.state_table: StateTable = b.states.table()
         self.first_states = [b.first_state.get(i) for i in range(self.n)]
         self.final_states = [b.last_state.get(i) for i in range(self.n)]
-        self.events = sorted(b.events, key=lambda e: (e.event.stamp, e.event.robot))
+        self.event_records = sorted(b.events, key=lambda e: (e.event.stamp, e.event.robot))
         self.start = b.start
-        self.floods: FloodTable = b.floods.table(self.n, self._flood_true_time())
+        self.flood_table: FloodTable = b.floods.table(self.n, self._flood_true_time())
         self.trajectories: Trajectories = b.observations.trajectories(self.n)
         self._observations = b.observations
         self.neighbour_check = b.neighbour_check
-        self.faults: FaultTable = b.faults.table()
+        self.fault_table: FaultTable = b.faults.table()
+        self.command_table: CommandTable = b.commands.table()
         self.process_faults = b.process_faults
         self.world_log = b.world_log
         self.statuses = b.statuses
+
+    # -- as tidy DataFrames (world.analysis.frames: every column and unit)
+
+    def states(self) -> pd.DataFrame:
+        """Every robot state: robot, tick, t_s, position, centroid, mode, phase, ..."""
+        from world.analysis import frames
+
+        return frames.states(self)
+
+    def commands(self) -> pd.DataFrame:
+        """Every velocity command: robot, tick, t_s, vx, vy, ..."""
+        from world.analysis import frames
+
+        return frames.commands(self)
+
+    def truth(self) -> pd.DataFrame:
+        """The world's ground-truth series: t_s, cost, consensus, bound, ..."""
+        from world.analysis import frames
+
+        return frames.truth(self)
+
+    def robot_truth(self) -> pd.DataFrame:
+        """Each robot in each ground-truth sample: t_s, robot, centroid_error, l2, ..."""
+        from world.analysis import frames
+
+        return frames.robot_truth(self)
+
+    def events(self) -> pd.DataFrame:
+        """The robots' events: kind (mode, phase, tour, rejected, runtime) and their fields."""
+        from world.analysis import frames
+
+        return frames.events(self)
+
+    def floods(self) -> pd.DataFrame:
+        """Every Algorithm 2 broadcast: robot, t_s, round, least mode, ..."""
+        from world.analysis import frames
+
+        return frames.floods(self)
+
+    def faults(self) -> pd.DataFrame:
+        """Every fault decision: t_s, kind, sender, receiver, reason, lost, ..."""
+        from world.analysis import frames
+
+        return frames.faults(self)
 
     # -- what the run was
 
@@ -266,7 +318,7 @@ class RunLog:
     # -- what the robots did
 
     def events_of(self, robot: int) -> list[EventRecord]:
-        return [e for e in self.events if e.event.robot == robot]
+        return [e for e in self.event_records if e.event.robot == robot]
 
     def neighbours_at(self, robot: int, tick: int) -> tuple[int, ...] | None:
         return self._observations.neighbours_at(robot, tick)
@@ -333,6 +385,10 @@ def read_run(path: str | Path, *, check_crcs: bool = True, strict: bool = False)
     One pass, in bounded memory but for the columns (see ``world.analysis.tables``). ``strict``: decode
     every payload whole (slower); else robot states, observations and commands are read leanly
     (``world.analysis.lean``). Raises LogReadError for a file that is not a run's log at all."""
+    return RunLog(_read(path, check_crcs=check_crcs, strict=strict))
+
+
+def _read(path: str | Path, *, check_crcs: bool, strict: bool) -> RunLogBuilder:
     builder = RunLogBuilder(strict=strict)
     seen: list[LogFile] = []
 
@@ -348,4 +404,5 @@ def read_run(path: str | Path, *, check_crcs: bool = True, strict: bool = False)
         raise LogReadError(
             f"{path}: expected a rac run log, got one without a readable scenario ({log.damage.describe()})"
         )
-    return builder.finish()
+    builder.settle()
+    return builder

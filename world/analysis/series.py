@@ -46,11 +46,11 @@ def clock_offsets(run: RunLog, robot: int) -> tuple[np.ndarray, np.ndarray]:
     """(t (S,), offset (S,)) of a robot's state messages: t is the run time of the recorder's receive
     time, offset = (publish_time - start) / 1e9 - t, the robot's clock reading minus the recorder's, in
     run seconds. Delivery latency (and the robot's own step time) makes it more negative."""
-    on = run.states.of(robot)
+    on = run.state_table.of(robot)
     start = run.start_unix_ns
     if not on.any() or start is None:
         return np.zeros(0), np.zeros(0)
-    log_time, publish = run.states.log_time[on], run.states.publish_time[on]
+    log_time, publish = run.state_table.log_time[on], run.state_table.publish_time[on]
     t = run.run_time(log_time)
     return t, (publish - start) / 1e9 - t
 
@@ -72,7 +72,7 @@ def link_losses(run: RunLog) -> list[LinkLoss]:
 
     Only decisions the loss model applies to are counted: kinds within ``faults.scope`` and true times
     before ``faults.active_until``."""
-    table = run.faults
+    table = run.fault_table
     s = run.scenario
     if not len(table):
         return []
@@ -120,7 +120,7 @@ def sender_losses(run: RunLog) -> dict[str, tuple[int, int]]:
 def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
     """Per robot, (start, end, what) in true time: process pauses and crashes (from ``/faults/processes``),
     partitions (from the scenario) and death (the truth's ``alive`` turning false)."""
-    known = run.truth.t[np.isfinite(run.truth.t)]
+    known = run.truth_series.t[np.isfinite(run.truth_series.t)]
     end = float(known.max()) if known.size else 0.0
     out: dict[int, list[tuple[float, float, str]]] = {i: [] for i in range(run.n)}
     opened: dict[tuple[int, str], float] = {}
@@ -142,7 +142,7 @@ def fault_periods(run: RunLog) -> dict[int, list[tuple[float, float, str]]]:
             for i in members:
                 if i in out:
                     out[i].append((part.start, min(part.end, s.faults.active_until), "partition"))
-    tr = run.truth
+    tr = run.truth_series
     for i in range(min(run.n, tr.alive.shape[1])):
         out[i] += [(start, stop, "dead") for start, stop in _runs(~tr.alive[:, i], tr.t, end)]
     return out

@@ -195,7 +195,7 @@ def _sequences_section(run: RunLog) -> dict[str, Any]:
 
 
 def _faults_section(run: RunLog) -> dict[str, Any]:
-    table = run.faults
+    table = run.fault_table
     processes = [{"kind": p.kind, "robot": p.robot, "t": p.t} for p in run.process_faults]
     configured = describe_configured_faults(run)
     if not len(table) and not processes:

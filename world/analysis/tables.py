@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import bisect
 from array import array
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.records import FaultBatch, FloodMsg, Observation, RobotStateMsg, TruthMsg
+from protocol.records import CommandMsg, FaultBatch, FloodMsg, Observation, RobotStateMsg, TruthMsg
 from protocol.wire import PHASES
 
 BLOCK = 256  # per-robot rows per 2-D block
@@ -255,6 +255,33 @@ class StateColumns:
 
 
 @dataclass(frozen=True)
+class CommandTable:
+    """Every velocity command (C,), in log order."""
+
+    robot: np.ndarray
+    tick: np.ndarray  # the observation it answers
+    seq: np.ndarray
+    stamp: np.ndarray  # the robot's own clock, seconds since the start
+    log_time: np.ndarray  # Unix ns
+    velocity: np.ndarray  # (C, 2)
+
+
+class CommandColumns:
+    def __init__(self) -> None:
+        self.columns = _Columns(
+            [("robot", "i4"), ("tick", "i8"), ("seq", "i8"), ("stamp", "f8"), ("log_time", "i8"), ("velocity", "2f8")]
+        )
+
+    def add(self, msg: CommandMsg, log_time: int) -> None:
+        """A command (or a lean one: the same fields, a pair for its velocity)."""
+        self.columns.add(msg.robot, msg.tick, msg.seq, msg.stamp, log_time, msg.velocity)
+
+    def table(self) -> CommandTable:
+        a = self.columns.arrays()
+        return CommandTable(**{name: a[name] for name in ("robot", "tick", "seq", "stamp", "log_time", "velocity")})
+
+
+@dataclass(frozen=True)
 class FloodTable:
     """Every Algorithm 2 broadcast (F,): who, when by its clock and at the recorder, and its tuple (F, n)."""
 
@@ -427,38 +454,3 @@ def _distinct(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         new[0], new[1:] = True, values[1:] != values[:-1]
         return values[new], np.cumsum(new) - 1
     return np.unique(values, return_inverse=True)
-
-
-@dataclass
-class NeighbourCheck:
-    """Every state's ``used`` against the neighbours its robot was told for that tick, as the log streams
-    by: states whose observation is not yet in are held until it is (or the end)."""
-
-    checked: int = 0
-    violations: list[dict] = field(default_factory=list)
-    count: int = 0  # violations (only the first ones are kept whole)
-    pending: list[tuple[int, int, tuple[int, ...]]] = field(default_factory=list)
-
-    def add(self, msg: RobotStateMsg, observations: ObservationColumns) -> None:
-        if observations.last_tick(msg.robot) < msg.tick:
-            self.pending.append((msg.robot, msg.tick, msg.used))
-            if len(self.pending) > 10_000:  # observations never came: judge what we can, keep memory bounded
-                self.settle(observations)
-            return
-        self._judge(msg.robot, msg.tick, msg.used, observations)
-
-    def _judge(self, robot: int, tick: int, used: tuple[int, ...], observations: ObservationColumns) -> None:
-        told = observations.neighbours_at(robot, tick)
-        if told is None:
-            return
-        self.checked += 1
-        extra = set(used) - set(told)
-        if extra:
-            self.count += 1
-            if len(self.violations) < 100:
-                self.violations.append({"robot": robot, "tick": tick, "used": sorted(extra)})
-
-    def settle(self, observations: ObservationColumns) -> None:
-        pending, self.pending = self.pending, []
-        for robot, tick, used in pending:
-            self._judge(robot, tick, used, observations)

@@ -286,6 +286,30 @@ def bound_lines(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario | N
     return out
 
 
+def comparison_document(scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict:
+    """The comparison as plain data (``metrics.json``, ``rac compare --json``): the scenario, the optimal
+    reconstruction, every run's metrics (the estimator variants' with their ``variant``) and the claims."""
+    return {
+        "scenario": scenario_to_dict(scenario),
+        "optimal": {
+            "phi_eps_max": truth.optimal.phi_eps_max,
+            "eps_lp": truth.optimal.eps_lp,
+            "l2": truth.optimal.l2,
+            "kmeans_cost": truth.kmeans_cost,
+        },
+        "runs": [
+            {
+                "algorithm": o.algorithm,
+                "seed": o.seed,
+                "metrics": o.metrics,
+                **({"variant": o.variant} if o.variant else {}),
+            }
+            for o in outcomes
+        ],
+        "claims": [c.__dict__ for c in claims(truth, outcomes)],
+    }
+
+
 def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: list[RunOutcome]) -> dict[str, Path]:
     """Figures 3 and 4, the spectrum behind bound (17), and metrics.md/.csv/.json, of the paper's runs."""
     from world.analysis import figures  # matplotlib: not for the pool's workers, which only run
@@ -329,21 +353,6 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
         writer.writerow(["algorithm", "seed", *keys])
         for o in outcomes:
             writer.writerow([o.algorithm, o.seed, *(o.metrics[k] for k in keys)])
-    (out_dir / "metrics.json").write_text(
-        dumps(
-            {
-                "scenario": scenario_to_dict(scenario),
-                "optimal": {
-                    "phi_eps_max": truth.optimal.phi_eps_max,
-                    "eps_lp": truth.optimal.eps_lp,
-                    "l2": truth.optimal.l2,
-                    "kmeans_cost": truth.kmeans_cost,
-                },
-                "runs": [{"algorithm": o.algorithm, "seed": o.seed, "metrics": o.metrics} for o in outcomes],
-                "claims": [c.__dict__ for c in found],
-            },
-            indent=1,
-        )
-    )
+    (out_dir / "metrics.json").write_text(dumps(comparison_document(scenario, truth, outcomes), indent=1))
     paths.update(table=out_dir / "metrics.md", csv=out_dir / "metrics.csv", json=out_dir / "metrics.json")
     return paths

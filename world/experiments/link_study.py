@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +90,7 @@ def dropped_packets(hosts: Hosts) -> int | None:
 
 def _latency_ms(run, robots: tuple[int, ...]) -> tuple[float, float, float]:
     """Median, 99th percentile and largest delay (ms) from robots' clocks to the recorder, for ``robots``."""
-    st = run.states
+    st = run.state_table
     mask = np.isin(st.robot, robots)
     delay = (st.log_time[mask] - st.publish_time[mask]) / 1e6
     if delay.size == 0:
@@ -104,12 +105,12 @@ def _figures(run, blocks: list[tuple[int, ...]]) -> dict:
     p50, p99, worst = _latency_ms(run, tuple(i for b in blocks[1:] for i in b))
     return {
         "flood_latency_s": max(latencies.values()) if latencies else math.nan,
-        "cost": float(run.truth.cost[-1]) if len(run.truth.cost) else math.nan,
+        "cost": float(run.truth_series.cost[-1]) if len(run.truth_series.cost) else math.nan,
         "end_time": run.end_time,
         "delay_p50_ms": p50,
         "delay_p99_ms": p99,
         "delay_max_ms": worst,
-        "model_lost": int(run.faults.lost.sum()),
+        "model_lost": int(run.fault_table.lost.sum()),
     }
 
 
@@ -173,7 +174,7 @@ def run_link_study(
         kernel = process_run(out, rate, link=link, overrides=overrides)
         model = model_run(rate, overrides=overrides)
         rows.append({"kernel": kernel, "model": model})
-        print(markdown_row(kernel, model), flush=True)
+        print(markdown_row(kernel, model), file=sys.stderr, flush=True)
     table = "\n".join([MARKDOWN_HEAD, *[markdown_row(r["kernel"], r["model"]) for r in rows]])
     (out / "links.md").write_text(
         f"# Kernel loss on the host links ({link}) against the receiver-side model\n\n{table}\n"

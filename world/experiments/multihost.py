@@ -102,7 +102,7 @@ class MultiHost:
             str(logs),
             "--run-id",
             run_id,
-            "--robots",
+            "--local-robots",
             ",".join(map(str, blocks[0])),
         ]
         for o in [*overrides, f"network.connect='{LOCAL}'"]:

@@ -10,9 +10,15 @@ from protocol.config import scenario_to_json, scenario_to_toml
 from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink, RunLogWriter, Tee
 from protocol.wire import Limits
 from world.analysis.runlog import RunLog, RunLogBuilder
+from world.nodes.outputs import check_new_file, create_exclusive
 from world.sim.lockstep import RunResult, run_lockstep
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth, run_context
+
+
+def check_log_path(path: Path) -> None:
+    """A lockstep run's ``--log``: a new file in a folder that can be written (ConfigError, else)."""
+    check_new_file(path, "--log")
 
 
 def lockstep_run(
@@ -25,8 +31,7 @@ def lockstep_run(
     sink: LogSink = builder
     stream = writer = None
     if log_path is not None:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        stream = log_path.open("wb")
+        stream = create_exclusive(log_path)
         writer = RunLogWriter(stream, limits=Limits.of(resolved))
         writer.metadata(
             "run", {"run_id": log_path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS), "runtime": "lockstep"}

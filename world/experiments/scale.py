@@ -172,7 +172,7 @@ def scale_row(run, result, *, kmeans_cost: float) -> dict[str, Any]:
             converged=result.converged,
         )
     )
-    tr = run.truth
+    tr = run.truth_series
     after = row["t_all_cover"] if math.isfinite(row["t_all_cover"]) else math.inf
     known = tr.alive & np.isfinite(tr.centroid_error)
     centroid = np.where(known.any(axis=1), np.max(np.where(known, tr.centroid_error, -np.inf), axis=1), np.nan)

@@ -11,6 +11,7 @@ through partition and exploration; liveness is judged in the fault-free tail aft
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,7 +57,7 @@ def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: str | Non
     results = {}
     total = retried = 0
     for sweep in SWEEPS:
-        print(f"study: {sweep.name} ({len(seeds)} seeds per point)", flush=True)
+        print(f"study: {sweep.name} ({len(seeds)} seeds per point)", file=sys.stderr, flush=True)
         stats: dict[str, int] = {}
         rows = run_sweep(
             sweep.scenario(STUDY_SCENARIO), list(sweep.axes), seeds, workers=workers, scheduler=scheduler, stats=stats

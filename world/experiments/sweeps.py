@@ -115,7 +115,7 @@ def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, l
         tick = int(round(last / scenario.run.dt))
         adj = {i: run.neighbours_at(i, tick) or () for i in range(scenario.robots.count)}
         hops = graph_diameter(adj) if all(adj.values()) else None
-    tr = run.truth
+    tr = run.truth_series
     final = run.last_truth
     l2 = final.errors.l2[final.alive] if final is not None else np.zeros(0)
     l2 = l2[np.isfinite(l2)]
@@ -131,8 +131,8 @@ def run_point(table: dict, overrides: dict[str, Any], seed: int, backend: str, l
         "max_flood_latency": max(latencies.values()) if latencies else math.nan,
         "diameter": hops,
         "n_T": scenario.robots.count * scenario.control.tdma_period,
-        "messages_faulted": len(run.faults),
-        "messages_lost": int(run.faults.lost.sum()),
+        "messages_faulted": len(run.fault_table),
+        "messages_lost": int(run.fault_table.lost.sum()),
     }
     if digest is not None:
         row["digest"] = digest

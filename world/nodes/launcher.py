@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import re
 import secrets
 import signal
 import socket
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol.config import replace_in, scenario_to_toml
-from protocol.errors import ConfigError, RuntimeFailure
+from protocol.errors import ConfigError, Described, RuntimeFailure
 from protocol.keys import Keys
 from protocol.lifecycle import LEASE_ENV, ExitStatus, lease_for
 from protocol.log_end import last_log_time, recorder_summary
@@ -38,8 +39,9 @@ from protocol.transport import wall_ns
 from protocol.wire import encode
 from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopback_endpoint
 from world.nodes.monitor import RunMonitor, Watched
+from world.nodes.outputs import check_run_outputs, claim_run, create_exclusive
 from world.nodes.process_faults import ProcessFaultScheduler
-from world.nodes.processes import ProcessGroup, Usage
+from world.nodes.processes import Child, ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
 from world.nodes.steal import WORTH_SAYING, read_cpu_times, steal_share, steal_while_busy
 from world.sim.calibrate import host_probe_ms
@@ -50,6 +52,37 @@ log = logging.getLogger(__name__)
 
 ROBOT_NICENESS = 5  # robots run this much nicer than the launcher: they yield to the world, router and recorder
 ROUTER_DEAD_TEARDOWN_S = 2.0  # after a router's death nothing can be told: SIGTERM at once, then SIGKILL
+
+
+def check_live_port(port: int) -> int:
+    """The port the live view will serve on: ``port``, refused in one line when something holds it, or for
+    0 a free one chosen now (so the port said at the start is the port served)."""
+    if not 0 <= port <= 65535:
+        raise ConfigError("--live", "a port in 0-65535", port)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ConfigError("--live", "a port free on 127.0.0.1", Described(f"{port} ({exc.strerror})")) from None
+        return s.getsockname()[1]
+
+
+LIVE_START_S = 20.0
+
+
+def wait_for_live(child: Child, timeout: float = LIVE_START_S) -> int:
+    """The port the live view serves on, once it says so in its log; RuntimeFailure if it dies first (the
+    port was taken since the check) or says nothing in ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = child.log_path.read_text(errors="replace") if child.log_path.exists() else ""
+        found = re.search(r"live view on ws://127\.0\.0\.1:([0-9]{1,5})", text)
+        if found:
+            return int(found.group(1))
+        if child.proc.poll() is not None or time.monotonic() > deadline:
+            last = next((line for line in reversed(text.splitlines()) if line.strip()), "it said nothing")
+            raise RuntimeFailure(f"the live view did not start: {last[-300:]}")
+        time.sleep(0.05)
 
 
 def new_run_id() -> str:
@@ -81,9 +114,11 @@ def check_local_robots(scenario: Scenario, local: tuple[int, ...] | None) -> tup
         return tuple(range(n))
     bad = [i for i in local if not 0 <= i < n]
     if bad or len(set(local)) != len(local):
-        raise ConfigError("--robots", f"distinct robot ids in [0, {n})", list(local))
+        raise ConfigError("--local-robots", f"distinct robot ids in [0, {n})", list(local))
     if len(local) < n and not scenario.network.connect:
-        raise ConfigError("--robots", "every robot, unless network.connect names a router the others join", list(local))
+        raise ConfigError(
+            "--local-robots", "every robot, unless network.connect names a router the others join", list(local)
+        )
     remote = sorted({f.robot for f in scenario.faults.processes} - set(local))
     if remote:
         raise ConfigError("faults.processes", "robots this launcher starts (it signals them by pid)", remote)
@@ -129,14 +164,13 @@ class Launcher:
                 "clairvoyant",
             )
         self.local_robots = check_local_robots(scenario, local_robots)
-        if live_port is not None and not 0 <= live_port <= 65535:
-            raise ConfigError("--live", "a port in 0-65535", live_port)
-        self.live_port = live_port
+        self.live_port = None if live_port is None else check_live_port(live_port)
         self.scenario = scenario
         self.logs_dir = logs_dir
         self.base_dir = base_dir
         self.run_id = run_id or new_run_id()
         self.keys = Keys(self.run_id)
+        check_run_outputs(logs_dir, self.run_id)
         self.progress = progress or (lambda _line: None)
         self.extra_robot_args = extra_robot_args or {}
         self.report = RunReport(run_id=self.run_id)
@@ -158,9 +192,10 @@ class Launcher:
             self.progress(warning)
         if resolved.field.path and self.base_dir is not None and not Path(resolved.field.path).is_absolute():
             resolved = replace_in(resolved, **{"field.path": str((self.base_dir / resolved.field.path).resolve())})
-        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        claim_run(self.logs_dir, self.run_id)
         path = self.logs_dir / f"{self.run_id}.toml"
-        path.write_text(scenario_to_toml(resolved))
+        with create_exclusive(path) as handle:
+            handle.write(scenario_to_toml(resolved).encode())
         if resolved.network.speedup == "auto":
             costless = replace_in(resolved, **{"truth.kmeans_budget_s": 0.0})  # a budget changes no run's cost
             cache = calibration_cache(scenario_to_toml(costless, with_docs=False), cache_dir(resolved.truth.cache_dir))
@@ -215,7 +250,8 @@ class Launcher:
             "recorder", ["-m", "world.nodes.recorder", *self._common(), "--out", str(self.mcap_path)], env=self._env()
         )
         if self.live_port is not None:
-            self.group.spawn("live", ["-m", "world.nodes.live", *self._common(), "--port", str(self.live_port)])
+            live = self.group.spawn("live", ["-m", "world.nodes.live", *self._common(), "--port", str(self.live_port)])
+            self.live_port = wait_for_live(live)
             self.progress(
                 f"live view on ws://127.0.0.1:{self.live_port} (Foxglove WebSocket; layout: world/foxglove/layout.json)"
             )
@@ -384,6 +420,18 @@ def preparation_note(prepare_s: float, kmeans: KMeans) -> str:
             "truth.kmeans_budget_s cut them, and 0 finishes them"
         )
     return f" ({'; '.join(parts)})" if parts else ""
+
+
+def report_json(report: RunReport) -> dict:
+    """The report as plain JSON types (``rac run --json``)."""
+    from dataclasses import asdict
+
+    from protocol.wire import to_builtins
+
+    out = {k: v for k, v in asdict(report).items() if k not in ("world", "recorder", "log_path")}
+    out |= {"log": None if report.log_path is None else str(report.log_path)}
+    out |= {"world": to_builtins(report.world), "recorder": to_builtins(report.recorder)}
+    return to_builtins(out)
 
 
 def print_report(report: RunReport, out=None) -> None:

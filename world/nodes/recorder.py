@@ -89,7 +89,7 @@ class RecorderProcess:
         try:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                stream = self.path.open("wb")
+                stream = self.path.open("xb")  # a log is never replaced
                 writer = RunLogWriter(stream, limits=self.limits)
                 writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(self.wall())})
                 writer.context(

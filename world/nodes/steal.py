@@ -1,15 +1,18 @@
 """CPU steal: the share of the time this machine's CPUs wanted to run that its hypervisor gave to other
-guests (``/proc/stat``). On a shared virtual machine it is a loss of capacity that no CPU-time figure
-shows (a stolen moment is not counted to any thread), so the launcher says it beside the missed ticks
-and ``network.speedup = "auto"`` plans with the cores that are left."""
+guests (psutil's system CPU times, which Linux keeps in ``/proc/stat``). On a shared virtual machine it is
+a loss of capacity that no CPU-time figure shows (a stolen moment is not counted to any thread), so the
+launcher says it beside the missed ticks and ``network.speedup = "auto"`` plans with the cores that are
+left."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
-PROC_STAT = Path("/proc/stat")
+import psutil
+
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100  # what psutil divides the jiffies by
 MIN_JIFFIES = 20
 """Below this much busy and stolen time (in the kernel's 1/100 s ticks) between two readings the share is
 not said: it would be a count of a few ticks."""
@@ -27,31 +30,20 @@ class CpuTimes:
     steal: int
 
 
-def parse_proc_stat(text: str) -> CpuTimes | None:
-    """The aggregate ``cpu`` line of /proc/stat (user nice system idle iowait irq softirq steal ...); None
-    when there is none, or it has no steal column, or a field is not a count."""
-    for line in text.splitlines():
-        fields = line.split()
-        if not fields or fields[0] != "cpu":
-            continue
-        if len(fields) < 9:
-            return None
-        try:
-            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(f) for f in fields[1:9])
-        except ValueError:
-            return None
-        if min(user, nice, system, irq, softirq, steal) < 0:
-            return None
-        return CpuTimes(busy=user + nice + system + irq + softirq, steal=steal)
-    return None
-
-
-def read_cpu_times(path: Path = PROC_STAT) -> CpuTimes | None:
-    """This machine's CPU times now, or None where there is no readable /proc/stat (not Linux)."""
+def read_cpu_times() -> CpuTimes | None:
+    """This machine's CPU times now, in jiffies (psutil's seconds times the clock ticks); None where psutil
+    gives no steal (not Linux, or a kernel without the column) or cannot read the counts."""
     try:
-        return parse_proc_stat(path.read_text())
-    except (OSError, UnicodeDecodeError):
+        t = psutil.cpu_times()
+    except (OSError, ValueError, TypeError, AttributeError):  # no stat file, or one psutil cannot parse
         return None
+    steal = getattr(t, "steal", None)
+    if steal is None:
+        return None
+    busy = t.user + t.nice + t.system + getattr(t, "irq", 0.0) + getattr(t, "softirq", 0.0)
+    if min(busy, steal) < 0:
+        return None
+    return CpuTimes(busy=round(busy * CLOCK_TICKS), steal=round(steal * CLOCK_TICKS))
 
 
 def steal_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None:

@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 from conftest import rac_in_process, small_scenario
+from log_edits import rewrite_log
 from msgspec.structs import replace
 
 from protocol.config import replace_in
@@ -209,7 +210,7 @@ def test_neighbours_only_fails_when_a_non_neighbour_is_used(clean):
 
 def test_exit_status():
     ok, no, maybe = (Verdict("a", "", TRUE, ""), Verdict("b", "", FALSE, ""), Verdict("c", "", UNKNOWN, ""))
-    assert exit_status([ok]) == 0 and exit_status([ok, maybe]) == 2 and exit_status([maybe, no]) == 1
+    assert exit_status([ok]) == 0 and exit_status([ok, maybe]) == 4 and exit_status([maybe, no]) == 1
 
 
 @pytest.mark.processes
@@ -221,44 +222,13 @@ def test_rac_check_on_a_real_log(real_run):
     others = [n for n in CHECKS if n != "cost-monotone"]
     assert {n: results[n] for n in others} == {n: TRUE for n in others}
     proc = rac_in_process("check", str(path), "--json")
-    assert proc.returncode in (0, 1), proc.stderr
+    assert proc.returncode in (0, 1, 4), proc.stderr
     data = json.loads(proc.stdout)
     assert {v["name"] for v in data["verdicts"]} == set(CHECKS)
     proc = rac_in_process("check", str(path) + ".missing")
     assert proc.returncode == 2 and "rac: error:" in proc.stderr and "Traceback" not in proc.stderr
     proc = rac_in_process("check", str(path), "--only", "nothing")
-    assert proc.returncode == 2 and "--only: expected names among" in proc.stderr
-
-
-def rewrite_log(src, dst, change) -> None:
-    """Copy an MCAP log message by message, letting ``change(topic, obj)`` edit decoded JSON payloads."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
-        reader = make_reader(f_in)
-        writer = Writer(f_out)
-        writer.start(profile="rac", library="test")
-        for m in reader.iter_metadata():
-            writer.add_metadata(m.name, dict(m.metadata))
-        for a in reader.iter_attachments():
-            writer.add_attachment(
-                create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=a.data
-            )
-        schemas, channels = {}, {}
-        for schema, channel, msg in reader.iter_messages(log_time_order=False):
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id]
-                )
-            obj = json.loads(msg.data)
-            obj = change(channel.topic, obj)
-            writer.add_message(
-                channels[channel.id], msg.log_time, json.dumps(obj).encode(), msg.publish_time, msg.sequence
-            )
-        writer.finish()
+    assert proc.returncode == 2 and "--only: expected checker names among" in proc.stderr
 
 
 @pytest.mark.processes

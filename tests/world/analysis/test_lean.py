@@ -146,7 +146,7 @@ def test_non_objects_are_refused_leanly_too(payload):
 def test_a_lean_read_equals_a_strict_read(lockstep_log):
     lean, strict = read_run(lockstep_log), read_run(lockstep_log, strict=True)
     assert lean.damage.ok and strict.damage.ok and lean.records == strict.records
-    for name in ("states", "truth", "trajectories", "floods", "faults"):
+    for name in ("state_table", "truth_series", "trajectories", "flood_table", "fault_table", "command_table"):
         a, b = getattr(lean, name), getattr(strict, name)
         for f in dataclasses.fields(a):
             x, y = getattr(a, f.name), getattr(b, f.name)
@@ -199,6 +199,6 @@ def test_a_damaged_a_hat_counts_in_a_strict_read_and_in_a_lean_one_only_where_it
     path = b.close()
     strict, lean = read_run(path, strict=True), read_run(path)
     assert strict.damage.undecodable == {"/robot/0/state": 1, "/robot/1/state": 1}
-    assert strict.final_states[1].seq == 1 and strict.states.robot.size == 4
+    assert strict.final_states[1].seq == 1 and strict.state_table.robot.size == 4
     assert lean.damage.undecodable == {"/robot/1/state": 1}
-    assert lean.final_states[1] is None and lean.final_states[0].seq == 2 and lean.states.robot.size == 6
+    assert lean.final_states[1] is None and lean.final_states[0].seq == 2 and lean.state_table.robot.size == 6

@@ -167,14 +167,14 @@ def test_trajectories_are_the_truths_positions(lockstep_log):
     tr = run.trajectories
     where = {int(k): j for j, k in enumerate(tr.tick)}
     compared = 0
-    for k, t in enumerate(run.truth.t):
+    for k, t in enumerate(run.truth_series.t):
         tick = round(t / run.dt)
         j = where.get(tick)
         if j is None:  # the last sample may come from a tick without observations (the run ended)
             continue
-        np.testing.assert_allclose(tr.positions[j], run.truth.positions[k], atol=1e-12)
+        np.testing.assert_allclose(tr.positions[j], run.truth_series.positions[k], atol=1e-12)
         compared += 1
-    assert compared >= len(run.truth.t) - 1 > 10
+    assert compared >= len(run.truth_series.t) - 1 > 10
     assert tr.positions.shape == (tr.tick.size, run.n, 2)
     np.testing.assert_allclose(tr.t, tr.tick * run.dt, atol=1e-9)
 
@@ -202,7 +202,7 @@ def test_final_parameters_are_each_robots_last_state(lockstep_log):
     assert phi_hat.shape == run.grid("phi").shape
     # the estimate is the robot's: its L2 error against phi is what the world measured (to grid accuracy)
     err = np.sqrt(np.mean((phi_hat - run.grid("phi")) ** 2))
-    assert err == pytest.approx(run.truth.errors["l2"][-1, 0], rel=0.02)
+    assert err == pytest.approx(run.truth_series.errors["l2"][-1, 0], rel=0.02)
 
 
 def test_phases_run_from_partition_to_cover_without_gaps(lockstep_log):
@@ -220,7 +220,7 @@ def test_phases_run_from_partition_to_cover_without_gaps(lockstep_log):
 
 def test_a_clean_run_has_no_fault_records_and_misses_nothing(lockstep_log):
     run = read_run(lockstep_log)
-    assert len(run.faults) == 0 and run.process_faults == []
+    assert len(run.fault_table) == 0 and run.process_faults == []
     assert run.missing() == []
 
 
@@ -285,7 +285,7 @@ def test_the_crc_is_what_catches_a_corruption_the_decompressor_cannot(tmp_path):
     raw[at + 4] = ord("9")  # 0.125 -> 0.129
     path.write_bytes(bytes(raw))
     unchecked = read_run(path, check_crcs=False)
-    assert unchecked.damage.ok and unchecked.truth.cost[0] == 0.129
+    assert unchecked.damage.ok and unchecked.truth_series.cost[0] == 0.129
     checked = read_run(path)
     assert len(checked.damage.corrupt_chunks) == 1 and "CRC mismatch" in checked.damage.corrupt_chunks[0]
     assert checked.records == 0
@@ -424,7 +424,7 @@ def test_fault_batches_and_process_faults_become_arrays(tmp_path):
     b.add("/faults/processes", ProcessFaultMsg(kind="pause", robot=2, t=3.0, pid=1), t=3.0)
     b.add("/faults/processes", ProcessFaultMsg(kind="resume", robot=2, t=4.5, pid=1), t=4.5)
     run = read_run(b.close())
-    table = run.faults
+    table = run.fault_table
     order = np.argsort(table.t)
     assert table.t[order].tolist() == [0.5, 0.6, 0.7, 1.5, 2.0]
     assert table.receiver[order].tolist() == [1, 1, 1, 0, 2]
@@ -466,5 +466,5 @@ def test_a_log_cut_after_a_flush_is_truncated_but_complete(tmp_path):
     assert run.damage.truncated
     assert run.damage.error.startswith("the file ends at byte")
     assert run.channels["/world/truth"].count == 50
-    np.testing.assert_allclose(run.truth.cost, 1.0 / np.arange(1, 51))
+    np.testing.assert_allclose(run.truth_series.cost, 1.0 / np.arange(1, 51))
     assert run.run_time(run.channels["/world/truth"].first_ns) == pytest.approx(0.001)

@@ -46,17 +46,17 @@ def test_a_continued_log_reaches_its_size_and_reads_as_one_long_run(continued):
     assert run.records == figures["messages"]
     assert run.sequences.total_gaps == 0 and not run.sequences.duplicates and not run.sequences.reordered
     assert run.recorder_summary.sequences == run.sequences
-    assert run.end_time == pytest.approx(figures["simulated_s"]) == pytest.approx(float(run.truth.t[-1]))
+    assert run.end_time == pytest.approx(figures["simulated_s"]) == pytest.approx(float(run.truth_series.t[-1]))
     ticks = run.trajectories.tick
     assert np.array_equal(ticks, np.arange(ticks[0], ticks[-1] + 1))  # every tick, none twice
     for i in range(run.n):  # each robot states once a tick, its numbers counting up by one
-        on = run.states.of(i)
-        assert np.all(np.diff(run.states.seq[on]) == 1) and np.all(np.diff(run.states.tick[on]) == 1)
+        on = run.state_table.of(i)
+        assert np.all(np.diff(run.state_table.seq[on]) == 1) and np.all(np.diff(run.state_table.tick[on]) == 1)
 
 
 def test_the_copies_fault_decisions_name_messages_that_were_sent(continued):
     run = read_run(continued[0])
-    f, s = run.faults, run.states
+    f, s = run.fault_table, run.state_table
     late = (f.kind == "state") & (f.t > 30.0)
     assert late.sum() > 100
     sent = set(zip(s.robot.tolist(), s.seq.tolist()))
@@ -119,15 +119,15 @@ def test_the_benchmark_measures_inspect_and_check_on_a_log(continued, tmp_path):
         row = figures[name]
         assert row["exit"] == 0 and row["wall_s"] > 0 and row["cpu_s"] > 0 and row["peak_rss_mb"] > 5, (name, row)
     assert figures["meets_goal"] == {"inspect": False, "check": False}  # a 2.5 MB log is not a 1 GB one
-    out = rac_in_process("bench", "large-log", "--log", str(continued[0]), "--tools", "inspect")
+    out = rac_in_process("bench", "large-log", "--log", str(continued[0]), "--tools", "inspect", "--json")
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["inspect"]["exit"] == 0
 
 
 def test_the_benchmarks_options_are_checked(tmp_path):
     for args, message in (
-        (["--gb", "0"], "--gb: expected a positive size"),
-        (["--tools", "inspect,fly"], "--tools: expected names among"),
+        (["--gb", "0"], "--gb: expected a number in (0, 1000], got '0'"),
+        (["--tools", "inspect,fly"], "--tools: expected tools among inspect, check, plot, got fly"),
     ):
         out = rac_in_process("bench", "large-log", "--log", str(tmp_path / "x.mcap"), *args)
         assert out.returncode == 2 and message in out.stderr

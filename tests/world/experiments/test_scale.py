@@ -123,6 +123,6 @@ def test_the_command_refuses_bad_counts_and_unknown_variants(capsys):
     from world.cli import main
 
     assert main(["study", "scale", "--robots", "ten"]) == ExitStatus.USAGE
-    assert "--robots: expected counts like 10,25,50,100, got 'ten'" in capsys.readouterr().err
+    assert "--robots: expected team sizes from 1 to 1000 like 0-4 or 0,2,5, got 'ten'" in capsys.readouterr().err
     assert main(["study", "scale", "--robots", "4", "--variants", "default,faster"]) == ExitStatus.USAGE
-    assert "variants: expected names among default, perimeter, zeta, got faster" in capsys.readouterr().err
+    assert "--variants: expected variants among default, perimeter, zeta, got faster" in capsys.readouterr().err

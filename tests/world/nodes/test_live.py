@@ -197,4 +197,4 @@ def test_a_bad_live_port_is_refused():
     proc = subprocess.run(
         [sys.executable, "-m", "world.cli", "run", "--live", "70000"], capture_output=True, text=True, timeout=120
     )
-    assert proc.returncode == 2 and "rac: error: --live: expected a port in 0-65535, got 70000" in proc.stderr
+    assert proc.returncode == 2 and "--live: expected a port in 0-65535 (0: any free one), got '70000'" in proc.stderr

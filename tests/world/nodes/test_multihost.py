@@ -135,7 +135,7 @@ def test_ten_robots_on_three_hosts_converge_with_the_one_host_cost(lab):
     truth = compute_truth(scenario)
     one_host = summary(run_lockstep(scenario, truth), truth)
     assert one_host["converged"] == 1.0
-    cost = float(run.truth.cost[-1])
+    cost = float(run.truth_series.cost[-1])
     assert cost == pytest.approx(one_host["cost"], rel=0.02)
     (tmp / "figures.json").write_text(json.dumps({"multihost_cost": cost, "one_host_cost": one_host["cost"]}))
     print(

@@ -199,7 +199,7 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     assert code == 0, (tmp_path / "faulty.launcher.log").read_text()[-3000:]
     assert not [name for name, pid in pids.items() if alive(pid)]
     run = read_run(tmp_path / "faulty.mcap")
-    f = run.faults
+    f = run.fault_table
     floods = (f.kind == "flood") & (f.t < 12.0)
     lost = floods & (f.reason == "burst-loss")
     assert floods.sum() > 100 and 0.15 < lost.sum() / floods.sum() < 0.45
@@ -217,7 +217,7 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     # SIGSTOP at 3 s for 2.5 s: noticed once the 1 s lease (and Zenoh's keep-alive round) ran out, before it resumed
     assert 3.0 < float(gone.split("t = ")[1].split(" s")[0]) < 5.5
     assert any("robot 2's process is back" in m for m in messages)
-    assert run.truth.alive[-1].all()
+    assert run.truth_series.alive[-1].all()
     verdicts = {v.name: v for v in run_checks(run)}
     for name in ("reach-cover", "modes-forward", "neighbours-only", "own-slot", "centroids", "consensus"):
         assert verdicts[name].status == "true", (name, verdicts[name].detail)

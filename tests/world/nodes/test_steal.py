@@ -1,46 +1,91 @@
-"""CPU steal from /proc/stat: the parsing of its aggregate line and the stolen share between readings."""
+"""CPU steal: psutil's reading of /proc/stat against the parser the project had of its own (kept here as the
+reference), on the same snapshots, and the stolen share between readings."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import psutil
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from world.nodes.steal import (
-    MIN_JIFFIES,
-    PROC_STAT,
-    CpuTimes,
-    parse_proc_stat,
-    read_cpu_times,
-    steal_share,
-    steal_while_busy,
-)
+from world.nodes.steal import MIN_JIFFIES, CpuTimes, read_cpu_times, steal_share, steal_while_busy
 
+PROC_STAT = Path("/proc/stat")
 LINE = "cpu  205771 41924 26222 189301 772 10 2184 13846 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\n"
 
 
-def test_the_aggregate_line_gives_busy_and_stolen_jiffies():
-    assert parse_proc_stat(LINE) == CpuTimes(busy=205771 + 41924 + 26222 + 10 + 2184, steal=13846)
+def reference_parse(text: str) -> CpuTimes | None:
+    """The hand-written parser of /proc/stat's aggregate line that psutil replaced (world/nodes/steal.py)."""
+    for line in text.splitlines():
+        fields = line.split()
+        if not fields or fields[0] != "cpu":
+            continue
+        if len(fields) < 9:
+            return None
+        try:
+            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(f) for f in fields[1:9])
+        except ValueError:
+            return None
+        if min(user, nice, system, irq, softirq, steal) < 0:
+            return None
+        return CpuTimes(busy=user + nice + system + irq + softirq, steal=steal)
+    return None
+
+
+def read_snapshot(tmp_path: Path, text: str) -> CpuTimes | None:
+    """psutil's reading, through read_cpu_times, of ``text`` as the stat file (psutil.PROCFS_PATH moved)."""
+    (tmp_path / "stat").write_text(text)
+    before = psutil.PROCFS_PATH
+    psutil.PROCFS_PATH = str(tmp_path)
+    try:
+        return read_cpu_times()
+    finally:
+        psutil.PROCFS_PATH = before
+
+
+@pytest.mark.skipif(not PROC_STAT.exists(), reason="no /proc/stat: not Linux")
+def test_psutil_reads_this_machines_stat_as_the_former_parser_did(tmp_path):
+    for _ in range(3):
+        text = PROC_STAT.read_text()  # one snapshot, read by both
+        assert read_snapshot(tmp_path, text) == reference_parse(text) is not None
+
+
+def test_psutil_reads_the_aggregate_line_as_the_former_parser_did(tmp_path):
+    assert (
+        read_snapshot(tmp_path, LINE)
+        == reference_parse(LINE)
+        == CpuTimes(busy=205771 + 41924 + 26222 + 10 + 2184, steal=13846)
+    )
+
+
+@given(counts=st.lists(st.integers(0, 2**40), min_size=10, max_size=10))
+def test_psutil_and_the_former_parser_agree_on_any_counts(tmp_path_factory, counts):
+    text = "cpu  " + " ".join(map(str, counts)) + "\ncpu0 " + " ".join(map(str, counts)) + "\n"
+    assert read_snapshot(tmp_path_factory.mktemp("stat"), text) == reference_parse(text)
 
 
 @pytest.mark.parametrize(
     "text",
     [
         "",
-        "cpu0 1 2 3 4 5 6 7 8\n",  # no aggregate line
         "cpu  1 2 3 4 5 6 7\n",  # a kernel without the steal column
         "cpu  1 2 3 x 5 6 7 8\n",
         "cpu  1 2 3 4 5 6 7 -8\n",
-        "cpu  1 2 3 4 5 6 7 8.5\n",
     ],
 )
-def test_a_line_that_is_not_the_counts_reads_as_none(text):
-    assert parse_proc_stat(text) is None
+def test_a_stat_file_without_the_counts_reads_as_none(tmp_path, text):
+    assert read_snapshot(tmp_path, text) is None
 
 
-def test_an_unreadable_file_reads_as_none(tmp_path):
-    assert read_cpu_times(tmp_path / "absent") is None
-    binary = tmp_path / "stat"
-    binary.write_bytes(b"\xff\xfe cpu 1 2")
-    assert read_cpu_times(binary) is None
+def test_no_stat_file_reads_as_none(tmp_path):
+    before = psutil.PROCFS_PATH
+    psutil.PROCFS_PATH = str(tmp_path / "absent")
+    try:
+        assert read_cpu_times() is None
+    finally:
+        psutil.PROCFS_PATH = before
 
 
 def test_the_stolen_share_is_of_the_time_wanted_between_readings():

@@ -67,12 +67,14 @@ def test_a_lockstep_run_with_faults_is_deterministic_and_logs_every_decision():
     )
     truth = compute_truth(s)
     (a, run_a), (b, run_b) = lockstep_run(s, truth), lockstep_run(s, truth)
-    assert np.array_equal(run_a.faults.reason, run_b.faults.reason) and np.array_equal(a.trajectory, b.trajectory)
-    assert set(run_a.faults.kind) == {"flood", "state"}
-    lost = np.mean(run_a.faults.reason == "burst-loss")
+    assert np.array_equal(run_a.fault_table.reason, run_b.fault_table.reason) and np.array_equal(
+        a.trajectory, b.trajectory
+    )
+    assert set(run_a.fault_table.kind) == {"flood", "state"}
+    lost = np.mean(run_a.fault_table.reason == "burst-loss")
     assert 0.2 < lost < 0.4
     model = FaultModel(s.faults, s.run.seed)  # the log says what the model decides, message by message
-    f = run_a.faults
+    f = run_a.fault_table
     for k in range(len(f)):
         d = model.decide(str(f.kind[k]), int(f.sender[k]), int(f.receiver[k]), int(f.seq[k]), float(f.t[k]))
         assert (d.reason, len(d.delays)) == (f.reason[k], f.copies[k])
@@ -85,7 +87,7 @@ def test_a_partition_is_resolved_from_the_start_graph_and_cuts_its_members_off()
     members = resolved.faults.partitions[0].members
     assert len(members) == 2  # half of the four robots, by x
     _, run = lockstep_run(s, truth)
-    f = run.faults
+    f = run.fault_table
     cut = f.reason == "partition"
     assert cut.any() and (f.t[cut] >= 1.0).all() and (f.t[cut] < 3.0).all()
     crosses = np.isin(f.sender[cut], members) != np.isin(f.receiver[cut], members)

@@ -54,7 +54,7 @@ def test_robust_runs_tour_every_centre_converge_and_keep_modes_monotone(robust_r
     assert final["max_centroid_error"] < scenario.run.convergence.position_tol
     assert final["consensus"] < scenario.run.convergence.consensus_tol
     last_mode: dict[int, int] = {}
-    for record in log.events:
+    for record in log.event_records:
         if isinstance(record.event, ModeEvent):
             mode = int(Mode[record.event.mode.upper()])
             assert mode > last_mode.get(record.event.robot, Mode.PARTITION)
