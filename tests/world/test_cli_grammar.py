@@ -240,3 +240,31 @@ def test_lockstep_json_is_one_document_through_a_pipe():
     )
     done = subprocess.run(["bash", "-o", "pipefail", "-c", command], capture_output=True, text=True, timeout=300)
     assert done.returncode == 3 and float(done.stdout) > 0  # 3: the time limit, passed through the pipe
+
+
+@pytest.mark.slow
+def test_every_json_command_prints_one_document_parsed_the_same_way(tmp_path, lockstep_log):
+    """Each command that computes figures, for real at the smallest size, through ``--json``: the whole of
+    stdout is one JSON document (JSON Lines for the streaming bench)."""
+    small = _small("run.duration=3")
+    runs = {
+        "config": ["config", *small],
+        "lockstep": ["lockstep", *small],
+        "inspect": ["inspect", str(lockstep_log)],
+        "check": ["check", str(lockstep_log)],
+        "plot": ["plot", str(lockstep_log), "--out", str(tmp_path / "plots")],
+        "compare": ["compare", *small, "--seeds", "0", "--workers", "1", "--out", str(tmp_path / "compare")],
+        "basis": ["basis", *small, "--sizes", "3,4", "--out", str(tmp_path / "basis")],
+        "sweep": ["sweep", *small, "--param", "run.seed=0", "--seeds", "0", "--workers", "1", "--out", str(tmp_path / "sweep")],
+        "study scale": [
+            "study", "scale", *small, "--robots", "4", "--seeds", "0", "--variants", "default", "--cap-base", "3",
+            "--cap-per-robot", "0", "--workers", "1", "--out", str(tmp_path / "scale"),
+        ],
+        "bench inspect": ["bench", "inspect", str(lockstep_log)],
+    }  # fmt: skip
+    for name, args in runs.items():
+        done = rac_in_process(*args, "--json")
+        assert done.returncode in (0, 1, 3, 4), (name, done.stderr[-2000:])
+        document = json.loads(done.stdout)
+        assert isinstance(document, dict) and document, name
+    assert {"verdicts", "log"} <= set(json.loads(rac_in_process("check", str(lockstep_log), "--json").stdout))
