@@ -256,7 +256,8 @@ def test_every_json_command_prints_one_document_parsed_the_same_way(tmp_path, lo
         "compare": ["compare", *small, "--seeds", "0", "--workers", "1", "--out", str(tmp_path / "compare")],
         "basis": ["basis", *small, "--sizes", "3,4", "--out", str(tmp_path / "basis")],
         "sweep": [
-            "sweep", *small, "--param", "run.seed=0", "--seeds", "0", "--workers", "1", "--out", str(tmp_path / "sweep"),
+            "sweep", *small, "--param", "run.seed=0", "--seeds", "0", "--workers", "1",
+            "--out", str(tmp_path / "sweep"),
         ],
         "study scale": [
             "study", "scale", *small, "--robots", "4", "--seeds", "0", "--variants", "default", "--cap-base", "3",
