@@ -50,7 +50,7 @@ class RunConfig(Section):
         Literal["robust", "standard", "clairvoyant"],
         "robust (this paper), standard (Schwager et al. 2009) or clairvoyant (true phi)",
     ) = "robust"
-    duration: doc(float, "time limit in simulated seconds", gt=0) = 60.0
+    duration: doc(float, "time limit in simulated seconds (at most a week)", gt=0, le=604_800) = 60.0
     dt: doc(float, "control and world tick in simulated seconds (1 ms to 1 s)", ge=1e-3, le=1) = 0.05
     stop_on_convergence: doc(bool, "end the run early once it has converged") = True
     convergence: doc(ConvergenceConfig, "when a run counts as converged") = section(ConvergenceConfig)
@@ -67,13 +67,13 @@ class RegionConfig(Section):
 
 class LampConfig(Section):
     position: doc(Vec2, "lamp position over Q") = (0.1, 0.2)
-    power: doc(float, "relative lamp power", gt=0) = 1.0
+    power: doc(float, "relative lamp power", gt=0, le=1e12) = 1.0
 
 
 class GaussianComponentConfig(Section):
     mean: doc(Vec2, "centre of the bump") = (0.5, 0.5)
-    sigma: doc(float, "width of the bump", gt=0) = 0.1
-    weight: doc(float, "height of the bump", gt=0) = 1.0
+    sigma: doc(float, "width of the bump", gt=0, le=1e6) = 0.1
+    weight: doc(float, "height of the bump", gt=0, le=1e12) = 1.0
 
 
 class RoughFieldConfig(Section):
@@ -98,7 +98,7 @@ class FieldConfig(Section):
     lamps: doc(
         tuple[LampConfig, ...], "point lamps; irradiance P h / (d^2 + h^2)^1.5 (inverse square with incidence cosine)"
     ) = (LampConfig((0.10, 0.20), 1.0), LampConfig((0.20, 0.10), 0.8))
-    lamp_height: doc(float, "height of the lamps above Q", gt=0) = 0.25
+    lamp_height: doc(float, "height of the lamps above Q (1e-9 to 1e9)", ge=1e-9, le=1e9) = 0.25
     components: doc(tuple[GaussianComponentConfig, ...], "bumps of the mixture field") = (
         GaussianComponentConfig((0.25, 0.25), 0.1, 1.0),
         GaussianComponentConfig((0.7, 0.6), 0.15, 0.6),
@@ -141,12 +141,15 @@ class RobotsConfig(Section):
 
 
 class EstimatorConfig(Section):
-    a_min: doc(float, "lower parameter bound", gt=0) = 1e-3
-    a_max: doc(float, "upper parameter bound", gt=0) = 1.0
-    lambda0: doc(float, "Lambda_0 = lambda0 * I", gt=0) = 1e-6
-    gamma: doc(float, "dead-zone (learning) gain", ge=0) = 5.0
-    zeta: doc(float, "consensus gain", ge=0) = 5.0
-    adaptation_gain: doc(float, "Gamma = adaptation_gain * I", gt=0) = 1.0
+    a_min: doc(float, "lower parameter bound (1e-9 to 1e6)", ge=1e-9, le=1e6) = 1e-3
+    a_max: doc(float, "upper parameter bound (above a_min, at most 1e6)", gt=0, le=1e6) = 1.0
+    lambda0: doc(
+        float, "Lambda_0 = lambda0 * I (1e-10 to 1e6: positive definite in floating point, and the law still learns)",
+        ge=1e-10, le=1e6,
+    ) = 1e-6  # fmt: skip
+    gamma: doc(float, "dead-zone (learning) gain (at most 1e6)", ge=0, le=1e6) = 5.0
+    zeta: doc(float, "consensus gain (at most 1e6)", ge=0, le=1e6) = 5.0
+    adaptation_gain: doc(float, "Gamma = adaptation_gain * I (at most 1e6)", gt=0, le=1e6) = 1.0
     dead_zone: doc(
         Literal["verbatim", "safe", "l2", "leakage", "off"],
         "verbatim (eq 12 as printed); safe (a provable threshold, sqrt(path length) phi_eps_max + "
@@ -155,7 +158,7 @@ class EstimatorConfig(Section):
         "docs/dead-zone.md",
     ) = "verbatim"
     leakage: doc(
-        float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", opt_in=True, ge=0
+        float, "dead_zone = leakage: sigma of the term -sigma (a_hat - a_min) added to eq 9", opt_in=True, ge=0, le=1e6
     ) = 0.005
     phi_eps_max: doc(
         float | Literal["auto"], "the robots' bound on |phi_eps|; auto = the LP's value verified on a fine grid"
@@ -163,8 +166,10 @@ class EstimatorConfig(Section):
     substep_courant: doc(float, "adaptation sub-step: rate * h stays below this", gt=0, le=1.5) = 0.5
     max_substeps: doc(
         int,
-        "cap on adaptation sub-steps per tick (a long gap between observations, e.g. after a pause, needs many)",
+        "cap on adaptation sub-steps per tick, 1 to 10,000 (a long gap between observations, e.g. after a "
+        "pause, needs many)",
         ge=1,
+        le=10_000,
     ) = 1000
     consensus_weights: doc(
         Literal["edge", "perimeter"],
@@ -176,10 +181,10 @@ class EstimatorConfig(Section):
 
 
 class ControlConfig(Section):
-    gain: doc(float, "k of eqs 9, 13 and 14", gt=0) = 3.0
-    v_max: doc(float, "speed limit in partition and tour driving (cover is unsaturated)", gt=0) = 0.2
-    eps_partition: doc(float, "partition ends within this distance of the centres' mean", gt=0) = 0.01
-    tdma_period: doc(float, "Algorithm 2 period T, split into n slots", gt=0) = 0.5
+    gain: doc(float, "k of eqs 9, 13 and 14 (at most 1e6)", gt=0, le=1e6) = 3.0
+    v_max: doc(float, "speed limit in partition and tour driving (cover is unsaturated)", gt=0, le=1e9) = 0.2
+    eps_partition: doc(float, "partition ends within this distance of the centres' mean", gt=0, le=1e9) = 0.01
+    tdma_period: doc(float, "Algorithm 2 period T, split into n slots (at most an hour)", gt=0, le=3600) = 0.5
     tdma_offset: doc(
         float,
         "where in its slot a robot broadcasts (fraction of the slot); the rest is guard time against clock skew",
@@ -200,7 +205,7 @@ class IntegrationConfig(Section):
 class TruthConfig(Section):
     lp_resolution: doc(int, "grid per side for the L-infinity LP (eq 5)", ge=10, le=400) = 100
     verify_resolution: doc(int, "finer grid per side on which phi_eps_max is verified", ge=10, le=2000) = 400
-    kmeans_restarts: doc(int, "restarts of weighted k-means for the near-global optimum", ge=1) = 50
+    kmeans_restarts: doc(int, "restarts of weighted k-means for the near-global optimum", ge=1, le=10_000) = 50
     kmeans_budget_s: doc(
         float,
         "wall seconds for k-means on first use; the best restart by then is the cached reference "
@@ -209,6 +214,14 @@ class TruthConfig(Section):
     ) = 60.0
     metrics_interval: doc(float, "simulated seconds between ground-truth samples", gt=0) = 0.5
     cache_dir: doc(str, "where LP solutions are cached; empty = ~/.cache/rac or $RAC_CACHE_DIR") = ""
+    memory_budget_mb: doc(
+        float,
+        "the most memory resolving the scenario may take (the LP, the field on the grids, Q's tests): a scenario "
+        "whose estimate is above it is refused, naming the key to change",
+        opt_in=True,
+        ge=16,
+        le=1e7,
+    ) = 4096.0
 
 
 class NetworkConfig(Section):

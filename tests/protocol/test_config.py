@@ -128,7 +128,7 @@ def test_bad_files(tmp_path):
     binary.write_bytes(b"[run]\nname = '\xd0('\n")
     with pytest.raises(ConfigError, match=r"expected a UTF-8 TOML file, got byte 14 is not UTF-8"):
         load_scenario(binary)
-    with pytest.raises(ConfigError, match=r"expected a scenario file of at most 1 MiB \(what a world can serve\)"):
+    with pytest.raises(ConfigError, match=r"got a character device, not a regular file"):
         load_scenario("/dev/zero")  # endless: read no further than the limit
     large = tmp_path / "large.toml"
     large.write_text("# " + "x" * (1 << 20) + "\n")

@@ -189,9 +189,14 @@ def scheduler_arg(p: argparse.ArgumentParser) -> None:
 
 
 def load(args: argparse.Namespace):
+    """The scenario of the command line, checked whole before any work: its keys, ranges and budgets
+    (``protocol.config``), and its field, built once (a field file is read and checked here)."""
     from protocol.config import load_scenario
+    from world.sim.fields import check_field
 
-    return load_scenario(args.scenario, args.overrides)
+    scenario = load_scenario(args.scenario, args.overrides)
+    check_field(scenario, base_dir=base_dir(args))
+    return scenario
 
 
 def base_dir(args: argparse.Namespace) -> Path | None:

@@ -44,9 +44,10 @@ from world.nodes.process_faults import ProcessFaultScheduler
 from world.nodes.processes import Child, ProcessGroup, Usage
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
 from world.nodes.steal import WORTH_SAYING, read_cpu_times, steal_share, steal_while_busy
+from world.sim.cache import cache_dir
 from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
-from world.sim.truth import KMeans, Truth, cache_dir, compute_truth
+from world.sim.truth import KMeans, Truth, compute_truth
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import sys
+import threading
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +36,10 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8765  # Foxglove's own default for a WebSocket connection
 STOP_GRACE_S = 0.5
+STOP_SERVER_S = 0.5  # the server's own shutdown gets this long; a client that never reads cannot hold it
+BACKLOG = 256  # messages buffered per client: a slow one loses the oldest, it costs no more memory
+REPLAY_EVERY_S = 0.5  # a client's subscriptions replay a topic's latest message at most this often
+LOG_BURST, LOG_WINDOW_S = 20, 10.0  # at most this many of the server's lines a window; the rest are counted
 _STOP = object()
 
 
@@ -40,17 +47,56 @@ _STOP = object()
 class Subscribed:
     """A client subscribed to ``topic`` (from the server's thread)."""
 
+    client: int
     topic: str
 
 
-class _Listener:
-    """The server's callbacks: a subscription is handed to the node's loop, which replays the latest."""
+def _listener(inbox: AsyncInbox) -> Any:
+    """The server's callbacks, every one of the SDK's (the SDK logs an error for each it cannot call): a
+    subscription is handed to the node's loop, which replays the latest; the rest are ignored."""
+    from foxglove.websocket import ServerListener
 
-    def __init__(self, inbox: AsyncInbox) -> None:
-        self.inbox = inbox
+    class Listener(ServerListener):
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            inbox.deliver(Subscribed(client.id, channel.topic))
 
-    def on_subscribe(self, client: Any, channel: Any) -> None:
-        self.inbox.deliver(Subscribed(channel.topic))
+        def on_unsubscribe(self, client: Any, channel: Any) -> None:
+            return None
+
+    return Listener()
+
+
+class RateLimited(logging.Filter):
+    """At most ``burst`` records a ``window`` (per logger), then one line a window saying how many went
+    unsaid: a client that misbehaves on purpose cannot fill the disk with the server's complaints."""
+
+    def __init__(self, burst: int = LOG_BURST, window: float = LOG_WINDOW_S, clock: Any = time.monotonic) -> None:
+        super().__init__()
+        self.burst, self.window, self.clock = burst, window, clock
+        self.state: dict[str, list[float]] = {}  # logger -> [window start, said, unsaid]
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        now = self.clock()
+        start, said, unsaid = self.state.get(record.name, [now, 0, 0])
+        if now - start >= self.window:
+            if unsaid:
+                record.msg, record.args = (
+                    f"{unsaid:.0f} more lines of {record.name} went unsaid; now: {record.msg}",
+                    record.args,
+                )
+            start, said, unsaid = now, 0, 0
+        said += 1
+        keep = said <= self.burst
+        self.state[record.name] = [start, said, unsaid + (0 if keep else 1)]
+        return keep
+
+
+def _stop_within(server: Any, seconds: float) -> bool:
+    """``server.stop()``, given ``seconds``: False if it is still waiting on a client then."""
+    stopper = threading.Thread(target=server.stop, name="live-stop", daemon=True)
+    stopper.start()
+    stopper.join(seconds)
+    return not stopper.is_alive()
 
 
 class LiveView:
@@ -117,8 +163,9 @@ async def serve(
     view = LiveView(keys, limits, context)
     try:
         server = foxglove.start_server(
-            name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context, server_listener=_Listener(inbox)
-        )
+            name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context, server_listener=_listener(inbox),
+            message_backlog_size=BACKLOG,
+        )  # fmt: skip
     except RuntimeError as exc:  # the SDK's FoxgloveError: the port is taken, say
         raise RuntimeFailure(f"cannot serve on 127.0.0.1:{port} ({exc})") from None
     handle = transport.subscribe(keys.everything, inbox.deliver)
@@ -130,6 +177,7 @@ async def serve(
     if ready is not None:
         ready(server.port)
     stop_key = keys.control("stop")
+    replayed: dict[tuple[int, str], float] = {}
     try:
         stopping_at = None
         loop = asyncio.get_running_loop()
@@ -143,14 +191,18 @@ async def serve(
             if item is _STOP:
                 stopping_at = stopping_at or loop.time()
             elif isinstance(item, Subscribed):
-                view.replay(item.topic)
+                if loop.time() - replayed.get((item.client, item.topic), -REPLAY_EVERY_S) >= REPLAY_EVERY_S:
+                    replayed[(item.client, item.topic)] = loop.time()
+                    view.replay(item.topic)
             elif isinstance(item, Envelope) and view.forward(item) == "/control/stop" and item.key == stop_key:
                 stopping_at = loop.time() + STOP_GRACE_S
     finally:
         if watcher is not None:
             watcher.cancel()
         handle.close()
-        server.stop()
+        if not _stop_within(server, STOP_SERVER_S):
+            view.counts["clients_cut"] += 1
+            log.warning("a client did not let the server stop within %.1f s: it is cut off", STOP_SERVER_S)
     return view.counts
 
 
@@ -170,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     pin_blas()
     args = build_parser().parse_args(argv)
     configure_logging("live")
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RateLimited())
     from protocol.errors import ConfigError
     from protocol.zenoh_transport import ZenohTransport, check_endpoint
 
@@ -211,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{counts['rejected']} rejected",
         flush=True,
     )
+    if counts["clients_cut"]:  # the SDK's threads still wait on that client: do not wait for them at exit
+        logging.shutdown()
+        os._exit(ExitStatus.OK)
     return ExitStatus.OK
 
 

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from protocol.errors import WireError
+from protocol.files import open_regular
 from protocol.wire import decode
 from world.nodes.steal import WORTH_SAYING
 
@@ -136,8 +137,12 @@ def measure_costs(scenario_toml: Path, *, cache: Path | None = None, timeout: fl
 def read_cached(cache: Path) -> Costs | None:
     """The costs kept in ``cache``, or None when it is missing or damaged (then they are measured again)."""
     try:
-        return decode(Costs, cache.read_bytes())
-    except (OSError, WireError):
+        with open_regular(cache) as handle:  # a FIFO in its place must not block the launch
+            return decode(Costs, handle.read(1 << 20))
+    except FileNotFoundError:
+        return None
+    except (OSError, WireError) as exc:
+        log.warning("the calibration cache %s is unusable (%s): measuring again", cache, exc)
         return None
 
 

@@ -8,6 +8,10 @@ Every field is normalised the same way, phi = floor + (1 - floor) * max(v, 0) / 
 from __future__ import annotations
 
 import csv
+import io
+import os
+import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.geometry import Region
-from protocol.errors import FieldDataError
+from protocol.errors import FieldDataError, one_line
+from protocol.files import open_regular
 from protocol.scenario import FieldConfig
 
 _NORMALISE_RESOLUTION = 400
@@ -77,6 +82,14 @@ def _rough(config: FieldConfig, region: Region) -> Callable[[np.ndarray], np.nda
 
     interp = RegularGridInterpolator((ys, xs), surface, method="linear", bounds_error=False, fill_value=None)
     return lambda q: interp(q[:, ::-1])
+
+
+def check_field(scenario, *, base_dir: Path | None = None) -> None:
+    """The scenario's field built once, before any work: a field file that does not load, a field that is
+    nowhere positive over Q, is a FieldDataError (exit 2) then, not minutes into a run."""
+    from agents.geometry import make_region
+
+    build_field(scenario.field, make_region(scenario.region.vertices), base_dir=base_dir)
 
 
 def build_field(config: FieldConfig, region: Region, *, base_dir: Path | None = None) -> Field:
@@ -141,44 +154,89 @@ def _check_values(values: np.ndarray, where: str) -> np.ndarray:
     return values
 
 
+FILE_BYTES_MAX = 1 << 30  # a field file larger than this is refused (a measured map is megabytes)
+GRID_CELLS_MAX = 64 << 20  # a raster of more cells than this is refused
+COORD_MAX = 1e12  # |coordinate| of a field file's points, and its span's least share of its magnitude
+SPAN_MIN = 1e-9
+
+
+def _opened(path: Path):
+    """The field file, opened only if it is a regular file of a readable size (FieldDataError, else)."""
+    try:
+        handle = open_regular(path)
+    except OSError as exc:
+        raise FieldDataError(
+            f"field.path: expected a readable file, got {str(path)!r} ({exc.strerror or exc})"
+        ) from None
+    size = os.fstat(handle.fileno()).st_size
+    if size > FILE_BYTES_MAX:
+        handle.close()
+        raise FieldDataError(f"field.path: expected a file of at most {FILE_BYTES_MAX >> 20} MB, got {size >> 20} MB")
+    return handle
+
+
+def _numeric(array: np.ndarray, where: str) -> np.ndarray:
+    """``array`` as float64, if it holds plain numbers (not strings, objects, records or booleans)."""
+    dtype = np.asarray(array).dtype
+    if dtype.names is not None or dtype.kind not in "iuf":
+        raise FieldDataError(f"{where}: expected numbers, got an array of {dtype}")
+    if np.asarray(array).size > GRID_CELLS_MAX:
+        raise FieldDataError(f"{where}: expected at most {GRID_CELLS_MAX} values, got {np.asarray(array).size}")
+    return np.asarray(array, dtype=float)
+
+
+def _check_span(values: np.ndarray, where: str) -> None:
+    """Coordinates that are finite, within +-COORD_MAX, and spread (not a point or a line of zero width)."""
+    if not np.isfinite(values).all() or np.abs(values).max(initial=0) > COORD_MAX:
+        raise FieldDataError(f"{where}: expected finite coordinates within +-{COORD_MAX:g}")
+    span = float(values.max() - values.min()) if values.size else 0.0
+    if span <= SPAN_MIN * max(1.0, float(np.abs(values).max(initial=0))):
+        raise FieldDataError(f"{where}: expected coordinates that span some distance, got a span of {span:g}")
+
+
 def load_raster(config: FieldConfig, path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A grid (rows = y ascending, columns = x ascending) and, from an .npz, its coordinates if named."""
-    if not path.is_file():
-        raise FieldDataError(f"field.path: expected an existing file, got {str(path)!r}")
     suffix = path.suffix.lower()
+    if suffix not in (".npy", ".npz", ".csv", ".txt"):
+        raise FieldDataError(f"field.path: expected a .csv, .npy or .npz grid, got {path.name!r}")
     xs = ys = None
     try:
+        handle = _opened(path)
         if suffix == ".npy":
-            grid = np.load(path, allow_pickle=False)
+            with handle:
+                grid = _numeric(np.load(handle, allow_pickle=False), f"field.path {path.name}")
         elif suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
+            with handle, np.load(handle, allow_pickle=False) as data:
                 if config.npz_key not in data:
                     raise FieldDataError(
                         f"field.npz_key: expected one of {', '.join(sorted(data))}, got {config.npz_key!r}"
                     )
-                grid = data[config.npz_key]
+                grid = _numeric(data[config.npz_key], f"field.npz_key {config.npz_key}")
                 for key, name in ((config.npz_x_key, "npz_x_key"), (config.npz_y_key, "npz_y_key")):
                     if key and key not in data:
                         raise FieldDataError(f"field.{name}: expected one of {', '.join(sorted(data))}, got {key!r}")
-                xs = np.asarray(data[config.npz_x_key], dtype=float) if config.npz_x_key else None
-                ys = np.asarray(data[config.npz_y_key], dtype=float) if config.npz_y_key else None
-        elif suffix in (".csv", ".txt"):
-            grid = np.loadtxt(path, delimiter=",", ndmin=2)
+                xs = _numeric(data[config.npz_x_key], "field.npz_x_key") if config.npz_x_key else None
+                ys = _numeric(data[config.npz_y_key], "field.npz_y_key") if config.npz_y_key else None
         else:
-            raise FieldDataError(f"field.path: expected a .csv, .npy or .npz grid, got {path.name!r}")
+            with handle:
+                grid = np.loadtxt(handle, delimiter=",", ndmin=2)
     except FieldDataError:
         raise
-    except (ValueError, OSError, EOFError) as exc:
-        raise FieldDataError(f"field.path: could not read {path.name} as a numeric grid ({exc})") from None
-    grid = np.asarray(grid, dtype=float)
+    except (ValueError, OSError, EOFError, TypeError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise FieldDataError(
+            f"field.path: could not read {path.name} as a numeric grid ({one_line(str(exc))[:200]})"
+        ) from None
     if grid.ndim != 2 or min(grid.shape) < 2:
         raise FieldDataError(f"field.path: expected a 2-D grid of at least 2 x 2, got shape {grid.shape}")
     _check_values(grid, f"field.path {path.name}")
     for coords, size, axis in ((xs, grid.shape[1], "x"), (ys, grid.shape[0], "y")):
-        if coords is not None and (coords.shape != (size,) or np.any(np.diff(coords) <= 0)):
+        if coords is None:
+            continue
+        if coords.shape != (size,) or not np.isfinite(coords).all() or np.any(np.diff(coords) <= 0):
             raise FieldDataError(
-                f"field.npz_{axis}_key: expected {size} increasing coordinates, got shape {coords.shape}"
+                f"field.npz_{axis}_key: expected {size} finite increasing coordinates, got shape {coords.shape}"
             )
+        _check_span(coords, f"field.npz_{axis}_key")
     return grid, xs, ys
 
 
@@ -200,13 +258,13 @@ def _raster(config: FieldConfig, path: Path, region: Region) -> Callable[[np.nda
 
 
 def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
-    """(k, 3) x, y, value rows of a sample CSV with a header, after the ``select`` filters."""
-    if not path.is_file():
-        raise FieldDataError(f"field.path: expected an existing file, got {str(path)!r}")
+    """(k, 3) x, y, value rows of a sample CSV with a header, after the ``select`` filters: at least 3
+    distinct points that span an area (samples at one point or on one line interpolate nothing); rows at
+    the same point are averaged."""
     filters = [item.split("=", 1) for item in config.select]
     rows = []
     try:
-        with path.open(newline="", encoding="utf-8") as handle:
+        with _opened(path) as binary, io.TextIOWrapper(binary, newline="", encoding="utf-8") as handle:
             reader = csv.DictReader(handle)
             header = reader.fieldnames or []
             for name in [*config.columns, *(f[0] for f in filters)]:
@@ -227,10 +285,28 @@ def load_samples(config: FieldConfig, path: Path) -> np.ndarray:
                     ) from None
     except UnicodeDecodeError as exc:
         raise FieldDataError(f"field.path: {path.name} is not UTF-8 text ({exc.reason})") from None
+    except csv.Error as exc:
+        raise FieldDataError(
+            f"field.path: {path.name} is not a CSV file this reads ({one_line(str(exc))[:200]})"
+        ) from None
     data = np.array(rows, dtype=float).reshape(-1, 3)
+    if len(data):
+        _check_values(data, f"field.path {path.name}")
+    points, where = np.unique(data[:, :2], axis=0, return_inverse=True)
+    if len(points) < len(data):  # rows at one point: their mean
+        values = np.bincount(where.ravel(), weights=data[:, 2]) / np.bincount(where.ravel())
+        data = np.column_stack([points, values])
     if len(data) < 3:
-        raise FieldDataError(f"field.select: expected at least 3 sample rows in {path.name}, got {len(data)}")
-    return _check_values(data, f"field.path {path.name}")
+        raise FieldDataError(
+            f"field.select: expected at least 3 distinct sample points in {path.name}, got {len(data)}"
+        )
+    for axis, name in ((0, config.columns[0]), (1, config.columns[1])):
+        _check_span(data[:, axis], f"field.columns {name} in {path.name}")
+    centred = data[:, :2] - data[:, :2].mean(axis=0)
+    scale = np.abs(centred).max(axis=0)
+    if np.linalg.matrix_rank(centred / scale, tol=1e-9 * len(data)) < 2:
+        raise FieldDataError(f"field.path: the samples in {path.name} lie on one line: they span no area")
+    return data
 
 
 def _matches(cell: str, want: str) -> bool:
@@ -250,8 +326,13 @@ def _samples(config: FieldConfig, path: Path, region: Region) -> Callable[[np.nd
         raise FieldDataError(f"field.path: samples in {path.name} span no area (extent {ex})")
     from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
 
-    linear = LinearNDInterpolator(xy, v)
-    nearest = NearestNDInterpolator(xy, v)
+    try:
+        linear = LinearNDInterpolator(xy, v)
+        nearest = NearestNDInterpolator(xy, v)
+    except (ValueError, RuntimeError) as exc:  # QhullError: points too close to tell apart
+        raise FieldDataError(
+            f"field.path: the samples in {path.name} cannot be triangulated ({one_line(str(exc))[:120]})"
+        ) from None
     extent = (ex[0], ex[1], ex[2], ex[3])
 
     def evaluate(q: np.ndarray) -> np.ndarray:

@@ -22,17 +22,47 @@ from world.sim.truth import Truth, coverage_costs, reconstruction_errors
 _PENDING_POINTS_MAX = 4096  # path points held for the world's Lambda_j before they are added (K: 7 MB at m = 225)
 
 
+COINCIDENT = 1e-9  # starts closer than this share of Q's width to another count as one point
+SEPARATION = 1e-3  # ... and are spread on a circle of this share of Q's width around it
+
+
+def separate_coincident(points: np.ndarray, region) -> np.ndarray:
+    """(n, 2) starts with coincident ones (a depot start) spread out, deterministically: each group of
+    starts within ``COINCIDENT`` of its first member is placed on a circle of radius ``SEPARATION`` (of Q's
+    width) around that point, member k of g at angle 2 pi k / g, in robot order, and any that falls
+    outside Q is pulled towards Q's centroid until it is inside. Distinct starts are left as they are:
+    Voronoi cells, and so Algorithm 1, need distinct positions."""
+    xmin, xmax, ymin, ymax = region.bounds
+    width = max(xmax - xmin, ymax - ymin)
+    out = np.array(points, dtype=float)
+    group = np.full(len(out), -1)
+    for i in range(len(out)):
+        if group[i] < 0:
+            near = np.flatnonzero((np.hypot(*(out - out[i]).T) <= COINCIDENT * width) & (group < 0))
+            group[near] = i
+    centroid = region.vertices.mean(axis=0)
+    for first in np.unique(group):
+        members = np.flatnonzero(group == first)
+        if len(members) < 2:
+            continue
+        centre = out[first].copy()
+        for k, i in enumerate(members):
+            angle = 2 * math.pi * k / len(members)
+            p = centre + SEPARATION * width * np.array([math.cos(angle), math.sin(angle)])
+            for _ in range(60):
+                if region.contains(p[None, :], tol=0.0)[0]:
+                    break
+                p = centroid + 0.5 * (p - centroid) if np.allclose(p, centre) else centre + 0.5 * (p - centre)
+            out[i] = p if region.contains(p[None, :], tol=0.0)[0] else centre + (centroid - centre) * (k / len(members))
+    return out
+
+
 def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
-    """Start positions (n, 2): the configured list, or uniform in Q from the run's seed."""
+    """Start positions (n, 2): the configured list (coincident ones spread, ``separate_coincident``), or
+    uniform in Q from the run's seed."""
     region = truth.geometry.region
     if scenario.robots.initial == "positions":
-        pts = np.array(scenario.robots.positions, dtype=float)
-        for i, p in enumerate(pts):
-            if not region.contains(p[None, :])[0]:
-                from protocol.errors import ConfigError
-
-                raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", [float(c) for c in p])
-        return pts
+        return separate_coincident(np.array(scenario.robots.positions, dtype=float), region)
     rng = np.random.default_rng([scenario.run.seed, 1])
     xmin, xmax, ymin, ymax = region.bounds
     out: list[np.ndarray] = []

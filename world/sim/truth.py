@@ -7,13 +7,10 @@ their results are cached on disk, keyed by a hash of exactly those inputs.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
-import os
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,21 +29,12 @@ from protocol.log_records import (
 from protocol.scenario import Scenario
 from protocol.wire import decode
 from world.sim.basis_fit import resolve_basis
+from world.sim.cache import cache_dir, entry_key, load_entry, lp_entry, save_entry
 from world.sim.fields import Field, build_field
 
 log = logging.getLogger(__name__)
 
 _LP_TRUNCATE = 1e-12  # basis entries below this fraction of the peak are dropped from the LP matrix
-_CACHE_VERSION = b"rac-truth-v1"
-
-
-def cache_dir(configured: str = "") -> Path:
-    if configured:
-        return Path(configured)
-    env = os.environ.get("RAC_CACHE_DIR")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rac"
 
 
 def grid_points(region: Region, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -142,7 +130,7 @@ def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reco
     e, t = scenario.estimator, scenario.truth
     region, basis = geometry.region, geometry.basis
     lp_pts = sample_points(region, t.lp_resolution)
-    key = _hash(
+    key = entry_key(
         b"lp",
         basis.cx,
         basis.cy,
@@ -152,13 +140,13 @@ def reconstruction(scenario: Scenario, field: Field, geometry: Geometry) -> Reco
         field(lp_pts),
     )
     path = cache_dir(t.cache_dir) / f"lp-{key}.npz"
-    cached = _load_cache(path)
+    cached = lp_entry(load_entry(path), basis.m, e.a_min, e.a_max)
     if cached is not None:
-        a, eps_lp = cached["a"], float(cached["eps"])
+        a, eps_lp = cached
     else:
         log.info("solving the L-infinity LP on a %d^2 grid (cached afterwards in %s)", t.lp_resolution, path.parent)
         a, eps_lp = solve_linf_lp(basis, field, region, a_min=e.a_min, a_max=e.a_max, resolution=t.lp_resolution)
-        _save_cache(path, a=a, eps=np.array(eps_lp))
+        save_entry(path, a=a, eps=np.array(eps_lp))
     check = sample_points(region, t.verify_resolution)
     linf = float(np.max(np.abs(basis.value(check, a) - field(check))))
     xs, ys, inside, area = grid_points(region, t.verify_resolution)
@@ -363,7 +351,7 @@ def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -
     (none): then its remaining restarts run, from where it stopped."""
     n, restarts = scenario.robots.count, scenario.truth.kmeans_restarts
     budget_s = scenario.truth.kmeans_budget_s or math.inf
-    key = _hash(b"kmeans", points, weights, np.array([n, restarts]))
+    key = entry_key(b"kmeans", points, weights, np.array([n, restarts]))
     path = cache_dir(scenario.truth.cache_dir) / f"kmeans-{key}.npz"
     cached = _load_kmeans(path, points, weights, n, restarts)
     if cached is not None and (cached.restarts >= restarts or budget_s < math.inf):
@@ -379,7 +367,7 @@ def cached_kmeans(scenario: Scenario, points: np.ndarray, weights: np.ndarray) -
             cached.restarts,
         )
     result = weighted_kmeans(points, weights, n, restarts=restarts, budget_s=budget_s, resume=cached)
-    _save_cache(
+    save_entry(
         path,
         centres=result.centres,
         cost=np.array(result.cost),
@@ -406,7 +394,7 @@ def _load_kmeans(path: Path, points: np.ndarray, weights: np.ndarray, k: int, re
     """A cached k-means result; None when missing or damaged (it is then computed again): its cost must be
     its centres' cost here, and a cut one's generator state must be one to go on from. An entry without
     a restart count predates the budget: it holds all of them."""
-    cached = _load_cache(path)
+    cached = load_entry(path)
     if cached is None:
         return None
     try:
@@ -422,31 +410,6 @@ def _load_kmeans(path: Path, points: np.ndarray, weights: np.ndarray, k: int, re
     if not math.isclose(cost, coverage_cost(centres, points, weights), rel_tol=1e-9):
         return None
     return KMeans(centres, cost, min(done, restarts), restarts, state)
-
-
-def _hash(*parts: bytes | np.ndarray) -> str:
-    h = hashlib.sha256(_CACHE_VERSION)
-    for part in parts:
-        h.update(part if isinstance(part, bytes) else np.ascontiguousarray(part, dtype=float).tobytes())
-    return h.hexdigest()[:20]
-
-
-def _load_cache(path: Path) -> dict[str, np.ndarray] | None:
-    try:
-        with path.open("rb") as f, np.load(f, allow_pickle=False) as data:  # our handle: closed on any error
-            return {k: data[k] for k in data}
-    except (OSError, ValueError, TypeError, EOFError, zipfile.BadZipFile):  # TypeError: a .npy, not a .npz
-        return None  # missing or damaged: recompute
-
-
-def _save_cache(path: Path, **arrays: np.ndarray) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except OSError as exc:
-        log.warning("could not cache %s: %s", path, exc)
 
 
 # ----------------------------------------------------------------------------- per-sample metrics
