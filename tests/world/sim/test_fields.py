@@ -87,7 +87,11 @@ def test_samples_csv_with_filters(tmp_path):
         ("1,2\n3,nan\n", ["field.kind=raster"], "expected finite values, got 1 NaN or infinite"),
         ("1,2,3\n", ["field.kind=raster"], "expected a 2-D grid of at least 2 x 2, got shape (1, 3)"),
         ("0,0\n0,0\n", ["field.kind=raster"], "expected some positive values over Q"),
-        ("x,y,value\n0,0,1\n1,1,2\n", ["field.kind=samples"], "expected at least 3 distinct sample points in g.csv, got 2"),
+        (
+            "x,y,value\n0,0,1\n1,1,2\n",
+            ["field.kind=samples"],
+            "expected at least 3 distinct sample points in g.csv, got 2",
+        ),
         ("x,y\n0,0\n", ["field.kind=samples"], "expected a column 'value' in g.csv, got columns x, y"),
         ("x,y,value\n0,0,1\n1,0,two\n0,1,3\n", ["field.kind=samples"], "g.csv line 3: expected numbers in x, y, value"),
         ("x,y,value\n0,0,1\n0,0,2\n0,0,3\n", ["field.kind=samples"], "3 distinct sample points in g.csv, got 1"),
