@@ -186,6 +186,23 @@ def scheduler_arg(p: argparse.ArgumentParser) -> None:
         help="run the points on this Dask distributed scheduler's workers ('local' or 'local:N': a "
         "cluster of N worker processes on this machine, made for the sweep)",
     )
+    p.add_argument(
+        "--scheduler-timeout", type=number(0.0, 3600.0, low_open=True), default=30.0, metavar="S",
+        help="seconds to connect to the scheduler and hear from it (default 30)",
+    )  # fmt: skip
+    p.add_argument(
+        "--point-timeout", type=number(0.0, 1e6, low_open=True), default=3600.0, metavar="S",
+        help="the longest wait, in seconds, for the next point to finish on the scheduler (default 3600)",
+    )  # fmt: skip
+
+
+def scheduler_of(args: argparse.Namespace):
+    """The Dask scheduler of ``--scheduler`` with its timeouts, or None."""
+    from world.experiments.distributed import Scheduler
+
+    if args.scheduler is None:
+        return None
+    return Scheduler(args.scheduler, args.scheduler_timeout, args.point_timeout)
 
 
 def load(args: argparse.Namespace):

@@ -24,6 +24,7 @@ from world.cli.common import (
     progress,
     scenario_args,
     scheduler_arg,
+    scheduler_of,
     team_sizes,
     warn_at_start,
     workers_arg,
@@ -100,7 +101,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     stats: dict[str, int] = {}
     rows = run_sweep(
         scenario, axes, args.seeds, backend=args.backend, workers=args.workers, logs_dir=out / "runs",
-        scheduler=args.scheduler, stats=stats,
+        scheduler=scheduler_of(args), stats=stats,
     )  # fmt: skip
     result = write_sweep(out, "sweep", rows, [a.key for a in axes], n_periods=scenario.robots.count)
     if args.scheduler:
@@ -121,7 +122,7 @@ def cmd_study_faults(args: argparse.Namespace) -> int:
     out = output_folder(args.out, kind="study")
     seeds = args.seeds or list(range(12))
     begin(args, f"run the fault study over {len(seeds)} seeds into {out}", folders=(out,))
-    result = run_study(out, seeds=seeds, workers=args.workers, scheduler=args.scheduler)
+    result = run_study(out, seeds=seeds, workers=args.workers, scheduler=scheduler_of(args))
     retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
     line = f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures"
     if args.json:

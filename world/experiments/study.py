@@ -15,6 +15,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from protocol.config import load_scenario
 from protocol.scenario import Scenario
@@ -50,7 +51,7 @@ SWEEPS = (
 )
 
 
-def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: str | None = None) -> dict:
+def run_study(out: Path, *, seeds: list[int], workers: int, scheduler: Any = None) -> dict:
     """Every sweep of ``SWEEPS``, locally or on the Dask cluster at ``scheduler``."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

@@ -176,7 +176,7 @@ def run_sweep(
     logs_dir: Path = Path("logs"),
     show_progress: bool = True,
     extra_points: list[dict[str, Any]] | None = None,
-    scheduler: str | None = None,
+    scheduler: Any = None,  # a Scheduler, or its address
     stats: dict[str, int] | None = None,
     on_row: Callable[[dict], None] | None = None,
 ) -> list[dict]:
@@ -201,10 +201,13 @@ def run_sweep(
                 on_row(row)
 
         if scheduler is not None:
-            from world.experiments.distributed import dask_client, run_on_dask
+            from world.experiments.distributed import Scheduler, dask_client, run_on_dask
 
-            with dask_client(scheduler) as client:
-                rows, retried = run_on_dask(client, run_point, jobs, on_row=arrived)
+            spec = Scheduler(scheduler) if isinstance(scheduler, str) else scheduler
+            with dask_client(spec) as client:
+                rows, retried = run_on_dask(
+                    client, run_point, jobs, on_row=arrived, point_timeout_s=spec.point_timeout_s
+                )
             if retried:
                 bar.set_postfix_str(f"{retried} re-run after a worker died")
         else:

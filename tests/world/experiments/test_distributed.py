@@ -7,14 +7,15 @@ from __future__ import annotations
 
 import os
 import signal
+import struct
 
 import pytest
-from conftest import small_scenario
+from conftest import rac_in_process, small_scenario
 
 from protocol.errors import ConfigError, RuntimeFailure
 from protocol.wire import dumps
 from protocol.zenoh_transport import free_loopback_endpoint
-from world.experiments.distributed import check_scheduler, dask_client
+from world.experiments.distributed import Scheduler, check_scheduler, dask_client
 from world.experiments.sweeps import Axis, points_at_once, run_sweep
 
 AXES = [Axis("faults.loss_rate", (0.0, 0.1, 0.2, 0.3))]
@@ -67,16 +68,83 @@ def test_24_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_wor
 def test_scheduler_addresses_are_checked():
     assert check_scheduler("tcp://10.0.0.5:8786") == "tcp://10.0.0.5:8786"
     assert check_scheduler("local:3") == "local:3"
-    for bad in ("10.0.0.5:8786", "tcp://:8786", "tcp://host:port", "tcp://host:0", "local:0", "locals"):
+    for bad in (
+        "10.0.0.5:8786", "tcp://:8786", "tcp://host:port", "tcp://host:0", "local:0", "locals",
+        "tcp://user:pw@host:8786", "tcp://host:8786/path", "tcp://ho st:8786", "tcp://host:\u0663", "local:\u00b2",
+        "tcp://host:99999999", "local:100000",
+    ):  # fmt: skip
         with pytest.raises(ConfigError, match="--scheduler: expected tcp://HOST:PORT of a Dask scheduler"):
             check_scheduler(bad)
 
 
 def test_no_scheduler_is_a_clear_error():
     nowhere = "tcp://" + free_loopback_endpoint().removeprefix("tcp/")
-    with pytest.raises(RuntimeFailure, match=f"no Dask scheduler at {nowhere}"):
-        with dask_client(nowhere, timeout=1.0):
+    with pytest.raises(RuntimeFailure, match=f"no Dask scheduler (answered )?at {nowhere}"):
+        with dask_client(Scheduler(nowhere, connect_timeout_s=1.0)):
             pass
+
+
+class Peer:
+    """A peer on a free loopback port that accepts, reads what it is sent, and answers ``reply`` (None:
+    says nothing), holding each connection open."""
+
+    def __init__(self, reply: bytes | None) -> None:
+        import socket
+        import threading
+
+        self.reply, self.held = reply, []
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.address = f"tcp://127.0.0.1:{self.server.getsockname()[1]}"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+                self.held.append(conn)
+                if self.reply is not None:
+                    conn.recv(65536)
+                    conn.sendall(self.reply)
+            except OSError:
+                return
+
+    def close(self) -> None:
+        for conn in self.held:
+            conn.close()
+        self.server.close()
+
+
+@pytest.mark.parametrize(
+    "reply, said",
+    [
+        (None, "answered at tcp://127.0.0.1"),
+        (b"\xff" * 64, "no Dask scheduler at"),
+        (struct.pack("<QQ", 1, 2**62), "no Dask scheduler at"),  # a frame of 4 EiB
+        (struct.pack("<Q", 2**40), "no Dask scheduler at"),  # a trillion frames
+    ],
+    ids=["silent", "garbage", "huge frame", "endless frames"],
+)
+def test_a_peer_that_is_no_scheduler_ends_the_sweep_with_one_line_in_its_timeout(reply, said, tmp_path):
+    """A peer that accepts and says nothing hung the sweep for ever; garbage or a huge frame raised a
+    ValueError or an ArrayMemoryError. Now: exit 1, one line, within the timeout."""
+    import time
+
+    peer = Peer(reply)
+    try:
+        started = time.monotonic()
+        done = rac_in_process(
+            "sweep", "-s", "robots.count=4", "-s", "basis.per_side=6", "-s", "integration.resolution=60",
+            "-s", "truth.lp_resolution=30", "-s", "truth.verify_resolution=90", "-s", "truth.kmeans_restarts=5",
+            "--param", "run.seed=0", "--seeds", "0", "--scheduler", peer.address, "--scheduler-timeout", "2",
+            "--out", str(tmp_path / "sweep"),
+        )  # fmt: skip
+        took = time.monotonic() - started
+    finally:
+        peer.close()
+    last = done.stderr.strip().splitlines()[-1]  # after the sweep's progress bar
+    assert done.returncode == 1 and last.startswith("rac: error:") and said in last, done.stderr
+    assert "Traceback" not in done.stderr
+    assert took < 60
 
 
 def test_process_points_run_at_once_as_the_cores_allow():
