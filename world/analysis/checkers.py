@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,10 +41,12 @@ class Verdict:
     detail: str
     counterexamples: list[dict] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
+    kind: str = "property"  # property: the paper or the runtime promises it; observation: worth seeing, no promise
 
     def as_dict(self) -> dict:
         return {
             "name": self.name,
+            "kind": self.kind,
             "property": self.property,
             "status": self.status,
             "detail": self.detail,
@@ -399,13 +401,19 @@ def _monotone(name: str, prop: str, run: RunLog, values: np.ndarray, rtol: float
 
 
 def check_cost_monotone(run: RunLog) -> Verdict:
-    return _monotone(
+    """An observation, not a property: the paper promises that V (eq 18) does not increase, with H under
+    K^T a (checked by ``lyapunov``); the true cost H under phi is not part of that promise. As the robots
+    settle on centroids of their phi_hat rather than of phi, the true cost may rise by a few 1e-3 in a run
+    that converges as Theorem 1 says (a default run did, 7 times after t = 47 s). So it is reported, with
+    its rises, and never fails ``rac check``."""
+    verdict = _monotone(
         "cost-monotone",
         "the true cost does not increase once all robots cover (in the fault-free tail)",
         run,
         run.truth_series.cost,
         COST_RTOL,
     )
+    return replace(verdict, kind="observation")
 
 
 def check_lyapunov(run: RunLog) -> Verdict:
@@ -485,9 +493,11 @@ def run_checks(run: RunLog, *, only: list[str] | None = None) -> list[Verdict]:
 
 
 def exit_status(verdicts: list[Verdict]) -> int:
-    """0 every property holds, 1 some property is false, 4 undecided (some unknown, none false)."""
-    if any(v.status == FALSE for v in verdicts):
+    """0 every property holds, 1 some property is false, 4 undecided (some unknown, none false). An
+    observation (``kind``) says what was seen and decides nothing."""
+    properties = [v for v in verdicts if v.kind == "property"]
+    if any(v.status == FALSE for v in properties):
         return ExitStatus.FAILED
-    if any(v.status == UNKNOWN for v in verdicts):
+    if any(v.status == UNKNOWN for v in properties):
         return ExitStatus.UNDECIDED
     return ExitStatus.OK

@@ -309,6 +309,7 @@ def checkers_section(run: RunLog) -> dict[str, Any]:
         out.append(
             {
                 "name": v.name,
+                "kind": v.kind,
                 "property": v.property,
                 "status": v.status,
                 "detail": v.detail,

@@ -59,7 +59,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             lines.append("  missing: " + "; ".join(missing))
         width = max(len(v.name) for v in verdicts)
         for v in verdicts:
-            lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")
+            seen = " (an observation: it decides nothing)" if v.kind == "observation" else ""
+            lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}{seen}")
             lines += [f"          {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
         write_out("\n".join(lines) + "\n")
     return exit_status(verdicts)

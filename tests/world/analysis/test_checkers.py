@@ -257,3 +257,15 @@ def test_planted_violations_in_a_real_log_are_found(real_run, tmp_path):
     assert verdicts["modes-forward"]["status"] == "false"
     assert verdicts["own-slot"]["status"] == "false"
     assert verdicts["own-slot"]["counterexamples"][0]["robot"] == 2
+
+
+def test_a_rise_of_the_true_cost_is_observed_and_decides_nothing(clean):
+    """The paper promises V (eq 18) non-increasing, not the true cost: a planted rise of the true cost at
+    the end is said (false), as an observation, and rac check's exit status stays what the properties say."""
+    risen = _last_truth_changed(clean, lambda t: replace(t, cost=t.cost * 1.5))
+    verdicts = run_checks(risen)
+    cost = next(v for v in verdicts if v.name == "cost-monotone")
+    assert cost.status == FALSE and cost.kind == "observation" and cost.as_dict()["kind"] == "observation"
+    properties = [v for v in verdicts if v.kind == "property"]
+    assert exit_status(verdicts) == exit_status(properties)
+    assert {v.kind for v in verdicts} == {"property", "observation"}
