@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # a usage error (said in one line), --help or --version
         return exc.code if isinstance(exc.code, int) else ExitStatus.USAGE
     configure_logging("rac", verbose=args.verbose, quiet=args.quiet)
+    args.command_line = ["rac", *argv]
     try:
         return args.func(args)
     except DryRun:

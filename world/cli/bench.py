@@ -11,6 +11,7 @@ from pathlib import Path
 from protocol.lifecycle import ExitStatus
 from world.cli.common import (
     begin,
+    check_report,
     dry_run_arg,
     emit_json,
     global_options,
@@ -21,8 +22,10 @@ from world.cli.common import (
     output_folder,
     print_figures,
     progress,
+    report_arg,
     scenario_args,
     team_sizes,
+    write_report,
 )
 
 TITLES = {
@@ -35,17 +38,28 @@ def _speedup(text: str) -> float | str:
     return "auto" if text == "auto" else number(0.0, 100.0, low_open=True)(text)
 
 
+def _table(title: str, figures: dict) -> str:
+    rows = [f"| {k} | {f'{v:.4g}' if isinstance(v, float) else v} |" for k, v in figures.items()]
+    return "\n".join([f"## {title}", "", "| figure | value |", "|---|---|", *rows, ""])
+
+
 def _say(args: argparse.Namespace, figures: dict, title: str) -> None:
     if args.json:
         emit_json(figures, lines=args.suite == "all")
     else:
         print_figures(title, figures)
+    args.report_sections = [*getattr(args, "report_sections", []), _table(title, figures)]
+
+
+def _report(args: argparse.Namespace) -> None:
+    write_report(args, f"rac bench {args.suite}", "\n".join(getattr(args, "report_sections", [])))
 
 
 def cmd_core_wire(args: argparse.Namespace) -> int:
     from world.experiments.bench import bench_core, bench_wire
 
     scenario = load(args)
+    check_report(args)
     suites = ("core", "wire") if args.suite == "all" else (args.suite,)
     begin(args, f"benchmark {', '.join(suites)}")
     for suite in suites:
@@ -53,6 +67,7 @@ def cmd_core_wire(args: argparse.Namespace) -> int:
         _say(args, {"suite": suite, **figures} if args.suite == "all" else figures, TITLES[suite])
     if args.suite == "all":
         _processes(args, scenario)
+    _report(args)
     return ExitStatus.OK
 
 
@@ -61,8 +76,10 @@ def cmd_processes(args: argparse.Namespace) -> int:
 
     scenario = load(args)
     check_folder(Path(args.logs), "--logs")
+    check_report(args)
     begin(args, f"run {', '.join(map(str, args.robots))} robot processes at speed-up {args.speedup}")
     _processes(args, scenario)
+    _report(args)
     return ExitStatus.OK
 
 
@@ -72,10 +89,12 @@ def _processes(args: argparse.Namespace, scenario) -> None:
     for row in bench_processes(
         scenario, tuple(args.robots), logs_dir=Path(args.logs), speedup=args.speedup, duration=args.duration
     ):
+        title = f"processes: {row['robots']} robot processes at speed-up {row['speedup']}"
         if args.json:
             emit_json({"suite": "processes", **row} if args.suite == "all" else row, lines=True)
         else:
-            print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
+            print_figures(title, row)
+        args.report_sections = [*getattr(args, "report_sections", []), _table(title, row)]
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -83,8 +102,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from world.experiments.bench import bench_inspect
 
     probe_log(args.log)
+    check_report(args)
     begin(args, f"time rac inspect on {args.log}")
     _say(args, bench_inspect(args.log), f"inspect: rac inspect on {args.log}")
+    _report(args)
     return ExitStatus.OK
 
 
@@ -112,12 +133,14 @@ def cmd_large_log(args: argparse.Namespace) -> int:
 
     scenario = load(args)
     log = Path(args.log) if args.log else Path(tempfile.gettempdir()) / f"rac-large-log-{args.gb:g}gb.mcap"
+    check_report(args)
     begin(args, f"measure {', '.join(args.tools)} on {log} ({args.gb:g} GB, generated if absent)")
     figures = bench_large_log(
         scenario, gb=args.gb, log=log, keep=args.keep, real_s=args.real_s, window_s=args.window_s, tools=args.tools,
         progress=lambda text: progress(f"generating {log}: {text}"),
     )  # fmt: skip
     _say(args, figures, f"large-log: rac {', '.join(args.tools)} on {log}")
+    _report(args)
     return ExitStatus.OK
 
 
@@ -152,6 +175,8 @@ def add_bench_parser(sub) -> None:
         made[suite] = s = suites.add_parser(suite, help=text)
         global_options(s)
         json_arg(s, lines=suite in ("processes", "all"))
+        if suite != "links":
+            report_arg(s)
         dry_run_arg(s)
     for suite in ("core", "wire", "all", "processes", "large-log"):
         scenario_args(made[suite])

@@ -51,6 +51,31 @@ def dry_run_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def report_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--report", metavar="FILE",
+        help="also write the figures as a results page (markdown) stamped with the commit, date, CPU and this "
+        "command line, e.g. docs/results/compare.md",
+    )  # fmt: skip
+
+
+def check_report(args: argparse.Namespace) -> None:
+    """``--report``'s folder can be written (ConfigError before any work, else)."""
+    from world.nodes.outputs import check_folder
+
+    if args.report:
+        check_folder(Path(args.report).parent, "--report")
+
+
+def write_report(args: argparse.Namespace, title: str, body: str) -> None:
+    """The results page of ``--report``, if asked for."""
+    if not args.report:
+        return
+    from world.experiments.report import write_report as write
+
+    progress(f"wrote {write(Path(args.report), title, body, command=getattr(args, 'command_line', ['rac']))}")
+
+
 class DryRun(Exception):
     """``--dry-run``: everything is checked, and nothing is run."""
 

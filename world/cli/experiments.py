@@ -10,6 +10,7 @@ from protocol.lifecycle import ExitStatus
 from world.cli.common import (
     base_dir,
     begin,
+    check_report,
     dry_run_arg,
     emit_json,
     global_options,
@@ -22,6 +23,7 @@ from world.cli.common import (
     override_arg,
     parse_seeds,
     progress,
+    report_arg,
     scenario_args,
     scheduler_arg,
     scheduler_of,
@@ -29,6 +31,7 @@ from world.cli.common import (
     warn_at_start,
     workers_arg,
     write_out,
+    write_report,
 )
 
 CORES = os.cpu_count() or 1
@@ -39,6 +42,10 @@ def _paths(paths: dict) -> str:
     return ", ".join(str(p) for p in paths.values())
 
 
+def _seeds(seeds: list[int]) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ",".join(map(str, seeds))
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from world.experiments.compare import claims, comparison_document, metrics_table, run_comparison, write_outputs
     from world.experiments.estimators import estimator_table, write_estimators
@@ -47,6 +54,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     scenario = load(args)
     estimators = args.estimators or ()
     out = output_folder(args.out, kind="compare")
+    check_report(args)
     runs = len(args.seeds) * (3 + len(estimators))
     begin(
         args, f"compare the algorithms over {len(args.seeds)} seeds ({runs} lockstep runs) into {out}", folders=(out,)
@@ -63,6 +71,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         paths.update(write_estimators(out, scenario, truth, outcomes, estimators))
         lines += ["", estimator_table(truth, outcomes, estimators)]
     progress(f"{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote {_paths(paths)}")
+    write_report(args, f"The paper's comparison: {scenario.run.name}, seeds {_seeds(args.seeds)}", "\n".join(lines))
     if args.json:
         emit_json({**comparison_document(scenario, truth, outcomes), "paths": {k: str(p) for k, p in paths.items()}})
     else:
@@ -75,9 +84,15 @@ def cmd_basis(args: argparse.Namespace) -> int:
 
     scenario = load(args)
     out = output_folder(args.out, kind="basis")
+    check_report(args)
     begin(args, f"fit {len(args.sizes)} basis sizes into {out}", folders=(out,))
     result = run_basis(scenario, args.sizes, out, base_dir=base_dir(args))
     progress(f"wrote {result['markdown']}, {result['figure']}")
+    write_report(
+        args,
+        f"Basis sizes: {scenario.field.kind} field",
+        f"{result['table']}\n\nbasis.per_side = auto picks {result['why']}",
+    )
     if args.json:
         emit_json(
             {k: result[k] for k in ("auto", "why", "fits")}
@@ -120,11 +135,13 @@ def cmd_study_faults(args: argparse.Namespace) -> int:
     from world.experiments.study import run_study
 
     out = output_folder(args.out, kind="study")
+    check_report(args)
     seeds = args.seeds or list(range(12))
     begin(args, f"run the fault study over {len(seeds)} seeds into {out}", folders=(out,))
     result = run_study(out, seeds=seeds, workers=args.workers, scheduler=scheduler_of(args))
     retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
     line = f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures"
+    write_report(args, f"The fault study, seeds {_seeds(seeds)}", (out / "study.md").read_text())
     if args.json:
         sweeps = {name: r["summary"] for name, r in result["results"].items()}
         emit_json(
@@ -142,6 +159,7 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(None, [*SCALE_SCENARIO, *args.overrides])
     out = output_folder(args.out, kind="scale")
+    check_report(args)
     seeds = args.seeds or [0, 1]
     runs = len(args.robots) * len(seeds) * len(args.variants)
     begin(args, f"run the scale study ({runs} lockstep runs) into {out}", folders=(out,))
@@ -153,6 +171,7 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
     minutes = (time.perf_counter() - started) / 60
     result = write_scale(out, rows, minutes=minutes)
     progress(f"{len(rows)} runs in {minutes:.1f} min; wrote " + _paths(result["paths"]))
+    write_report(args, "The scale study", result["table"])
     if args.json:
         emit_json({"runs": rows, "minutes": minutes, "paths": {k: str(p) for k, p in result["paths"].items()}})
     else:
@@ -181,6 +200,7 @@ def add_experiment_parsers(sub) -> None:
         "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)",
     )
     json_arg(p)
+    report_arg(p)
     dry_run_arg(p)
     p.set_defaults(func=cmd_compare)
 
@@ -195,6 +215,7 @@ def add_experiment_parsers(sub) -> None:
     )
     p.add_argument("--out", metavar="DIR", help="output folder for basis.md and basis.png (default: logs/basis-<time>)")
     json_arg(p)
+    report_arg(p)
     dry_run_arg(p)
     p.set_defaults(func=cmd_basis)
 
@@ -236,6 +257,7 @@ def _add_study_parser(sub) -> None:
         scheduler_arg(parser)
         parser.add_argument("--out", metavar="DIR", help="output folder (default logs/study-<time>)")
         json_arg(parser)
+        report_arg(parser)
         dry_run_arg(parser)
         parser.set_defaults(func=cmd_study_faults)
     s = forms.add_parser("scale", help="how the algorithm's times and its consensus grow with n")
@@ -253,5 +275,6 @@ def _add_study_parser(sub) -> None:
     s.add_argument("--out", metavar="DIR", help="output folder (default logs/scale-<time>)")
     override_arg(s, "override a key of the study's scenario (repeatable)")
     json_arg(s)
+    report_arg(s)
     dry_run_arg(s)
     s.set_defaults(func=cmd_study_scale)

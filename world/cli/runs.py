@@ -28,6 +28,12 @@ from world.cli.common import (
 def cmd_config(args: argparse.Namespace) -> int:
     from protocol.config import scenario_to_dict, scenario_to_toml
 
+    if args.reference:
+        from protocol.scenario_reference import reference_markdown
+
+        begin(args, "print the scenario reference")
+        write_out(reference_markdown())
+        return ExitStatus.OK
     scenario = load(args)
     begin(args, "print the resolved scenario")
     if args.json:
@@ -98,6 +104,7 @@ def add_run_parsers(sub) -> None:
     global_options(p)
     scenario_args(p)
     p.add_argument("--bare", action="store_true", help="without the comments")
+    p.add_argument("--reference", action="store_true", help="every key's type, default, unit and meaning (markdown)")
     json_arg(p)
     dry_run_arg(p)
     p.set_defaults(func=cmd_config)
