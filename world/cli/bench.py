@@ -12,17 +12,14 @@ from protocol.lifecycle import ExitStatus
 from world.cli.common import (
     begin,
     check_report,
-    dry_run_arg,
+    command,
     emit_json,
-    global_options,
-    json_arg,
     load,
     names,
     number,
     output_folder,
     print_figures,
     progress,
-    report_arg,
     scenario_args,
     team_sizes,
     write_report,
@@ -172,12 +169,7 @@ def add_bench_parser(sub) -> None:
         ("links", "kernel loss on real host links against the fault model (root: network namespaces)"),
         ("large-log", "a log of --gb GB generated from the scenario, and the log tools on it"),
     ):
-        made[suite] = s = suites.add_parser(suite, help=text)
-        global_options(s)
-        json_arg(s, lines=suite in ("processes", "all"))
-        if suite != "links":
-            report_arg(s)
-        dry_run_arg(s)
+        made[suite] = command(suites, suite, text, report=suite != "links", lines=suite in ("processes", "all"))
     for suite in ("core", "wire", "all", "processes", "large-log"):
         scenario_args(made[suite])
     for suite in ("core", "wire", "all"):

@@ -34,6 +34,22 @@ def global_options(p: argparse.ArgumentParser, *, top: bool = False) -> None:
     group.add_argument("-q", "--quiet", action="store_true", default=default, help="log warnings and errors only")
 
 
+def command(
+    sub: Any, name: str, text: str, *, scenario: bool = False, report: bool = False, lines: bool = False
+) -> argparse.ArgumentParser:
+    """A command's parser with what every command has: ``-v``/``-q``, ``--json`` (``lines``: JSON Lines) and
+    ``--dry-run``; with ``scenario``, the scenario file and ``-s``; with ``report``, ``--report``."""
+    p = sub.add_parser(name, help=text)
+    global_options(p)
+    if scenario:
+        scenario_args(p)
+    json_arg(p, lines=lines)
+    if report:
+        report_arg(p)
+    dry_run_arg(p)
+    return p
+
+
 def json_arg(p: argparse.ArgumentParser, *, lines: bool = False) -> None:
     text = (
         "JSON Lines on stdout: one object per result, as each is measured"

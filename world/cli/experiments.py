@@ -11,6 +11,7 @@ from world.cli.common import (
     base_dir,
     begin,
     check_report,
+    command,
     dry_run_arg,
     emit_json,
     global_options,
@@ -24,7 +25,6 @@ from world.cli.common import (
     parse_seeds,
     progress,
     report_arg,
-    scenario_args,
     scheduler_arg,
     scheduler_of,
     team_sizes,
@@ -186,9 +186,9 @@ def _basis_sizes(text: str) -> list[int]:
 def add_experiment_parsers(sub) -> None:
     from world.experiments.estimators import DEAD_ZONES
 
-    p = sub.add_parser("compare", help="the paper's comparison: robust, standard, clairvoyant over seeds")
-    global_options(p)
-    scenario_args(p)
+    p = command(
+        sub, "compare", "the paper's comparison: robust, standard, clairvoyant over seeds", scenario=True, report=True
+    )
     p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
     p.add_argument("--workers", type=workers_arg, default=CORES, help="parallel runs (default: cores)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: logs/compare-<time>)")
@@ -199,14 +199,15 @@ def add_experiment_parsers(sub) -> None:
         help="also run the robust algorithm with these estimator.dead_zone variants, e.g. "
         "verbatim,safe,l2,leakage,off (extra table and figures; docs/dead-zone.md)",
     )
-    json_arg(p)
-    report_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("basis", help="how well each basis size fits the field, and what per_side = auto picks")
-    global_options(p)
-    scenario_args(p)
+    p = command(
+        sub,
+        "basis",
+        "how well each basis size fits the field, and what per_side = auto picks",
+        scenario=True,
+        report=True,
+    )
     p.add_argument(
         "--sizes",
         type=_basis_sizes,
@@ -214,14 +215,9 @@ def add_experiment_parsers(sub) -> None:
         help="centres per side to fit, 1 to 60 (default 5,10,...,40; e.g. 5-40 for every one)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder for basis.md and basis.png (default: logs/basis-<time>)")
-    json_arg(p)
-    report_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_basis)
 
-    p = sub.add_parser("sweep", help="a grid of parameters times seeds, every run checked")
-    global_options(p)
-    scenario_args(p)
+    p = command(sub, "sweep", "a grid of parameters times seeds, every run checked", scenario=True)
     p.add_argument(
         "--param", action="append", default=[], metavar="KEY=V1,V2,...",
         help="an axis of the grid, e.g. faults.loss_rate=0,0.1,0.2 (repeatable)",
@@ -234,8 +230,6 @@ def add_experiment_parsers(sub) -> None:
     )  # fmt: skip
     scheduler_arg(p)
     p.add_argument("--out", metavar="DIR", help="output folder (default logs/sweep-<time>)")
-    json_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_sweep)
 
     _add_study_parser(sub)
@@ -250,18 +244,17 @@ def _add_study_parser(sub) -> None:
         "or scale (how the algorithm's times grow with n)",
     )
     forms = p.add_subparsers(dest="form", metavar="FORM")
-    for parser in (p, forms.add_parser("faults", help="the fault study (the default)")):
-        global_options(parser)
+    for parser in (p, command(forms, "faults", "the fault study (the default)", report=True)):
         parser.add_argument("--seeds", type=parse_seeds, default=None, help="default 0-11")
         parser.add_argument("--workers", type=workers_arg, default=CORES)
         scheduler_arg(parser)
         parser.add_argument("--out", metavar="DIR", help="output folder (default logs/study-<time>)")
-        json_arg(parser)
-        report_arg(parser)
-        dry_run_arg(parser)
         parser.set_defaults(func=cmd_study_faults)
-    s = forms.add_parser("scale", help="how the algorithm's times and its consensus grow with n")
-    global_options(s)
+    global_options(p)  # the study command itself runs the fault study: it takes the same options
+    json_arg(p)
+    report_arg(p)
+    dry_run_arg(p)
+    s = command(forms, "scale", "how the algorithm's times and its consensus grow with n", report=True)
     s.add_argument("--robots", type=team_sizes, default=[10, 25, 50, 100], help="team sizes n (default 10,25,50,100)")
     s.add_argument("--seeds", type=parse_seeds, default=None, help="default 0,1")
     s.add_argument(
@@ -274,7 +267,4 @@ def _add_study_parser(sub) -> None:
     s.add_argument("--cap-per-robot", type=_seconds, default=6.0, help="... plus this times n (simulated s)")
     s.add_argument("--out", metavar="DIR", help="output folder (default logs/scale-<time>)")
     override_arg(s, "override a key of the study's scenario (repeatable)")
-    json_arg(s)
-    report_arg(s)
-    dry_run_arg(s)
     s.set_defaults(func=cmd_study_scale)

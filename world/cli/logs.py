@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from protocol.lifecycle import ExitStatus
-from world.cli.common import begin, dry_run_arg, emit_json, global_options, json_arg, names, output_folder, write_out
+from world.cli.common import begin, command, emit_json, names, output_folder, write_out
 
 STRICT_HELP = "decode every field of every record (a robot state's a_hat and an observation's samples too): slower"
 
@@ -103,29 +103,20 @@ def _robot(text: str) -> int:
 def add_log_parsers(sub) -> None:
     from world.analysis.checkers import CHECKS
 
-    p = sub.add_parser("inspect", help="summarise a recorded run (MCAP log)")
-    global_options(p)
+    p = command(sub, "inspect", "summarise a recorded run (MCAP log)")
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
-    json_arg(p)
     p.add_argument("--all", action="store_true", help="every topic, robot timeline and lossy link")
     p.add_argument("--strict", action="store_true", help=STRICT_HELP)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_inspect)
 
-    p = sub.add_parser("check", help="check a log's properties: true, false or unknown (exit 0, 1 or 4)")
-    global_options(p)
+    p = command(sub, "check", "check a log's properties: true, false or unknown (exit 0, 1 or 4)")
     p.add_argument("log", metavar="LOG", help="a run's MCAP file")
-    json_arg(p)
     p.add_argument("--only", type=names(tuple(CHECKS), "checker names"), metavar="NAMES", help="comma-separated")
     p.add_argument("--strict", action="store_true", help=STRICT_HELP)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_check)
 
-    p = sub.add_parser("plot", help="draw a recorded run's figures as PNG files")
-    global_options(p)
+    p = command(sub, "plot", "draw a recorded run's figures as PNG files")
     p.add_argument("log", metavar="LOG", help="the run's .mcap file")
     p.add_argument("--out", metavar="DIR", help="output folder (default: LOG without .mcap, plus -plots)")
     p.add_argument("--robot", type=_robot, help="whose phi_hat Fig. 3 shows (default: the first with a state)")
-    json_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_plot)

@@ -10,16 +10,13 @@ from protocol.lifecycle import ExitStatus
 from world.cli.common import (
     base_dir,
     begin,
-    dry_run_arg,
+    command,
     emit_json,
-    global_options,
-    json_arg,
     load,
     port,
     print_figures,
     progress,
     robot_ids,
-    scenario_args,
     warn_at_start,
     write_out,
 )
@@ -100,18 +97,12 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
 
 def add_run_parsers(sub) -> None:
-    p = sub.add_parser("config", help="print the resolved scenario as documented TOML")
-    global_options(p)
-    scenario_args(p)
+    p = command(sub, "config", "print the resolved scenario as documented TOML", scenario=True)
     p.add_argument("--bare", action="store_true", help="without the comments")
     p.add_argument("--reference", action="store_true", help="every key's type, default, unit and meaning (markdown)")
-    json_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_config)
 
-    p = sub.add_parser("run", help="the main job: one process per robot, a world, a recorder, a router")
-    global_options(p)
-    scenario_args(p)
+    p = command(sub, "run", "the main job: one process per robot, a world, a recorder, a router", scenario=True)
     p.add_argument("--logs", default="logs", metavar="DIR", help="where the log and process folder go (default logs/)")
     p.add_argument("--run-id", help="run id: letters, digits, '-' and '_' (default: time and a random suffix)")
     p.add_argument(
@@ -130,16 +121,10 @@ def add_run_parsers(sub) -> None:
         help="start only these robot ids here, e.g. 0-3 (the others run on other hosts and join the router "
         "named by network.connect; see docs/deployment.md)",
     )
-    json_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("lockstep", help="run a scenario in one process, in simulated time")
-    global_options(p)
-    scenario_args(p)
+    p = command(sub, "lockstep", "run a scenario in one process, in simulated time", scenario=True)
     p.add_argument(
         "--log", metavar="FILE", help="also write the run's records as a log that rac inspect, check and plot read"
     )
-    json_arg(p)
-    dry_run_arg(p)
     p.set_defaults(func=cmd_lockstep)
