@@ -232,7 +232,7 @@ class NetworkConfig(Section):
     ) = ""
     speedup: doc(
         Annotated[float, msgspec.Meta(gt=0, le=20)] | Literal["auto"],
-        "simulated seconds per wall second in multi-process runs; auto = what this machine's cores "
+        "simulated seconds per wall second in multi-process runs; auto = what the machine's cores "
         "sustain for this team, from a measured step and the runtime's costs (at most 1)",
     ) = 1.0
     command_timeout: doc(float, "the world zeroes a robot's command this long after it", gt=0) = 0.25

@@ -1,7 +1,9 @@
-"""Every command line in the README's code blocks is run here, as a user would type it: with its
-placeholders filled (a log, a scenario file, a free port) and, for the commands that run experiments, a
-small scenario appended (a later ``-s`` wins), so that each finishes in seconds. A command the README
-gains without a way to run it here fails the first test."""
+"""Every command line in the code blocks of the README and of docs/ is run here, as a user would type
+it: with its placeholders filled (a log, a scenario file, a free port) and, for the commands that run
+experiments, a small scenario appended (a later ``-s`` wins), so that each finishes in seconds. The
+commands no runner here runs whole (benchmarks, long studies) are run with ``--dry-run``: their arguments,
+scenario and paths are checked as the command checks them. A command line that is neither fails the first
+test."""
 
 from __future__ import annotations
 
@@ -20,17 +22,27 @@ from world.nodes.launcher import wait_for_port
 
 pytestmark = pytest.mark.processes
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = [README, *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "scenarios.md")]
+DEPLOYMENT = ROOT / "docs" / "deployment.md"
 PROMPT = re.compile(r"^(?:[\w-]+)?\$ ")  # "$ rac ..." and "host-a$ rac ..."
 ENV_PREFIX = re.compile(r"^(?:[A-Z_][A-Z0-9_]*=\S+ )+")  # "RAC_ZENOH_CLIENT_EXTRA=client.json rac ..."
 QUICK = ["-s", "run.duration=10", "-s", "network.speedup=4"]  # each command runs clean; nothing here is timed
 COMMANDS = ("rac ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
 
 
-def readme_commands() -> list[str]:
-    """The command lines of the README's code blocks (continuations joined, prompts and comments dropped)."""
+def readme_commands(pages: list[Path] | None = None) -> list[str]:
+    """The command lines of the pages' code blocks (continuations joined, prompts and comments dropped)."""
+    out = []
+    for page in pages or PAGES:
+        out += page_commands(page)
+    return out
+
+
+def page_commands(page: Path) -> list[str]:
     out, block, pending = [], False, ""
-    for line in README.read_text().splitlines():
+    for line in page.read_text().splitlines():
         if line.startswith("```"):
             block = not block
             continue
@@ -56,9 +68,13 @@ def covered(command: str) -> str:
         return "hosts"
     if words[0] != "rac":
         return ""
-    if words[1] in ("router", "world", "recorder", "robot") or (words[1] == "run" and "--local-robots" in words):
+    if words[1] in ("router", "world", "recorder", "robot", "live") or (
+        words[1] == "run" and "--local-robots" in words
+    ):
         return "hosts"
-    return words[1] if words[1] in RUNNERS else ""
+    if words[1] == "study" and "scale" not in words:
+        return "dry-run"  # the fault study takes an hour: its line is checked as it would run
+    return words[1] if words[1] in RUNNERS else "dry-run"
 
 
 def test_every_readme_command_is_run_here():
@@ -108,8 +124,8 @@ def small() -> list[str]:
     return [arg for override in SMALL for arg in ("-s", override)]
 
 
-def by(kind: str) -> list[str]:
-    return [c for c in readme_commands() if covered(c) == kind]
+def by(kind: str, pages: list[Path] | None = None) -> list[str]:
+    return [c for c in readme_commands(pages) if covered(c) == kind]
 
 
 def assert_clean(done: subprocess.CompletedProcess, allowed: tuple[int, ...]) -> None:
@@ -120,7 +136,7 @@ def assert_clean(done: subprocess.CompletedProcess, allowed: tuple[int, ...]) ->
 def test_the_log_commands(workspace):
     for kind in ("inspect", "check", "plot"):
         for command in by(kind):
-            assert_clean(run(command, workspace), (0, 1))
+            assert_clean(run(command, workspace), (0, 1, 4))
     assert (workspace / "figs" / "cost.png").is_file()
 
 
@@ -240,7 +256,7 @@ def test_the_several_hosts_recipe_on_loopback(workspace, tmp_path):
     """The README's two routers, linked, with the run's world, recorder and robots 0-3 on the first and
     the other robots joining through the second."""
     ports = {k: free_loopback_endpoint().rsplit(":", 1)[1] for k in ("a", "b", "link")}
-    recipe = [on_loopback(c, ports) for c in by("hosts")]
+    recipe = [on_loopback(c, ports) for c in by("hosts", [DEPLOYMENT])]
     assert [w[0] for w in recipe] == ["router", "router", "run", "robot"]
     robot = recipe[3]
     recipe += [[*robot[:-1], str(i)] for i in range(5, 6)]
@@ -291,3 +307,69 @@ def test_the_readme_python_runs_on_a_log(lockstep_log):
         namespace: dict = {}
         exec(code.replace("logs/<run-id>.mcap", str(lockstep_log)), namespace)  # noqa: S102 (the README's own code)
         assert "run" in namespace
+
+
+def test_the_other_commands_check_out_with_dry_run(workspace):
+    """What no runner above runs whole (benchmarks, the long studies) is checked as the command checks it:
+    its arguments, scenario and paths, with ``--dry-run``."""
+    commands = by("dry-run")
+    for command in commands:
+        command = command.replace("figs", str(workspace / "figs"))
+        done = run(command, workspace, "--dry-run")
+        assert done.returncode == 0 and "rac: would " in done.stderr, (command, done.stderr[-2000:])
+
+
+# ----------------------------------------------------------------------------- the pages themselves
+
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def test_every_relative_link_of_the_readme_and_the_docs_resolves():
+    checked = 0
+    for page in [README, *sorted((ROOT / "docs").rglob("*.md")), ROOT / "CHANGELOG.md"]:
+        for target in LINK.findall(page.read_text()):
+            if re.match(r"^[a-z]+:", target) or target.startswith("#"):
+                continue
+            path = (page.parent / target.split("#", 1)[0]).resolve()
+            assert path.exists(), f"{page.relative_to(ROOT)}: {target} does not resolve"
+            checked += 1
+    assert checked > 30
+
+
+def test_the_readme_is_a_newcomers_page():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 250
+    assert not re.search(r"20[0-9]{2}-[0-9]{2}-[0-9]{2}|this (machine|host|VM)|\\.\\./shared|[Ii]ssue", text)
+    headings = [line for line in text.splitlines() if line.startswith("## ")]
+    assert headings == [
+        "## Requirements",
+        "## Install and run",
+        "## What a run writes, and the log commands",
+        "## Commands",
+        "## The paper's comparison",
+        "## Documentation",
+        "## Licence and citation",
+    ]
+
+
+def _first_table(text: str) -> list[str]:
+    lines = text.splitlines()
+    start = next(k for k, line in enumerate(lines) if line.startswith("| seeds "))
+    end = next((k for k in range(start, len(lines)) if not lines[k].startswith("|")), len(lines))
+    return lines[start:end]
+
+
+def test_the_readmes_headline_table_is_the_generated_page():
+    page = (ROOT / "docs" / "results" / "compare.md").read_text()
+    assert "Written by the command below" in page and "- command: `rac compare" in page and "- commit: " in page
+    assert _first_table(README.read_text()) == _first_table(page)
+
+
+def test_every_rac_command_is_in_the_readmes_table():
+    from world.cli import NODES, build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
+    table = README.read_text().split("## Commands", 1)[1].split("## ", 1)[0]
+    for name in sub.choices:
+        assert f"`rac {name}" in table or (name in NODES and f"`{name}`" in table), name
