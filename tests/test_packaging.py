@@ -56,9 +56,9 @@ def test_the_wheel_alone_in_a_fresh_environment_runs(dist, tmp_path):
     run(sys.executable, "-m", "venv", str(venv), cwd=tmp_path)
     python = venv / "bin" / "python"
     purelib = run(str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])", cwd=tmp_path)
-    here = [p for p in site.getsitepackages() if Path(p).is_dir()]
-    (Path(purelib.stdout.strip()) / "deps-of-the-test.pth").write_text("\n".join(here) + "\n")  # after its own
     run(str(python), "-m", "pip", "install", "--no-deps", "--no-index", str(wheel), cwd=tmp_path)
+    here = [p for p in site.getsitepackages() if Path(p).is_dir()]  # after the install: pip must not see ours
+    (Path(purelib.stdout.strip()) / "deps-of-the-test.pth").write_text("\n".join(here) + "\n")  # after its own
     where = run(str(python), "-c", "import world, protocol; print(world.__file__)", cwd=tmp_path).stdout
     assert where.startswith(str(venv)), where  # the wheel's copy, not this checkout's
     rac = str(venv / "bin" / "rac")

@@ -1,11 +1,8 @@
 """Jepsen-style checkers: a verdict (true, false or unknown) for each property of a run, with
-counterexamples and statistics. They read a ``RunLog``, whichever runtime produced the run (an MCAP
-log, or a lockstep run's records). Liveness properties are judged in the fault-free tail: a run that
-ends before its faults stop, or too soon after, gets "unknown" rather than a guess.
-
-Times are true (simulated) seconds: an event's is its observation's tick times dt (the control step
-happens at the observation's instant); a broadcast's is its stamp (the sender's clock) mapped back
-through the scenario's clock model for that robot (reading noise aside).
+counterexamples and statistics, from a ``RunLog`` of either runtime. Liveness is judged in the fault-free
+tail: a run that ends before its faults stop, or too soon after, gets "unknown" rather than a guess.
+Times are true seconds: an event's is its observation's tick times dt; a broadcast's is its stamp mapped
+back through the scenario's clock model for its sender (reading noise aside).
 """
 
 from __future__ import annotations
@@ -401,11 +398,10 @@ def _monotone(name: str, prop: str, run: RunLog, values: np.ndarray, rtol: float
 
 
 def check_cost_monotone(run: RunLog) -> Verdict:
-    """An observation, not a property: the paper promises that V (eq 18) does not increase, with H under
-    K^T a (checked by ``lyapunov``); the true cost H under phi is not part of that promise. As the robots
-    settle on centroids of their phi_hat rather than of phi, the true cost may rise by a few 1e-3 in a run
-    that converges as Theorem 1 says (a default run did, 7 times after t = 47 s). So it is reported, with
-    its rises, and never fails ``rac check``."""
+    """An observation, not a property: the paper promises V (eq 18) non-increasing, with H under K^T a
+    (``lyapunov``), not the true cost under phi. As the robots settle on centroids of their phi_hat, not of
+    phi, the true cost may rise by a few 1e-3 in a run that converges as Theorem 1 says. It is reported,
+    with its rises, and never fails ``rac check``."""
     verdict = _monotone(
         "cost-monotone",
         "the true cost does not increase once all robots cover (in the fault-free tail)",
