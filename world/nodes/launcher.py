@@ -169,7 +169,7 @@ class Launcher:
         self.scenario = scenario
         self.logs_dir = logs_dir
         self.base_dir = base_dir
-        self.run_id = run_id or new_run_id()
+        self.run_id = new_run_id() if run_id is None else run_id
         self.keys = Keys(self.run_id)
         check_run_outputs(logs_dir, self.run_id)
         self.progress = progress or (lambda _line: None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import stat
+import tempfile
 from pathlib import Path
 from typing import BinaryIO
 
@@ -30,8 +31,10 @@ def check_folder(path: Path, what: str) -> None:
     if not stat.S_ISDIR(mode):
         got = f"{path}: {probe} is not a folder" if probe != path else f"{path}: not a folder"
         raise ConfigError(what, "a folder this user can write", Described(got))
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ConfigError(what, "a folder this user can write", Described(f"{path}: {probe} is not writable"))
+    try:  # a probe that leaves nothing behind: access() says yes to root where mkdir says no (/proc)
+        os.rmdir(tempfile.mkdtemp(prefix=".rac-probe-", dir=probe))
+    except OSError as exc:
+        raise ConfigError(what, "a folder this user can write", Described(f"{path}: {probe}: {_why(exc)}")) from None
 
 
 def check_new_file(path: Path, what: str) -> None:
@@ -86,7 +89,10 @@ def claim_run(logs_dir: Path, run_id: str) -> None:
     """Hold run ``run_id``'s outputs: its process folder made exclusively (a second run of the id, started
     since the check, fails here, before any process, and replaces nothing)."""
     _, _, folder = run_outputs(logs_dir, run_id)
-    logs_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        logs_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RuntimeFailure(f"cannot make {logs_dir}: {_why(exc)}") from None
     try:
         folder.mkdir()
     except FileExistsError:
