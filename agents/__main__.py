@@ -37,7 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.lifecycle import ExitStatus, configure_logging
 
     configure_logging(f"robot{args.robot}")
-    from agents.core import make_params
+    from agents.algorithm import RobotSetup
+    from agents.geometry import make_geometry
+    from agents.plugins import algorithm_of, params_of
     from agents.runtime import RobotAgent
     from protocol.clock import clock_models
     from protocol.config import decode_scenario, load_scenario
@@ -76,14 +78,19 @@ def main(argv: list[str] | None = None) -> int:
         eps = scenario.estimator.phi_eps_max
         if not isinstance(eps, float):
             raise ConfigError("estimator.phi_eps_max", "a number (the world resolves 'auto')", eps)
-        if scenario.run.algorithm == "clairvoyant":
+        algorithm = algorithm_of(scenario)
+        if algorithm.needs_truth:
             raise ConfigError(
-                "run.algorithm", "robust or standard (a clairvoyant robot would need the truth)", scenario.run.algorithm
+                "run.algorithm",
+                "an algorithm that does not need the true field (a robot cannot see it)",
+                algorithm.name,
             )
-        params = make_params(scenario, args.robot, eps)
+        config = algorithm.configure(RobotSetup(args.robot, scenario, make_geometry(scenario)), params_of(scenario))
         clock = clock_models(scenario.clocks, scenario.robots.count, scenario.run.seed)[args.robot]
         agent = RobotAgent(
-            params,
+            algorithm,
+            config,
+            args.robot,
             transport,
             keys,
             limits=Limits.of(scenario),

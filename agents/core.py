@@ -90,10 +90,14 @@ def make_params(
     *,
     geometry: Geometry | None = None,
     known_field: np.ndarray | None = None,
+    algorithm: Algorithm | None = None,
 ) -> RobotParams:
+    """Robot ``robot``'s constants for ``algorithm`` (default: the scenario's run.algorithm)."""
     geometry = geometry or make_geometry(scenario)
     e = scenario.estimator
-    algorithm = scenario.run.algorithm
+    algorithm = algorithm or scenario.run.algorithm  # type: ignore[assignment]
+    if algorithm not in ("robust", "standard", "clairvoyant"):
+        raise ValueError(f"agents.core runs the paper's algorithms, not {algorithm!r}")
     if algorithm == "clairvoyant" and known_field is None:
         raise ValueError("the clairvoyant baseline needs the true field on the grid (known_field)")
     centres = geometry.basis.centres

@@ -26,46 +26,32 @@ from bisect import bisect_right
 from collections import Counter
 from collections.abc import Callable
 from operator import itemgetter
+from typing import Any
 
 import numpy as np
 
-from agents import core
+from agents.algorithm import Algorithm, key_kind, neighbours_of
 from protocol.clock import ClockModel, RunClock
 from protocol.errors import WireError
 from protocol.faults import FaultModel, ReceiverFaults
 from protocol.keys import Keys
 from protocol.lifecycle import on_stop_signals, parent_gone
-from protocol.records import (
-    CommandMsg,
-    EventMsg,
-    FaultBatch,
-    FloodMsg,
-    Observation,
-    RobotStateMsg,
-    RuntimeEvent,
-    StartMsg,
-    StopMsg,
-)
+from protocol.records import FaultBatch, Observation, RejectedEvent, RuntimeEvent, StartMsg, StopMsg
 from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, wall_ns
-from protocol.wire import Limits, decode, encode
+from protocol.wire import Limits, Record, decode, encode
 
 log = logging.getLogger(__name__)
 
-KEY_KIND = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}  # events: "event"
-NEIGHBOUR_KINDS = ("state", "flood")  # what a robot reads of each neighbour, in its subscriptions' order
 _STOP = object()
 DECISION_BATCH_S = 0.5  # wall seconds between fault-decision batches
-
-
-def _key_kind(msg: core.Outgoing) -> str:
-    """The last chunk of the key a robot publishes ``msg`` on."""
-    return "event" if isinstance(msg, EventMsg) else KEY_KIND[type(msg)]
 
 
 class RobotAgent:
     def __init__(
         self,
-        params: core.RobotParams,
+        algorithm: Algorithm,
+        config: Any,
+        robot: int,
         transport: Transport,
         keys: Keys,
         *,
@@ -75,14 +61,19 @@ class RobotAgent:
         parent_pid: int | None = None,
         faults: FaultModel | None = None,
     ) -> None:
-        self.params = params
+        self.algorithm = algorithm
+        self.config = config  # the algorithm's constants of this robot
+        self.robot = robot
+        self.records = {"state": algorithm.state} | ({"flood": algorithm.flood} if algorithm.flood else {})
+        self.neighbour_kinds = tuple(self.records)  # what it reads of each neighbour, in its subscriptions' order
+        self.neighbours: tuple[int, ...] = ()  # as the last observation it stepped told them
         self.transport = transport
         self.keys = keys
         self.clock_model = clock_model or ClockModel()
         self.wall = wall
         self.parent_pid = parent_pid
         self.limits = limits
-        self.state = core.initial_state(params)
+        self.state = algorithm.initial(config)
         self.clock: RunClock | None = None
         self.subscriptions: dict[int, list[Buffer]] = {}
         self.counts: Counter = Counter()
@@ -90,14 +81,14 @@ class RobotAgent:
         self._inbox: AsyncInbox | None = None
         self._started = asyncio.Event()
         self._last_state: tuple[bytes, int, int] | None = None  # served to new neighbours (Zenoh thread)
-        self.faults = ReceiverFaults(faults, params.robot) if faults is not None and faults.active else None
+        self.faults = ReceiverFaults(faults, robot) if faults is not None and faults.active else None
         self._fault_seq = 0
         self._cpu_at_start = 0.0
         self._step_cpu = array("d")  # thread CPU seconds of each control step
         self._received = 0
         self._sent = 0
         self._later: list[tuple[int, int, str, Envelope]] = []  # arrived after the observation last stepped
-        i = params.robot
+        i = robot
         self._start_key, self._stop_key = keys.control("start"), keys.control("stop")
         self._observation_key = keys.observation(i)
         self._publish_keys = {kind: keys.robot(i, kind) for kind in ("state", "flood", "cmd", "event")}
@@ -118,7 +109,7 @@ class RobotAgent:
         """Until a valid stop message, SIGTERM/SIGINT, or the parent process's death."""
         inbox = AsyncInbox()
         self._inbox = inbox
-        i = self.params.robot
+        i = self.robot
         handles = [
             self.transport.subscribe(self.keys.observation(i), inbox.deliver),
             self.transport.subscribe(self.keys.control("*"), inbox.deliver),
@@ -154,7 +145,7 @@ class RobotAgent:
     async def _watch_parent(self) -> None:
         assert self.parent_pid is not None
         await parent_gone(self.parent_pid)
-        log.warning("robot %d: the launcher (pid %s) is gone; stopping", self.params.robot, self.parent_pid)
+        log.warning("robot %d: the launcher (pid %s) is gone; stopping", self.robot, self.parent_pid)
         raise _Stopped()
 
     async def _inbox_loop(self, inbox: AsyncInbox) -> None:
@@ -173,7 +164,7 @@ class RobotAgent:
         assert self.clock is not None
         while True:
             local = self.local_now()
-            deadline = core.next_deadline(self.params, self.state, local)
+            deadline = self.algorithm.next_deadline(self.config, self.state, local)
             await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
             # an observation that came before the broadcast is stepped first, with what came before it: the
             # buffers are drained before the inbox is looked at, so nothing later slips in between
@@ -181,7 +172,7 @@ class RobotAgent:
             if self._inbox is not None:
                 self._handle_all(self._inbox.take_ready())
             self._take_in_neighbours()
-            self.state, out = core.on_timer(self.params, self.state, self.local_now())
+            self.state, out = self.algorithm.on_timer(self.config, self.state, self.local_now())
             self._publish(out)
             if not out:  # a noisy clock read "not yet": look again shortly rather than spin
                 await asyncio.sleep(0.0005)
@@ -190,7 +181,7 @@ class RobotAgent:
 
     def _handle(self, env: Envelope) -> None:
         """An item of the inbox: a control message, this robot's observation, or a fetched neighbour state."""
-        i = self.params.robot
+        i = self.robot
         self._received += 1
         if env.key == self._start_key:
             self._on_start(env)
@@ -219,25 +210,27 @@ class RobotAgent:
             self._take_in_neighbours(until_ns=env.routed_ns)
             # the control step happens at the observation's instant, by this robot's clock
             began = time.thread_time()
-            self.state, out = core.on_observation(self.params, self.state, obs, self.clock_model.local(obs.stamp))
+            local = self.clock_model.local(obs.stamp)
+            self.state, out = self.algorithm.on_observation(self.config, self.state, obs, local)
             self._step_cpu.append(time.thread_time() - began)
+            self.neighbours = neighbours_of(obs)
             self._publish(out)
             self._follow_neighbours()
             return
         parsed = self.keys.parse_robot(env.key)
-        if parsed is None or parsed[1] not in NEIGHBOUR_KINDS:
+        if parsed is None or parsed[1] not in self.records:
             self._reject(env.key, "not a key this robot reads")
             return
         self._hand_over(self._from_neighbour(*parsed, env))
 
-    def _from_neighbour(self, sender: int, kind: str, env: Envelope) -> list[RobotStateMsg | FloodMsg]:
+    def _from_neighbour(self, sender: int, kind: str, env: Envelope) -> list[Record]:
         """A neighbour's state or flood message (``env``, on that sender's ``kind`` key), decoded and checked,
         and what the fault layer lets through of it now."""
         if sender not in self.subscriptions:  # the late answer to a fetch from a neighbour since dropped
             self.counts["dropped:no longer a neighbour"] += 1
             return []
         try:
-            msg = decode(RobotStateMsg if kind == "state" else FloodMsg, env.payload, self.limits)
+            msg = decode(self.records[kind], env.payload, self.limits)
         except WireError as exc:
             self._reject(env.key, str(exc))
             return []
@@ -258,7 +251,7 @@ class RobotAgent:
         drained = [
             (env.arrived_ns, j, kind, env)
             for j, buffers in self.subscriptions.items()
-            for kind, buffer in zip(NEIGHBOUR_KINDS, buffers)
+            for kind, buffer in zip(self.neighbour_kinds, buffers)
             for env in buffer.drain()
         ]
         if drained:
@@ -279,15 +272,15 @@ class RobotAgent:
             ready.extend(self.faults.release(now if until_ns is None else min(now, self.clock.true_at_unix(until_ns))))
         self._hand_over(ready)
 
-    def _hand_over(self, msgs: list[RobotStateMsg | FloodMsg]) -> None:
+    def _hand_over(self, msgs: list[Record]) -> None:
         if not msgs:
             return
         current = [msg for msg in msgs if msg.robot in self.subscriptions]
         if len(current) < len(msgs):  # it stopped being a neighbour while held back
             self.counts["dropped:no longer a neighbour"] += len(msgs) - len(current)
-        self.state, verdicts = core.on_messages(self.params, self.state, current)
+        self.state, verdicts = self.algorithm.on_messages(self.config, self.state, current)
         for msg, verdict in zip(current, verdicts):
-            self.counts[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
+            self.counts[f"{key_kind(self.algorithm, msg)}:{verdict}"] += 1
 
     # -- the fault layer's timing
 
@@ -303,9 +296,9 @@ class RobotAgent:
         batch = self.faults.drain()
         if not batch:
             return
-        record = FaultBatch(receiver=self.params.robot, decisions=tuple(batch))
+        record = FaultBatch(receiver=self.robot, decisions=tuple(batch))
         self.transport.publish(
-            self.keys.faults(self.params.robot),
+            self.keys.faults(self.robot),
             encode(record),
             seq=self._fault_seq,
             stamp_ns=self.stamp_ns(self.local_now()),
@@ -318,10 +311,10 @@ class RobotAgent:
             return
         cpu = time.process_time()
         steps = np.asarray(self._step_cpu) * 1e3
-        self.state, seq = core.take_event_seq(self.state)
+        self.state, seq = self.algorithm.event_seq(self.state)
         peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         report = RuntimeEvent(
-            robot=self.params.robot,
+            robot=self.robot,
             seq=seq,
             stamp=self.local_now(),
             startup_cpu_s=self._cpu_at_start,
@@ -337,7 +330,7 @@ class RobotAgent:
         self._publish([report])
         log.info(
             "robot %d: %.2f CPU s in the run (%.2f before it), %d steps of median %.3f ms CPU",
-            self.params.robot,
+            self.robot,
             report.run_cpu_s,
             report.startup_cpu_s,
             report.steps,
@@ -356,12 +349,12 @@ class RobotAgent:
         self.clock = RunClock(start.start_unix_ns, start.speedup, wall_ns=self.wall)
         self._cpu_at_start = time.process_time()
         self._started.set()
-        log.info("robot %d: run starts at %d (speed-up %g)", self.params.robot, start.start_unix_ns, start.speedup)
+        log.info("robot %d: run starts at %d (speed-up %g)", self.robot, start.start_unix_ns, start.speedup)
 
     def _follow_neighbours(self) -> None:
         """Subscribe to exactly the current neighbours' state and flood keys; ask a new neighbour for its
         latest state, which it may have published just before our subscription took effect."""
-        want = set(self.state.neighbours)
+        want = set(self.neighbours)
         for j in list(self.subscriptions):
             if j not in want:
                 for h in self.subscriptions.pop(j):
@@ -369,13 +362,14 @@ class RobotAgent:
         assert self._inbox is not None
         for j in sorted(want - set(self.subscriptions)):
             self.subscriptions[j] = [
-                self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024) for kind in NEIGHBOUR_KINDS
+                self.transport.subscribe_buffered(self.keys.robot(j, kind), capacity=1024)
+                for kind in self.neighbour_kinds
             ]
             self.transport.fetch(self.keys.robot(j, "state"), self._inbox.deliver)
 
-    def _publish(self, out: list[core.Outgoing]) -> None:
+    def _publish(self, out: list[Record]) -> None:
         for msg in out:
-            kind = _key_kind(msg)
+            kind = key_kind(self.algorithm, msg)
             payload, stamp = encode(msg), self.stamp_ns(msg.stamp)
             self.transport.publish(self._publish_keys[kind], payload, seq=msg.seq, stamp_ns=stamp)
             if kind == "state":
@@ -390,14 +384,13 @@ class RobotAgent:
         self._reported[short] += 1
         n = self._reported[short]
         if n == 1 or n % 100 == 0:
-            log.warning(
-                "robot %d rejected a message on %s: %s (%d so far)", self.params.robot, key[:200], reason[:300], n
-            )
+            log.warning("robot %d rejected a message on %s: %s (%d so far)", self.robot, key[:200], reason[:300], n)
             if self.clock is not None:
-                self.state, ev = core.rejected(
-                    self.params, self.state, key=key, reason=reason, count=n, now=self.local_now()
+                self.state, seq = self.algorithm.event_seq(self.state)
+                now = self.local_now()
+                self._publish(
+                    [RejectedEvent(robot=self.robot, seq=seq, stamp=now, key=key[:400], reason=reason[:400], count=n)]
                 )
-                self._publish([ev])
 
 
 class _Stopped(Exception):

@@ -64,7 +64,7 @@ def _type_name(tp: Any) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_type_name(args[0]).removeprefix('a ').removeprefix('an ')}s"
         return f"a list of {len(args)} " + "/".join(_type_name(a).split(" ", 1)[-1] for a in args)
-    if isinstance(tp, type) and issubclass(tp, Section):
+    if (isinstance(tp, type) and issubclass(tp, Section)) or origin is dict:
         return "a table"
     return str(tp)
 
@@ -93,9 +93,9 @@ def _explain(tp: Any, value: Any) -> str:
     return _type_name(tp)
 
 
-def _leaf(path: list[str | int], table: Any) -> tuple[Any, Any, bool]:
-    """(the annotated type at ``path`` below Scenario, the value given there, whether it exists)."""
-    tp: Any = Scenario
+def _leaf(path: list[str | int], table: Any, root: type = Scenario) -> tuple[Any, Any, bool]:
+    """(the annotated type at ``path`` below ``root``, the value given there, whether it exists)."""
+    tp: Any = root
     value = table
     for part in path:
         bare, _, _ = _bounds(tp)
@@ -124,7 +124,10 @@ def _key(path: list[str | int]) -> str:
     return out
 
 
-def _config_error(exc: msgspec.ValidationError, table: dict[str, Any]) -> ConfigError:
+def _config_error(
+    exc: msgspec.ValidationError, table: dict[str, Any], root: type = Scenario, prefix: str = ""
+) -> ConfigError:
+    """msgspec's refusal of ``table`` as ``root``, said in the scenario's words; keys are named below ``prefix``."""
     message = str(exc)
     m = _PATH.search(message)
     path: list[str | int] = []
@@ -133,16 +136,16 @@ def _config_error(exc: msgspec.ValidationError, table: dict[str, Any]) -> Config
             path.append(part[0] if part[0] else int(part[1]))
         message = message[: m.start()]
     unknown = _UNKNOWN.match(message)
-    tp, value, _ = _leaf(path, table)
+    tp, value, _ = _leaf(path, table, root)
+    named = (lambda p: _key([prefix, *p])) if prefix else _key
     if unknown:
         bare, _, _ = _bounds(tp)
         keys = sorted(bare.__struct_fields__) if isinstance(bare, type) and issubclass(bare, Section) else []
-        return ConfigError(
-            _key([*path, unknown.group(1)]), "one of the keys " + ", ".join(keys), Described("an unknown key")
-        )
+        expected = "one of the keys " + ", ".join(keys) if keys else "no keys (this table takes none)"
+        return ConfigError(named([*path, unknown.group(1)]), expected, Described("an unknown key"))
     if m is None:  # not about one key: say what msgspec said
-        return ConfigError("scenario", "a valid scenario", Described(message))
-    return ConfigError(_key(path), _explain(tp, value), value)
+        return ConfigError(prefix or "scenario", f"a valid {'table' if prefix else 'scenario'}", Described(message))
+    return ConfigError(named(path), _explain(tp, value), value)
 
 
 def _check_finite(obj: Any, key: str) -> None:
@@ -269,10 +272,40 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+def _one_algorithm(table: dict[str, Any]) -> dict[str, Any]:
+    """``table`` with run.algorithm set from algorithm.kind when the latter is given (they may not disagree)."""
+    algorithm, run = table.get("algorithm"), table.get("run")
+    kind = algorithm.get("kind") if isinstance(algorithm, dict) else None
+    if not isinstance(kind, str) or not kind:
+        return table
+    if not isinstance(run, dict | None):
+        return table  # msgspec refuses it, naming the key
+    given = (run or {}).get("algorithm")
+    if given is not None and given != kind:
+        raise ConfigError(
+            "algorithm.kind", f"the algorithm run.algorithm names ({given!r}), or run.algorithm left out", kind
+        )
+    return {**table, "run": {**(run or {}), "algorithm": kind}}
+
+
+def section_from_dict(table: Any, cls: type, *, key: str) -> Any:
+    """A table of its own type ``cls`` (a Section), validated like the scenario's, its keys named below ``key``:
+    an algorithm's parameters (``agents.plugins``)."""
+    if not isinstance(table, dict):
+        raise ConfigError(key, "a table", table)
+    try:
+        section = msgspec.convert(table, cls)
+    except msgspec.ValidationError as exc:
+        raise _config_error(exc, table, cls, key) from None
+    _check_finite(section, key)
+    return section
+
+
 def scenario_from_dict(table: dict[str, Any]) -> Scenario:
     """A validated scenario from nested tables (TOML's types); ConfigError names what is wrong."""
     if not isinstance(table, dict):
         raise ConfigError("scenario", "a table", table)
+    table = _one_algorithm(table)
     try:
         scenario = msgspec.convert(table, Scenario)
     except msgspec.ValidationError as exc:
@@ -321,6 +354,20 @@ def load_scenario(path: str | Path | None, overrides: typing.Sequence[str] = ())
     for text in overrides:
         key, value = parse_override(text)
         _set_path(table, key, value)
+    return scenario_from_dict(table)
+
+
+def with_algorithm(scenario: Scenario, kind: str, params: dict[str, Any] | None = None) -> Scenario:
+    """The scenario run by another algorithm: ``kind`` in run.algorithm (and in algorithm.kind, if that was
+    given), with ``params``, else the scenario's own if it already ran ``kind``, else the algorithm's defaults."""
+    table = scenario_to_dict(scenario)
+    own = scenario.run.algorithm == kind
+    table["run"]["algorithm"] = kind
+    section = {"kind": kind if scenario.algorithm.kind else ""}
+    chosen = params if params is not None else (dict(scenario.algorithm.params) if own else {})
+    if chosen:
+        section["params"] = chosen
+    table["algorithm"] = section
     return scenario_from_dict(table)
 
 
@@ -391,22 +438,33 @@ def describe(cls: type) -> dict[str, str]:
     return {name: _bounds(tp)[2] for name, tp in _hints(cls).items() if name in cls.__struct_fields__}
 
 
-def scenario_to_toml(scenario: Scenario, *, with_docs: bool = True) -> str:
-    """The resolved scenario as TOML, each key with its one-line description."""
+def scenario_to_toml(scenario: Scenario, *, with_docs: bool = True, param_docs: dict[str, str] | None = None) -> str:
+    """The resolved scenario as TOML, each key with its one-line description (``param_docs``: those of the
+    algorithm's own parameters, which the scenario's types do not know)."""
     lines: list[str] = []
 
     def emit(obj: Section, prefix: str) -> None:
         docs = describe(type(obj))
-        scalars, tables = [], []
+        scalars, tables, free = [], [], []
         for name in obj.__struct_fields__:
             value = getattr(obj, name)
-            (tables if isinstance(value, Section) else scalars).append((name, value))
+            (tables if isinstance(value, Section) else free if isinstance(value, dict) else scalars).append(
+                (name, value)
+            )
         if prefix:
             lines.append(f"\n[{prefix}]")
         for name, value in scalars:
             if with_docs:
                 lines.append(f"# {docs[name]}")
             lines.append(f"{name} = {_toml_value(scenario_to_dict(value))}")
+        for name, value in free:  # a table of free keys: the algorithm's parameters
+            if with_docs:
+                lines.append(f"# {docs[name]}")
+            lines.append(f"[{prefix}.{name}]" if prefix else f"[{name}]")
+            for key, item in value.items():
+                if with_docs and param_docs and key in param_docs:
+                    lines.append(f"# {param_docs[key]}")
+                lines.append(f"{key} = {_toml_value(item)}")
         for name, value in tables:
             emit(value, f"{prefix}.{name}" if prefix else name)
 

@@ -1,8 +1,10 @@
 """Key expressions of a run, and the record each one carries. Everything lives under ``rac/<run-id>/``,
 so two runs never cross; a log's topic is the key without that prefix (``/robot/3/state``).
 
-    robot/<i>/state     RobotStateMsg      robot i's position, parameters and diagnostics (to neighbours, world)
-    robot/<i>/flood     FloodMsg           robot i's Algorithm 2 tuple, in its TDMA slot (to neighbours)
+    robot/<i>/state     RobotStateMsg      robot i's position, parameters and diagnostics (to neighbours, world);
+                                           an algorithm of its own sends its own state record (topics_for)
+    robot/<i>/flood     FloodMsg           robot i's Algorithm 2 tuple, in its TDMA slot (to neighbours); a
+                                           plugin's timer-driven record, or nothing
     robot/<i>/cmd       CommandMsg         robot i's velocity command (to the world)
     robot/<i>/event     RobotEvent         robot i's mode changes, tours, rejected messages (to the log)
     world/obs/<i>       Observation        the world's observation for robot i
@@ -173,9 +175,7 @@ class Topic:
         return found
 
 
-TOPICS: tuple[Topic, ...] = (
-    Topic(("robot", "{id}", "state"), RobotStateMsg, "robot"),
-    Topic(("robot", "{id}", "flood"), FloodMsg, "robot"),
+COMMON_TOPICS: tuple[Topic, ...] = (
     Topic(("robot", "{id}", "cmd"), CommandMsg, "robot"),
     Topic(("robot", "{id}", "event"), RobotEvent, "robot"),
     Topic(("world", "obs", "{id}"), Observation, "robot"),
@@ -194,10 +194,23 @@ TOPICS: tuple[Topic, ...] = (
 )
 
 
-def topic_of(topic: str) -> tuple[Topic, int | None] | None:
+def topics_for(state: Any = RobotStateMsg, flood: Any = FloodMsg) -> tuple[Topic, ...]:
+    """The topics of a run whose algorithm sends ``state`` on robot/<i>/state and ``flood`` (None: nothing)
+    on robot/<i>/flood; the rest are every run's (``agents.plugins.topics`` gives an algorithm's)."""
+    robot = [Topic(("robot", "{id}", "state"), state, "robot")]
+    if flood is not None:
+        robot.append(Topic(("robot", "{id}", "flood"), flood, "robot"))
+    return (*robot, *COMMON_TOPICS)
+
+
+TOPICS: tuple[Topic, ...] = topics_for()
+"""The topics of a run of the paper's algorithms."""
+
+
+def topic_of(topic: str, topics: tuple[Topic, ...] = TOPICS) -> tuple[Topic, int | None] | None:
     """The topic family of a log topic and the id it names, or None for a topic that is not ours."""
     chunks = topic.strip("/").split("/")
-    for t in TOPICS:
+    for t in topics:
         found = t.match(chunks)
         if found is not False:
             return t, found
@@ -211,10 +224,10 @@ def schema_name(kind: Any) -> str:
     return kind.SCHEMA
 
 
-def decode_topic(topic: str, payload: bytes, limits: Limits) -> Any:
+def decode_topic(topic: str, payload: bytes, limits: Limits, topics: tuple[Topic, ...] = TOPICS) -> Any:
     """The record a log topic carries, decoded and checked, with the id in the topic matching the
     record's own. Raises WireError."""
-    found = topic_of(topic)
+    found = topic_of(topic, topics)
     if found is None:
         raise WireError(f"{topic}: not a topic of a run")
     t, ident = found

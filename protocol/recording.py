@@ -30,7 +30,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from protocol.errors import WireError
-from protocol.keys import REJECTED_TOPIC, Keys, decode_topic, schema_name, topic_of
+from protocol.keys import REJECTED_TOPIC, TOPICS, Keys, Topic, decode_topic, schema_name, topic_of
 from protocol.log_records import (
     RecorderSummary,
     RejectedPayload,
@@ -124,8 +124,10 @@ class RunLogWriter:
         limits: Limits | None = None,
         chunk_size: int = 512 * 1024,
         compression: CompressionType = CompressionType.ZSTD,
+        topics: tuple[Topic, ...] = TOPICS,
     ) -> None:
         self.limits = limits
+        self.topics = topics  # the run's (its algorithm's records: protocol.keys.topics_for)
         self.writer = Writer(
             stream, chunk_size=chunk_size, compression=compression, enable_crcs=True, enable_data_crcs=True
         )
@@ -157,7 +159,7 @@ class RunLogWriter:
         """A received message: decoded with its topic's record to check it, then written as received."""
         topic = keys.topic(env.key)
         reason = None
-        if topic is None or topic_of(topic) is None or topic == REJECTED_TOPIC:
+        if topic is None or topic_of(topic, self.topics) is None or topic == REJECTED_TOPIC:
             reason = "not a topic of this run"
         elif env.seq is None or env.stamp_ns is None or env.seq < 0 or env.stamp_ns <= 0:
             reason = "no valid header (sequence number and stamp)"
@@ -165,14 +167,14 @@ class RunLogWriter:
             reason = "received before the recorder knew the run's limits"
         else:
             try:
-                decode_topic(topic, env.payload, self.limits)
+                decode_topic(topic, env.payload, self.limits, self.topics)
             except WireError as exc:
                 reason = str(exc)
         if reason is not None:
             self.reject(env, reason)
             return
         assert topic is not None and env.seq is not None and env.stamp_ns is not None
-        found = topic_of(topic)
+        found = topic_of(topic, self.topics)
         assert found is not None
         self._add(
             topic, found[0].kind, env.payload, log_time=env.received_ns, publish_time=env.stamp_ns, sequence=env.seq
@@ -180,7 +182,7 @@ class RunLogWriter:
 
     def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
         """A record of our own making (a lockstep run's, for one): encoded and written."""
-        found = topic_of(topic)
+        found = topic_of(topic, self.topics)
         if found is None:
             raise ValueError(f"{topic} is not a topic of a run")
         self._add(topic, found[0].kind, encode(record), log_time=log_time, publish_time=publish_time, sequence=sequence)

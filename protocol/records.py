@@ -94,6 +94,38 @@ class RobotStateMsg(Record):
             )
 
 
+class StateReport(Record):
+    """What every algorithm's state message says, on robot/<i>/state (to its neighbours and the world): the
+    world judges convergence and the log tools draw and check a run from these fields alone. An algorithm's
+    own state record adds its fields to these (docs/algorithms.md); ``RobotStateMsg`` has the same ones."""
+
+    KIND: ClassVar[str] = "state"
+    robot: RobotId
+    seq: Seq
+    stamp: Seconds  # the robot's own clock
+    tick: Tick  # the observation this state answers
+    position: Vec2
+    mode: ModeValue  # Algorithm 1's mode, or the one an algorithm without modes is in (cover: 2)
+    phase: Phase
+    used: tuple[RobotId, ...]  # neighbours whose messages entered this step
+    centroid: Vec2  # its estimated centroid C_hat_i (where it drives once it covers)
+
+    def check(self, limits: Limits) -> None:
+        limits.robot(self.robot, "state.robot")
+        limits.point(self.position, "state.position")
+        limits.point(self.centroid, "state.centroid")
+        limits.robots(self.used, "state.used")
+
+
+STATE_FIELDS: tuple[str, ...] = tuple(StateReport.__struct_fields__)
+
+
+class CoverageStateMsg(StateReport):
+    """The state message of an algorithm with nothing of its own to tell its neighbours: the common fields."""
+
+    SCHEMA: ClassVar[str] = "rac.CoverageState"
+
+
 class FloodMsg(Record):
     """Robot -> neighbours, in its TDMA slot: its mode-estimate tuple (Algorithm 2)."""
 

@@ -12,6 +12,7 @@ import msgspec
 Vec2 = tuple[float, float]
 DRIFT_PPM_MAX = 1e5  # a clock 10% fast or slow; past -1e6 ppm it would stop or run backward
 SIGMA_WIDTHS = (1e-3, 10.0)  # basis.sigma within these multiples of Q's width: outside, the basis under- or overflows
+AlgorithmName = Annotated[str, msgspec.Meta(max_length=64)]  # the registry (agents.plugins) checks the name
 
 
 def doc(tp: Any, text: str, *, opt_in: bool = False, **bounds: float) -> Any:
@@ -47,13 +48,28 @@ class RunConfig(Section):
     name: doc(str, "a label for the scenario") = "default"
     seed: doc(int, "seed of every random choice (start positions, noise, faults)", ge=0) = 0
     algorithm: doc(
-        Literal["robust", "standard", "clairvoyant"],
-        "robust (this paper), standard (Schwager et al. 2009) or clairvoyant (true phi)",
+        AlgorithmName,
+        "robust (this paper), standard (Schwager et al. 2009), clairvoyant (true phi), gp (Gaussian-process "
+        "UCB coverage) or an installed plugin's name (entry-point group rac.algorithms); algorithm.kind "
+        "names it too (docs/algorithms.md)",
     ) = "robust"
     duration: doc(float, "time limit in simulated seconds", gt=0) = 60.0
     dt: doc(float, "control and world tick in simulated seconds (1 ms to 1 s)", ge=1e-3, le=1) = 0.05
     stop_on_convergence: doc(bool, "end the run early once it has converged") = True
     convergence: doc(ConvergenceConfig, "when a run counts as converged") = section(ConvergenceConfig)
+
+
+class AlgorithmConfig(Section):
+    kind: doc(
+        AlgorithmName,
+        "the algorithm, as run.algorithm names it (either key may; given both, they must agree); empty = "
+        "run.algorithm's",
+    ) = ""
+    params: doc(
+        dict[str, Any],
+        "the algorithm's own parameters, a table its plugin types and checks (rac config -s "
+        "algorithm.kind=NAME lists them with their defaults)",
+    ) = msgspec.field(default_factory=dict)
 
 
 class RegionConfig(Section):
@@ -293,6 +309,7 @@ class FaultsConfig(Section):
 
 class Scenario(Section):
     run: doc(RunConfig, "the run") = section(RunConfig)
+    algorithm: doc(AlgorithmConfig, "the algorithm and its own parameters", opt_in=True) = section(AlgorithmConfig)
     region: doc(RegionConfig, "the environment") = section(RegionConfig)
     field: doc(FieldConfig, "the weighting function phi") = section(FieldConfig)
     basis: doc(BasisConfig, "the Gaussian basis (eq 4)") = section(BasisConfig)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from agents import core
+from agents.paper import ROBUST
 from agents.runtime import RobotAgent
 from protocol.config import load_scenario
 from protocol.faults import FaultModel
@@ -73,7 +74,9 @@ async def until(condition, timeout: float = 10.0) -> None:
 def agent_on(hub: MemoryHub, robot: int = 0, *, faults: list[str] = ()) -> RobotAgent:
     s = load_scenario(None, [*OVERRIDES, *faults])
     return RobotAgent(
+        ROBUST,
         core.make_params(s, robot, 0.05),
+        robot,
         MemoryTransport(hub),
         KEYS,
         limits=Limits.of(s),
@@ -116,7 +119,7 @@ def state_of(robot: int, seq: int) -> RobotStateMsg:
 async def started(hub: MemoryHub, agent: RobotAgent) -> tuple[World, asyncio.Task]:
     world = World(hub)
     task = asyncio.create_task(agent.run())
-    await until(lambda: KEYS.alive("robot", agent.params.robot) in hub.tokens)
+    await until(lambda: KEYS.alive("robot", agent.robot) in hub.tokens)
     world.publish(KEYS.control("start"), StartMsg(start_unix_ns=time.time_ns(), speedup=20.0, run_id="inproc"))
     await until(lambda: agent.clock is not None)
     return world, task
@@ -192,7 +195,7 @@ async def test_it_broadcasts_its_tuple_in_its_own_slot_by_its_clock():
     world, task = await started(hub, agent)
     await until(lambda: len(world.on(KEYS.robot(2, "flood"))) >= 2, timeout=10)
     floods = [decode(FloodMsg, e.payload, agent.limits) for e in world.on(KEYS.robot(2, "flood"))]
-    period = agent.params.tdma_period
+    period = agent.config.tdma_period
     for f in floods:  # slot [2 T / 3, T) of each period, by its own (here: perfect) clock
         phase = (f.stamp % period) / period
         assert 2 / 3 <= phase < 1.0
@@ -208,7 +211,7 @@ async def test_a_step_takes_in_only_what_arrived_before_its_observation():
     hub = MemoryHub()
     agent = agent_on(hub)
     world, task = await started(hub, agent)
-    target = tuple(agent.params.tour_centres.mean(axis=0))  # its partition target while it knows no neighbour
+    target = tuple(agent.config.tour_centres.mean(axis=0))  # its partition target while it knows no neighbour
     commands = lambda: len(world.on(KEYS.robot(0, "cmd")))  # noqa: E731
     world.publish(KEYS.observation(0), observation(0, position=target))
     await until(lambda: commands() == 1)  # it stops, in explore, and listens to robot 1

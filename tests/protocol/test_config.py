@@ -50,7 +50,8 @@ def test_overrides_parse_as_toml_or_as_bare_strings():
         ("robots.count=true", "robots.count: expected an integer, got True"),
         ("robots.cout=3", "robots.cout: expected one of the keys count, initial, positions, got an unknown key"),
         ("nothing.here=1", "nothing: expected one of the keys"),
-        ("run.algorithm=greedy", "run.algorithm: expected one of 'robust', 'standard', 'clairvoyant', got 'greedy'"),
+        ("run.algorithm=3", "run.algorithm: expected a string, got 3"),  # an unknown name: agents.plugins
+        ("algorithm.params=3", "algorithm.params: expected a table, got 3"),
         ("run.dt=0", "run.dt: expected a value at least 0.001, got 0"),
         ("run.dt=nan", "run.dt: expected a finite number, got nan"),
         ("run.seed=-1", "run.seed: expected a value at least 0, got -1"),

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.algorithm import PROPERTIES
 from agents.geometry import make_geometry
 from protocol.faults import network_fault_end
 from protocol.flooding import Mode
@@ -24,7 +25,7 @@ from protocol.records import ModeEvent, TourEvent
 from world.analysis.runlog import RunLog
 from world.sim.bound import largest_param_error
 
-TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
+TRUE, FALSE, UNKNOWN, NOT_APPLICABLE = "true", "false", "unknown", "not applicable"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness
 COST_RTOL = 1e-3  # relative increase of the true cost between samples tolerated (discretisation)
 LYAPUNOV_RTOL = 1e-5  # measured: at most 2.4e-6 per tick from Euler steps (tests/world/sim/test_lockstep.py)
@@ -93,8 +94,10 @@ def tour_centres(run: RunLog) -> set[int]:
     return {int(i) for i in np.flatnonzero(g.region.contains(g.basis.centres, tol=1e-9))}
 
 
-def _robust(run: RunLog) -> bool:
-    return run.scenario.run.algorithm == "robust"
+def _covers_from_start(run: RunLog) -> bool:
+    """Every robot's first state is in cover (an algorithm that does not explore first)."""
+    phases = [run.initial_phase(i) for i in range(run.n)]
+    return bool(phases) and all(p == "cover" for p in phases)
 
 
 # ----------------------------------------------------------------------------- the checks
@@ -103,8 +106,8 @@ def _robust(run: RunLog) -> bool:
 def check_reach_cover(run: RunLog) -> Verdict:
     prop = "every robot reaches cover"
     robots = _alive_at_end(run)
-    if not _robust(run):  # the baselines cover from the start
-        return Verdict("reach-cover", prop, TRUE, "baseline algorithm: every robot covers from t = 0")
+    if _covers_from_start(run):  # the baselines cover from the start
+        return Verdict("reach-cover", prop, TRUE, "every robot covers from t = 0 (its first state)")
     last = {e.event.robot: e.t for e in run.events if isinstance(e.event, ModeEvent) and e.event.mode == "cover"}
     modes = run.truth.modes
     missing = [i for i in robots if i not in last and not (len(modes) and modes[-1][i] == Mode.COVER)]
@@ -165,8 +168,6 @@ def check_stopped_at_tour(run: RunLog) -> Verdict:
 
 def check_tours_cover_centres(run: RunLog) -> Verdict:
     prop = "every basis centre lies in some robot's tour"
-    if not _robust(run):
-        return Verdict("tours-cover-centres", prop, UNKNOWN, "the baselines do not explore")
     toured: defaultdict[int, int] = defaultdict(int)
     for e in run.events:
         if isinstance(e.event, TourEvent):
@@ -282,8 +283,6 @@ def flood_latencies(run: RunLog) -> tuple[float | None, dict[int, float], int]:
 
 def check_flood_latency(run: RunLog) -> Verdict:
     prop = "every robot learns all-explore within n T of the last switch (flood latency against n T)"
-    if not _robust(run):
-        return Verdict("flood-latency", prop, UNKNOWN, "the baselines do not flood a mode change")
     last, lat, explored = flood_latencies(run)
     n_T = run.n * run.scenario.control.tdma_period
     limit = n_T + run.scenario.run.dt  # a robot notices at its next control step
@@ -477,14 +476,23 @@ CHECKS: dict[str, Callable[[RunLog], Verdict]] = {
 
 
 def run_checks(run: RunLog, *, only: list[str] | None = None) -> list[Verdict]:
-    """Every property of a run (or the ones named)."""
-    if run.scenario is None:
+    """Every property of a run (or the ones named); one its algorithm does not claim is "not applicable"."""
+    if run.scenario is None or run.algorithm is None:
         raise ValueError("the checkers need the run's scenario")
-    return [CHECKS[name](run) for name in (only or list(CHECKS))]
+    claimed = run.algorithm.properties
+    return [
+        CHECKS[name](run) if name in claimed else not_applicable(name, run.algorithm.name)
+        for name in (only or list(CHECKS))
+    ]
+
+
+def not_applicable(name: str, algorithm: str) -> Verdict:
+    """The verdict on a property that ``algorithm`` does not claim (``Algorithm.properties``)."""
+    return Verdict(name, PROPERTIES[name], NOT_APPLICABLE, f"not a property of {algorithm}")
 
 
 def exit_status(verdicts: list[Verdict]) -> int:
-    """0 every property holds, 1 some property is false, 2 undecided (some unknown, none false)."""
+    """0 every property that applies holds, 1 some is false, 2 undecided (some unknown, none false)."""
     if any(v.status == FALSE for v in verdicts):
         return 1
     if any(v.status == UNKNOWN for v in verdicts):

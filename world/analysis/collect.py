@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from agents.plugins import algorithm_of, topics
 from protocol import foxglove
 from protocol.config import scenario_from_dict
-from protocol.errors import ConfigError, WireError
-from protocol.keys import REJECTED_TOPIC, decode_topic, topic_of
+from protocol.errors import ConfigError, LogReadError, WireError
+from protocol.keys import REJECTED_TOPIC, TOPICS, Topic, decode_topic, topic_of
 from protocol.log_records import (
     BasisInfo,
     RunContext,
@@ -39,6 +40,7 @@ from protocol.records import (
     RobotEvent,
     RobotStateMsg,
     StartMsg,
+    StateReport,
     StatusMsg,
     TruthMsg,
 )
@@ -91,16 +93,18 @@ class _StateEnds:
         if previous is None or seq >= previous[0] or seq == 0:
             self.last[robot] = (seq, item)
 
-    def records(self, limits: Limits, damage: Damage) -> tuple[dict[int, RobotStateMsg], dict[int, RobotStateMsg]]:
-        decoded: dict[int, RobotStateMsg | None] = {}
+    def records(
+        self, limits: Limits, damage: Damage, run_topics: tuple[Topic, ...] = TOPICS
+    ) -> tuple[dict[int, Any], dict[int, Any]]:
+        decoded: dict[int, Any] = {}
 
-        def whole(robot: int, item: Any) -> RobotStateMsg | None:
+        def whole(robot: int, item: Any) -> Any:
             if not isinstance(item, bytes):
                 return item
             if id(item) not in decoded:
                 topic = f"/robot/{robot}/state"
                 try:
-                    decoded[id(item)] = decode_topic(topic, item, limits)
+                    decoded[id(item)] = decode_topic(topic, item, limits, run_topics)
                 except WireError as exc:
                     damage.note_undecodable(topic, str(exc))
                     decoded[id(item)] = None
@@ -139,6 +143,8 @@ class Collector:
             {} if context is None else {"phi": context.phi.array, "phi_optimal": context.phi_optimal.array}
         )
         self.limits = Limits.of(scenario) if scenario is not None else Limits(n=10_000, m=-1)
+        self.algorithm = None if scenario is None else algorithm_of(scenario)
+        self.topics = TOPICS if self.algorithm is None else topics(self.algorithm)
         self.channels: dict[str, ChannelStats] = {}
         self.routes: dict[str, _Route] = {}
         self.sequences = SequenceTracker()
@@ -146,8 +152,8 @@ class Collector:
         self.last_truth: TruthMsg | None = None
         self.states = StateColumns()
         self.ends = _StateEnds()
-        self.first_state: dict[int, RobotStateMsg] = {}  # filled by ``settle``
-        self.last_state: dict[int, RobotStateMsg] = {}
+        self.first_state: dict[int, Any] = {}  # filled by ``settle``: each robot's first and last state record
+        self.last_state: dict[int, Any] = {}
         self.events: list[EventRecord] = []
         self.floods = FloodColumns()
         self.observations = ObservationColumns()
@@ -172,6 +178,8 @@ class Collector:
             StatusMsg: lambda r, _l, _p: self.statuses.append(r),
             StartMsg: self._start,
         }
+        if self.algorithm is not None:
+            self.takers[self.algorithm.state] = self._state
 
     # -- in
 
@@ -180,7 +188,7 @@ class Collector:
         if route is None:
             stats = self.channels[topic] = ChannelStats(topic=topic, schema=schema, first_ns=log_time, last_ns=log_time)
             route = self.routes[topic] = _Route(stats)
-            found = topic_of(topic)
+            found = topic_of(topic, self.topics)
             if found is not None:
                 route.kind, route.ident, route.id_field = found[0].kind, found[1], found[0].id_field
                 route.lean = route.kind in LEAN and not self.strict
@@ -232,7 +240,7 @@ class Collector:
             taker(record, log_time, publish_time)
 
     def _state(self, record: Any, log_time: int, publish_time: int) -> None:
-        if isinstance(record, RobotStateMsg):  # a lean one's payload is kept by ``raw``
+        if isinstance(record, RobotStateMsg | StateReport):  # a lean one's payload is kept by ``raw``
             self.ends.see(record.robot, record.seq, record)
         self.states.add(record, log_time, publish_time)
         self.neighbour_check.add(record, self.observations)
@@ -263,7 +271,17 @@ class Collector:
         """The end of the records: judge the states still waiting for their observation, and decode each
         robot's first and last state whole."""
         self.neighbour_check.settle(self.observations)
-        self.first_state, self.last_state = self.ends.records(self.limits, self.file.damage)
+        self.first_state, self.last_state = self.ends.records(self.limits, self.file.damage, self.topics)
+
+    def _algorithm_of(self, scenario: Scenario) -> None:
+        """The run's algorithm, which says what its state topics carry. One not installed here is a
+        LogReadError: its robots' records cannot be read."""
+        try:
+            self.algorithm = algorithm_of(scenario)
+        except ConfigError as exc:
+            raise LogReadError(f"the log's algorithm cannot be read here: {exc}") from None
+        self.topics = topics(self.algorithm)
+        self.takers[self.algorithm.state] = self._state
 
     def metadata(self, log: LogFile) -> None:
         """The scenario, the basis and the grids a file carries, as far as they are not known yet."""
@@ -275,6 +293,8 @@ class Collector:
                 self.limits = Limits.of(self.scenario)
             except (tomllib.TOMLDecodeError, ConfigError, RecursionError) as exc:
                 log.damage.note_undecodable("metadata scenario", str(exc))
+            else:
+                self._algorithm_of(self.scenario)
         raw = log.attachments.get("basis.json")
         if raw is not None and self.basis is None:
             try:

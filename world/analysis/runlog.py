@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.algorithm import Algorithm
 from agents.basis import GaussianBasis
 from protocol.clock import clock_models
-from protocol.errors import LogReadError, WireError
+from protocol.errors import ConfigError, LogReadError, WireError
 from protocol.log_records import (
     BasisInfo,
     RecorderSummary,
@@ -106,6 +107,7 @@ class RunLog:
         self.writer = b.file.library  # "rac 0.2.0"
         self.log_format = b.file.log_format
         self.scenario = b.scenario
+        self.algorithm: Algorithm | None = b.algorithm  # the run's, which says how to read its states
         self.basis: BasisInfo | None = b.basis
         self.grids = b.grids
         self.n = b.scenario.robots.count if b.scenario is not None else b.max_robot + 1
@@ -210,17 +212,48 @@ class RunLog:
         )
 
     def final_a_hat(self) -> np.ndarray:
-        """(n, m) each robot's last parameter estimate a_hat (NaN rows for robots without a state)."""
+        """(n, m) each robot's last parameter estimate a_hat (NaN rows for robots without a state, and for an
+        algorithm without parameters in the paper's basis)."""
         out = np.full((self.n, self.m), np.nan)
         for i, state in enumerate(self.final_states):
-            if state is not None and state.a_hat.size == self.m:
-                out[i] = state.a_hat
+            a = None if state is None or self.algorithm is None else self.algorithm.basis_parameters(state)
+            if a is not None and a.size == self.m:
+                out[i] = a
         return out
 
     def phi_hat(self, robot: int) -> np.ndarray | None:
-        """Robot ``robot``'s last estimate phi_hat = K^T a_hat on the integration grid, (Ny, Nx)."""
+        """Robot ``robot``'s last estimate phi_hat on the integration grid, (Ny, Nx): K^T a_hat, or what its
+        algorithm's state record describes (``Algorithm.estimate``)."""
         state = self.final_states[robot] if 0 <= robot < self.n else None
-        return None if state is None else self.evaluate_basis(state.a_hat)
+        if state is None or self.algorithm is None:
+            return None
+        a = self.algorithm.basis_parameters(state)
+        if a is not None:
+            return self.evaluate_basis(a)
+        if self.basis is None or self._reader is None:
+            return None
+        xs, ys = np.asarray(self.basis.grid_x), np.asarray(self.basis.grid_y)
+        return self.algorithm.estimate(self._reader, state, xs, ys)
+
+    def has_estimate(self, robot: int) -> bool:
+        """Whether robot ``robot``'s last state describes an estimate of phi."""
+        return self.phi_hat(robot) is not None
+
+    @cached_property
+    def _reader(self):
+        """The algorithm's configuration of robot 0, to read its state records with (None if it cannot be made)."""
+        if self.algorithm is None or self.scenario is None or self.algorithm.needs_truth:
+            return None
+        from agents.algorithm import RobotSetup
+        from agents.geometry import make_geometry
+        from agents.plugins import params_of
+
+        try:
+            return self.algorithm.configure(
+                RobotSetup(0, self.scenario, make_geometry(self.scenario)), params_of(self.scenario)
+            )
+        except (ConfigError, ValueError):
+            return None
 
     @property
     def final_status(self) -> StatusMsg | None:

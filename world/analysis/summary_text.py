@@ -183,7 +183,7 @@ def _render_checkers(c: dict[str, Any]) -> list[str]:
         return [f"checkers: failed ({c['error']})"]
     if not c["verdicts"]:
         return ["checkers: none ran"]
-    mark = {"true": "ok", "false": "FAIL", "unknown": "?"}
+    mark = {"true": "ok", "false": "FAIL", "unknown": "?", "not applicable": "n/a"}
     lines = ["checkers"]
     for v in c["verdicts"]:
         cx = f" [{v['counterexample_count']} counterexamples]" if v["counterexample_count"] else ""

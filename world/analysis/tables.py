@@ -11,12 +11,13 @@ Times: ``log_time`` is the recorder's receive time (Unix ns); ``t`` is true (sim
 from __future__ import annotations
 
 import bisect
+import math
 from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.records import FaultBatch, FloodMsg, Observation, RobotStateMsg, TruthMsg
+from protocol.records import FaultBatch, FloodMsg, Observation, StateReport, TruthMsg
 from protocol.wire import PHASES
 
 BLOCK = 256  # per-robot rows per 2-D block
@@ -217,8 +218,8 @@ class StateColumns:
     def __init__(self) -> None:
         self.columns = _Columns(self.DTYPE)
 
-    def add(self, msg: RobotStateMsg, log_time: int, publish_time: int) -> None:
-        """A state (or a lean one: the same fields, tuples for arrays)."""
+    def add(self, msg: StateReport, log_time: int, publish_time: int) -> None:
+        """A state (or a lean one: the same fields, tuples for arrays), of any algorithm."""
         self.columns.add(
             msg.robot,
             msg.tick,
@@ -230,9 +231,9 @@ class StateColumns:
             self.PHASE[msg.phase],
             msg.position,
             msg.centroid,
-            msg.lam_max,
-            msg.lam_min,
-            msg.beta_norm,
+            getattr(msg, "lam_max", math.nan),  # bound (17)'s figures: the paper's algorithms only
+            getattr(msg, "lam_min", math.nan),
+            getattr(msg, "beta_norm", math.nan),
         )
 
     def table(self) -> StateTable:
@@ -439,7 +440,7 @@ class NeighbourCheck:
     count: int = 0  # violations (only the first ones are kept whole)
     pending: list[tuple[int, int, tuple[int, ...]]] = field(default_factory=list)
 
-    def add(self, msg: RobotStateMsg, observations: ObservationColumns) -> None:
+    def add(self, msg: StateReport, observations: ObservationColumns) -> None:
         if observations.last_tick(msg.robot) < msg.tick:
             self.pending.append((msg.robot, msg.tick, msg.used))
             if len(self.pending) > 10_000:  # observations never came: judge what we can, keep memory bounded

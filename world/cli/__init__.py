@@ -30,9 +30,11 @@ STRICT_HELP = "decode every field of every record (a robot state's a_hat and an 
 
 
 def cmd_config(args: argparse.Namespace) -> int:
+    from agents.plugins import param_docs
     from protocol.config import scenario_to_toml
 
-    sys.stdout.write(scenario_to_toml(load(args), with_docs=not args.bare))
+    scenario = load(args)
+    sys.stdout.write(scenario_to_toml(scenario, with_docs=not args.bare, param_docs=param_docs(scenario)))
     return ExitStatus.OK
 
 
@@ -65,7 +67,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     def progress(world, states) -> None:
         if world.t - last[0] >= 5.0 - 1e-9:
             last[0] = world.t
-            print(f"t={world.t:6.2f}s  {' '.join(s.phase[:2] for s in states)}", flush=True)
+            print(f"t={world.t:6.2f}s  {' '.join(getattr(s, 'phase', '?')[:2] for s in states)}", flush=True)
 
     if args.log:
         from world.experiments.runs import lockstep_to_mcap
@@ -121,9 +123,10 @@ def cmd_check(args: argparse.Namespace) -> int:
         if missing:
             lines.append("  missing: " + "; ".join(missing))
         width = max(len(v.name) for v in verdicts)
+        status_width = max(7, *(len(v.status) for v in verdicts))
         for v in verdicts:
-            lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}")
-            lines += [f"          {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
+            lines.append(f"  {v.status:<{status_width}} {v.name:<{width}}  {v.detail}")
+            lines += [f"  {' ' * status_width} {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
         write_out("\n".join(lines) + "\n")
     return exit_status(verdicts)
 

@@ -41,9 +41,11 @@ def scheduler_arg(p: argparse.ArgumentParser) -> None:
 
 
 def load(args: argparse.Namespace):
+    """The scenario of the command line, its algorithm found and its parameters checked (ConfigError)."""
+    from agents.plugins import checked
     from protocol.config import load_scenario
 
-    return load_scenario(args.scenario, args.overrides)
+    return checked(load_scenario(args.scenario, args.overrides))
 
 
 def base_dir(args: argparse.Namespace) -> Path | None:

@@ -24,19 +24,34 @@ from world.cli.common import (
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from world.experiments.compare import claims, metrics_table, run_comparison, write_outputs
+    from world.experiments.compare import (
+        ALGORITHMS,
+        claims,
+        costs_table,
+        metrics_table,
+        parse_algorithms,
+        run_comparison,
+        write_costs,
+        write_outputs,
+    )
     from world.experiments.estimators import estimator_table, parse_estimators, write_estimators
     from world.sim.truth import compute_truth
 
     scenario = load(args)
-    estimators = parse_estimators(args.estimators) if args.estimators else ()
+    algorithms, variants = parse_algorithms(args.algorithms) if args.algorithms else (ALGORITHMS, ())
+    estimators = tuple(dict.fromkeys(variants + (parse_estimators(args.estimators) if args.estimators else ())))
     out = output_folder(args.out, kind="compare")
     started = time.perf_counter()
     truth = compute_truth(scenario)
     warn_at_start(scenario, truth)
-    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers, estimators=estimators, truth=truth)
+    truth, outcomes = run_comparison(
+        scenario, args.seeds, workers=args.workers, algorithms=algorithms, estimators=estimators, truth=truth
+    )
     paths = write_outputs(out, scenario, truth, outcomes)
+    paths.update(write_costs(out, outcomes))
     print(metrics_table(truth, outcomes, scenario))
+    print()
+    print(costs_table(outcomes))
     print()
     found = claims(truth, outcomes)
     for c in found:
@@ -279,11 +294,19 @@ def add_bench_parser(sub) -> None:
 
 
 def add_experiment_parsers(sub) -> None:
-    p = sub.add_parser("compare", help="the paper's comparison: robust, standard, clairvoyant over seeds")
+    p = sub.add_parser(
+        "compare", help="the paper's comparison: robust, standard, clairvoyant (or --algorithms) over seeds"
+    )
     scenario_args(p)
     p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--out", help="output folder (default: logs/compare-<time>)")
+    p.add_argument(
+        "--algorithms",
+        metavar="LIST",
+        help="the algorithms to compare (default robust,standard,clairvoyant): names of built-in algorithms or "
+        "installed plugins (gp, ...), and robust dead-zone variants as robust:l2 or l2 (docs/algorithms.md)",
+    )
     p.add_argument(
         "--estimators",
         metavar="LIST",

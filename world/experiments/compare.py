@@ -1,7 +1,10 @@
-"""The paper's comparison: robust, standard and clairvoyant on one scenario over several seeds.
+"""The paper's comparison: robust, standard and clairvoyant on one scenario over several seeds, and beside
+them any other algorithm (``--algorithms robust,gp``: a plugin, or a robust dead-zone variant).
 
 Runs go to a pool of spawned worker processes (one per core by default); the slow ground truth (LP,
-k-means) is computed once up front and read from the on-disk cache by the workers.
+k-means) is computed once up front and read from the on-disk cache by the workers. Each run also measures
+what it costs (``RunOutcome.costs``: CPU per control step, bytes each robot sends), kept out of the paper's
+metrics: those are the same for the same scenario, the costs are this machine's.
 """
 
 from __future__ import annotations
@@ -11,15 +14,19 @@ import logging
 import math
 import multiprocessing
 import statistics
+import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
+from agents.plugins import algorithm_of
+from protocol.config import replace_in, scenario_from_dict, scenario_to_dict, with_algorithm
 from protocol.scenario import Scenario
-from protocol.wire import dumps
+from protocol.wire import dumps, encode
 from world.sim.bound import bound_verdict, largest_param_error
 from world.sim.lockstep import run_lockstep, summary
 from world.sim.topology import voronoi_graph
@@ -42,6 +49,35 @@ class RunOutcome:
     variant: str = ""  # the estimator.dead_zone of an estimator comparison's run; "" for the paper's runs
     eigenvalues: np.ndarray | None = None  # (m,) of sum_i Lambda_i once every robot covers (after the tours)
     final_eigenvalues: np.ndarray | None = None  # (m,) of sum_i Lambda_i at the end
+    phi_hat: np.ndarray | None = None  # (Ny, Nx) robot 0's final estimate on the integration grid
+    costs: dict[str, float] = field(default_factory=dict)  # this machine's: see ``RunCosts``
+
+    @property
+    def label(self) -> str:
+        return f"{self.algorithm} {self.variant}" if self.variant else self.algorithm
+
+
+class RunCosts:
+    """A log sink counting the bytes each robot sends (its records as they go on the wire), by kind."""
+
+    def __init__(self) -> None:
+        self.bytes: Counter = Counter()
+
+    def add(self, topic: str, record: Any, *, log_time: int, publish_time: int, sequence: int) -> None:
+        if topic.startswith("/robot/"):
+            self.bytes[topic.rsplit("/", 1)[1]] += len(encode(record))
+
+    def figures(self, steps: list[float], robots: int, ticks: int) -> dict[str, float]:
+        """CPU per control step (thread time, ms) and bytes per robot per tick, all and to neighbours."""
+        per = max(1, robots * ticks)
+        ms = np.array(steps) * 1e3
+        return {
+            "step_cpu_median_ms": float(np.median(ms)) if ms.size else math.nan,
+            "step_cpu_p90_ms": float(np.percentile(ms, 90)) if ms.size else math.nan,
+            "bytes_per_tick": sum(self.bytes.values()) / per,
+            "neighbour_bytes_per_tick": (self.bytes["state"] + self.bytes["flood"]) / per,
+            "bytes_per_robot": sum(self.bytes.values()) / max(1, robots),
+        }
 
 
 class _Spectrum:
@@ -77,13 +113,15 @@ def _worker_truth(table: dict, scenario: Scenario) -> Truth:
 
 def run_one(table: dict, algorithm: str, seed: int, variant: str = "") -> RunOutcome:
     """One lockstep run (in a worker process); ``variant``: this estimator.dead_zone instead of the table's."""
-    changes: dict = {"run.algorithm": algorithm, "run.seed": seed}
+    changes: dict = {"run.seed": seed}
     if variant:
         changes["estimator.dead_zone"] = variant
-    scenario = replace_in(scenario_from_dict(table), **changes)
+    scenario = with_algorithm(replace_in(scenario_from_dict(table), **changes), algorithm)
     truth = _worker_truth(table, scenario)
-    spectrum = _Spectrum()
-    result = run_lockstep(scenario, truth, on_tick=spectrum)
+    paper = "bound-17" in algorithm_of(scenario).properties  # the Lambda_i spectrum means something
+    spectrum = _Spectrum() if paper else None
+    costs, steps = RunCosts(), []
+    result = run_lockstep(scenario, truth, on_tick=spectrum, sink=costs, step_times=steps, step_clock=time.thread_time)
     m = truth.geometry.basis.m
     counts = np.zeros(m, dtype=int)
     for ids in result.tours.values():
@@ -101,14 +139,28 @@ def run_one(table: dict, algorithm: str, seed: int, variant: str = "") -> RunOut
         algorithm=algorithm,
         seed=seed,
         metrics=metrics,
-        a_hat=result.final_states[0].a_hat,
+        a_hat=getattr(result.final_states[0], "a_hat", None),
         trajectory=result.trajectory,
         toured=[int(i) for i in np.flatnonzero(counts)],
         tour_counts=counts.tolist(),
         variant=variant,
-        eigenvalues=spectrum.eigenvalues,
-        final_eigenvalues=spectrum.final(),
+        eigenvalues=None if spectrum is None else spectrum.eigenvalues,
+        final_eigenvalues=None if spectrum is None else spectrum.final(),
+        phi_hat=_final_estimate(scenario, truth, result),
+        costs=costs.figures(steps, scenario.robots.count, len(result.trajectory)),
     )
+
+
+def _final_estimate(scenario: Scenario, truth: Truth, result) -> np.ndarray | None:
+    """Robot 0's (or the first live robot's) last estimate of phi on the integration grid."""
+    from world.sim.model import algorithm_reader
+
+    if not result.final_records:
+        return None
+    algorithm = algorithm_of(scenario)
+    record = result.final_records.get(0, next(iter(result.final_records.values())))
+    g = truth.geometry.grid
+    return algorithm.estimate(algorithm_reader(scenario, truth, algorithm), record, g.xs, g.ys)
 
 
 def run_comparison(
@@ -151,6 +203,57 @@ def _expected_cost(job: tuple[str, int, str]) -> int:
 def paper_runs(outcomes: list[RunOutcome]) -> list[RunOutcome]:
     """The runs of the paper's comparison (not an estimator comparison's)."""
     return [o for o in outcomes if not o.variant]
+
+
+def algorithms_present(outcomes: list[RunOutcome]) -> list[str]:
+    """The algorithms of the runs, the paper's first, then the others in the order they ran."""
+    seen = list(dict.fromkeys(o.algorithm for o in outcomes))
+    return [a for a in ALGORITHMS if a in seen] + [a for a in seen if a not in ALGORITHMS]
+
+
+def parse_algorithms(text: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``robust,l2,gp``: (the algorithms, the robust dead-zone variants). An entry is an algorithm's name
+    (built in or a plugin), ``robust:<dead zone>``, or a dead zone alone (``l2``: robust with it)."""
+    from agents.estimator import DEAD_ZONES
+    from agents.plugins import find
+    from protocol.errors import ConfigError
+
+    algorithms: list[str] = []
+    variants: list[str] = []
+    for entry in dict.fromkeys(part.strip() for part in text.split(",") if part.strip()):
+        name, _, variant = entry.partition(":")
+        if not variant and name in DEAD_ZONES:
+            name, variant = "robust", name
+        if variant:
+            if name != "robust" or variant not in DEAD_ZONES:
+                raise ConfigError("--algorithms", "robust:<dead zone> with one of " + ", ".join(DEAD_ZONES), entry)
+            variants.append(variant)
+        else:
+            find(name, key="--algorithms")
+            algorithms.append(name)
+    if not algorithms and not variants:
+        raise ConfigError("--algorithms", "a comma-separated list of algorithms, e.g. robust,l2,gp", text)
+    return tuple(algorithms), tuple(variants)
+
+
+def costs_table(outcomes: list[RunOutcome]) -> str:
+    """Markdown: what each algorithm's runs cost on this machine (median over seeds)."""
+    rows = (
+        ("CPU per control step, median (ms)", "step_cpu_median_ms", 3),
+        ("CPU per control step, p90 (ms)", "step_cpu_p90_ms", 3),
+        ("bytes sent per robot per tick", "bytes_per_tick", 0),
+        ("... of them to neighbours", "neighbour_bytes_per_tick", 0),
+        ("bytes sent per robot in the run", "bytes_per_robot", 0),
+    )
+    labels = list(dict.fromkeys(o.label for o in outcomes))
+    lines = ["| | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    for text, key, digits in rows:
+        cells = []
+        for label in labels:
+            vals = [o.costs[key] for o in outcomes if o.label == label and math.isfinite(o.costs.get(key, math.nan))]
+            cells.append(f"{statistics.median(vals):,.{digits}f}" if vals else "-")
+        lines.append(f"| {text} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- the claims
@@ -237,7 +340,7 @@ def metrics_table(truth: Truth, outcomes: list[RunOutcome], scenario: Scenario |
         ("converged at (s)", "end_time", 1),
         ("centres toured", "centres_toured", 0),
     ]
-    present = [a for a in ALGORITHMS if any(o.algorithm == a for o in outcomes)]
+    present = algorithms_present(outcomes)
     seeds = sorted({o.seed for o in outcomes})
     lines = [f"| seeds {seeds[0]}-{seeds[-1]} | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
     for label, key, digits in rows:
@@ -293,15 +396,21 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
     outcomes = paper_runs(outcomes)
     out_dir.mkdir(parents=True, exist_ok=True)
     g = truth.geometry
-    first = {a: next((o for o in outcomes if o.algorithm == a), None) for a in ALGORITHMS}
+    first = {a: next((o for o in outcomes if o.algorithm == a), None) for a in algorithms_present(outcomes)}
+    first.update({a: None for a in ALGORITHMS if a not in first})
+    others = [a for a in first if a not in ALGORITHMS]  # plugins: their own panels after the paper's
     panels = [("(a) true phi", truth.phi_grid), ("(b) optimal reconstruction", truth.model_grid)]
     for label, a in (("(c) robust", "robust"), ("(d) standard", "standard")):
         o = first[a]
         if o is not None:
             panels.append((f"{label}, seed {o.seed}", g.basis.on_grid(o.a_hat, g.grid.gx, g.grid.gy)))
+    for a in others:
+        o = first[a]
+        if o is not None and o.phi_hat is not None:
+            panels.append((f"{a}, seed {o.seed}", o.phi_hat))
     paths = {"fig3": figures.field_panels(out_dir / "fig3_weighting_functions.png", panels, g.region)}
     traj_panels = []
-    for label, a in (("(a) robust", "robust"), ("(b) standard", "standard")):
+    for label, a in (("(a) robust", "robust"), ("(b) standard", "standard"), *((a, a) for a in others)):
         o = first[a]
         if o is not None:
             _, cells = voronoi_graph(g.region, o.trajectory[-1])
@@ -347,3 +456,11 @@ def write_outputs(out_dir: Path, scenario: Scenario, truth: Truth, outcomes: lis
     )
     paths.update(table=out_dir / "metrics.md", csv=out_dir / "metrics.csv", json=out_dir / "metrics.json")
     return paths
+
+
+def write_costs(out_dir: Path, outcomes: list[RunOutcome]) -> dict[str, Path]:
+    """costs.md and costs.json: what the runs cost on this machine (apart from metrics.*, which do not vary)."""
+    (out_dir / "costs.md").write_text("# What each algorithm costs here\n\n" + costs_table(outcomes) + "\n")
+    rows = [{"algorithm": o.label, "seed": o.seed, **o.costs} for o in outcomes]
+    (out_dir / "costs.json").write_text(dumps({"runs": rows}, indent=1))
+    return {"costs": out_dir / "costs.md", "costs_json": out_dir / "costs.json"}

@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.plugins import algorithm_of, checked
 from protocol.config import replace_in, scenario_to_toml
 from protocol.errors import ConfigError, RuntimeFailure
 from protocol.keys import Keys
@@ -122,11 +123,12 @@ class Launcher:
         local_robots: tuple[int, ...] | None = None,
         live_port: int | None = None,
     ) -> None:
-        if scenario.run.algorithm == "clairvoyant":
+        scenario = checked(scenario)  # an unknown algorithm or a bad parameter: before anything starts
+        if algorithm_of(scenario).needs_truth:
             raise ConfigError(
                 "run.algorithm",
-                "robust or standard for multi-process runs (the clairvoyant baseline runs with rac compare)",
-                "clairvoyant",
+                "an algorithm a robot process can run (the clairvoyant baseline runs with rac compare)",
+                scenario.run.algorithm,
             )
         self.local_robots = check_local_robots(scenario, local_robots)
         if live_port is not None and not 0 <= live_port <= 65535:

@@ -21,9 +21,10 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
+from agents.plugins import topics_of
 from protocol.config import decode_scenario
 from protocol.errors import RuntimeFailure, WireError
-from protocol.keys import Keys, decode_topic, topic_of
+from protocol.keys import TOPICS, Keys, Topic, decode_topic, topic_of
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
 from protocol.recording import topic_schema
 from protocol.transport import AsyncInbox, Envelope, Transport, fetch_when_served
@@ -56,9 +57,10 @@ class _Listener:
 class LiveView:
     """Channels of a run's topics, made on their first message, and the latest message of each."""
 
-    def __init__(self, keys: Keys, limits: Limits, context: Any) -> None:
+    def __init__(self, keys: Keys, limits: Limits, context: Any, topics: tuple[Topic, ...] = TOPICS) -> None:
         self.keys = keys
         self.limits = limits
+        self.topics = topics
         self.context = context
         self.channels: dict[str, Any] = {}
         self.latest: dict[str, tuple[bytes, int]] = {}
@@ -82,12 +84,12 @@ class LiveView:
     def forward(self, env: Envelope) -> str | None:
         """Decode (strictly) and forward one message; its topic, or None when it was not a valid one."""
         topic = self.keys.topic(env.key)
-        found = topic_of(topic) if topic is not None else None
+        found = topic_of(topic, self.topics) if topic is not None else None
         if topic is None or found is None:
             self.counts["rejected"] += 1
             return None
         try:
-            decode_topic(topic, env.payload, self.limits)
+            decode_topic(topic, env.payload, self.limits, self.topics)
         except WireError as exc:
             self.counts["rejected"] += 1
             log.debug("not forwarded: %s", exc)
@@ -106,7 +108,14 @@ class LiveView:
 
 
 async def serve(
-    transport: Transport, keys: Keys, limits: Limits, *, port: int, parent_pid: int | None = None, ready: Any = None
+    transport: Transport,
+    keys: Keys,
+    limits: Limits,
+    *,
+    port: int,
+    parent_pid: int | None = None,
+    ready: Any = None,
+    topics: tuple[Topic, ...] = TOPICS,
 ) -> Counter:
     """Serve the run on ws://127.0.0.1:``port`` until its stop message, a signal or the parent's death."""
     import foxglove
@@ -114,7 +123,7 @@ async def serve(
     inbox = AsyncInbox()
     on_stop_signals(lambda: inbox.deliver(_STOP))
     context = foxglove.Context()
-    view = LiveView(keys, limits, context)
+    view = LiveView(keys, limits, context, topics)
     try:
         server = foxglove.start_server(
             name=f"rac {keys.run_id}", host="127.0.0.1", port=port, context=context, server_listener=_Listener(inbox)
@@ -195,12 +204,15 @@ def main(argv: list[str] | None = None) -> int:
             )
             return ExitStatus.FAILED
         try:
-            limits = Limits.of(decode_scenario(toml))
-        except WireError as exc:
+            scenario = decode_scenario(toml)
+            limits, topics = Limits.of(scenario), topics_of(scenario)
+        except (WireError, ConfigError) as exc:
             print(f"rac live: error: the world served an unusable scenario ({exc})", file=sys.stderr)
             return ExitStatus.FAILED
         try:
-            counts = asyncio.run(serve(transport, keys, limits, port=args.port, parent_pid=args.parent_pid))
+            counts = asyncio.run(
+                serve(transport, keys, limits, port=args.port, parent_pid=args.parent_pid, topics=topics)
+            )
         except RuntimeFailure as exc:
             print(f"rac live: error: {exc}", file=sys.stderr)
             return ExitStatus.FAILED

@@ -21,6 +21,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from agents.plugins import topics_of
 from protocol.config import decode_scenario, scenario_to_json, scenario_to_toml
 from protocol.errors import WireError
 from protocol.keys import Keys
@@ -73,6 +74,7 @@ class RecorderProcess:
         self.path = path
         self.scenario = decode_scenario(scenario_toml)  # WireError for an unusable one
         self.limits = Limits.of(self.scenario)
+        self.topics = topics_of(self.scenario)  # ConfigError for an algorithm not installed here
         self.context = context
         self.flush_interval = flush_interval
         self.stop_grace = stop_grace
@@ -90,7 +92,7 @@ class RecorderProcess:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 stream = self.path.open("wb")
-                writer = RunLogWriter(stream, limits=self.limits)
+                writer = RunLogWriter(stream, limits=self.limits, topics=self.topics)
                 writer.metadata("run", {"run_id": self.keys.run_id, "recorder_start_unix_ns": str(self.wall())})
                 writer.context(
                     scenario_to_toml(self.scenario, with_docs=False),
@@ -263,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush_interval=args.flush,
                 parent_pid=args.parent_pid,
             )
-        except WireError as exc:
+        except (WireError, ConfigError) as exc:
             print(f"rac recorder: error: the world served an unusable scenario ({exc})", file=sys.stderr)
             return ExitStatus.FAILED
         summary = asyncio.run(recorder.run())

@@ -33,7 +33,7 @@ from protocol.config import load_scenario, scenario_to_toml
 from protocol.errors import ConfigError, WireError
 from protocol.keys import Keys
 from protocol.lifecycle import ExitStatus, configure_logging, on_stop_signals, parent_gone, pin_blas
-from protocol.records import CommandMsg, RobotStateMsg, StartMsg, StatusMsg, StopMsg, TruthMsg, WorldSummary
+from protocol.records import CommandMsg, StartMsg, StatusMsg, StopMsg, TruthMsg, WorldSummary
 from protocol.scenario import Scenario
 from protocol.transport import AsyncInbox, Buffer, Envelope, Transport, wall_ns
 from protocol.wire import Limits, decode, encode
@@ -283,7 +283,7 @@ class WorldProcess:
             self._reject(item.key, "not a key the world reads")
             return
         try:
-            msg = decode(CommandMsg if kind == "cmd" else RobotStateMsg, item.payload, self.limits)
+            msg = decode(CommandMsg if kind == "cmd" else self.model.algorithm.state, item.payload, self.limits)
         except WireError as exc:
             self._reject(item.key, str(exc))
             return
@@ -354,8 +354,10 @@ class WorldProcess:
                 stamp_ns=stamp,
             )
         first = next((i for i in range(self.n) if i in m.latest), None)
+        phi_hat = None
         if first is not None:
-            phi_hat = g.basis.on_grid(m.latest[first].a_hat, g.gx[::step], g.gy[::step])
+            phi_hat = m.algorithm.estimate(m.reader, m.latest[first], g.xs[::step], g.ys[::step])
+        if phi_hat is not None:
             self.publish(
                 self.keys.viz("phi_hat"),
                 foxglove.grid(stamp, phi_hat, origin=origin, cell_size=cell, name="phi_hat"),

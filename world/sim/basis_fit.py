@@ -88,7 +88,7 @@ def control_step_seconds(
 ) -> float:
     """Median wall time (s) of robot 0's control step (``core.on_observation``) over ``steps`` steps along
     the start of its tour, its n - 1 neighbours fixed on a lattice and known to it."""
-    params = core.make_params(replace_in(scenario, **{"run.algorithm": "robust"}), 0, phi_eps_max, geometry=geometry)
+    params = core.make_params(scenario, 0, phi_eps_max, geometry=geometry, algorithm="robust")
     positions = lattice(geometry.region, params.n)
     p = positions[0]
     cell = voronoi_cell(geometry.region, p, {j: positions[j] for j in range(1, params.n)})

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.config import load_scenario, replace_in
+from protocol.config import load_scenario, replace_in, with_algorithm
 from world.sim.lockstep import run_lockstep
 from world.sim.truth import compute_truth, nearest_centre
 
@@ -61,7 +61,7 @@ def calibrate(scenario_toml: Path) -> dict[str, Any]:
     truth = compute_truth(scenario, base_dir=scenario_toml.parent)
     step_ms, world_ms = _timed(scenario, truth)
     if scenario.run.algorithm == "robust":
-        cover_ms, _ = _timed(replace_in(scenario, **{"run.algorithm": "standard"}), truth)
+        cover_ms, _ = _timed(with_algorithm(scenario, "standard"), truth)
         step_ms = max(step_ms, cover_ms)
     try:
         cores = len(os.sched_getaffinity(0))

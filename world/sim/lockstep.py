@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from agents import core
+from agents.algorithm import Algorithm, RobotSetup, key_kind, neighbours_of
+from agents.plugins import algorithm_of, params_of
 from protocol.clock import ClockModel, clock_models
 from protocol.faults import FaultModel, ReceiverFaults
 from protocol.lifecycle import lease_for
@@ -31,9 +32,7 @@ from protocol.records import (
     CommandMsg,
     EventMsg,
     FaultBatch,
-    FloodMsg,
     ProcessFaultMsg,
-    RobotStateMsg,
     StartMsg,
     StatusMsg,
     TourEvent,
@@ -41,6 +40,7 @@ from protocol.records import (
     WorldSummary,
 )
 from protocol.scenario import Scenario
+from protocol.wire import Record
 from world.sim.model import WorldModel
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth
@@ -66,7 +66,8 @@ class RunResult:
     samples: list[TruthMsg]  # the ground truth every ``truth.metrics_interval``
     trajectory: np.ndarray  # (ticks + 1, n, 2) true positions at every tick
     tours: dict[int, list[int]]  # basis centre ids of each robot's (last) tour
-    final_states: list[core.RobotState]
+    final_states: list[Any]  # each robot's algorithm state at the end
+    final_records: dict[int, Record]  # each live robot's last state message
     end_time: float
     converged: bool
     stats: Counter = field(default_factory=Counter)
@@ -99,13 +100,6 @@ def _ns(seconds: float) -> int:
     return LOCKSTEP_EPOCH_NS + int(round(seconds * 1e9))
 
 
-def _topic(msg: Any) -> str:
-    if isinstance(msg, EventMsg):
-        return f"/robot/{msg.robot}/event"
-    kind = {RobotStateMsg: "state", FloodMsg: "flood", CommandMsg: "cmd"}[type(msg)]
-    return f"/robot/{msg.robot}/{kind}"
-
-
 class Lockstep:
     """One run of a scenario; ``run()`` goes to its time limit or to convergence."""
 
@@ -117,19 +111,23 @@ class Lockstep:
         clocks: list[ClockModel] | None = None,
         sample_interval: float | None = None,
         sink: LogSink | None = None,
-        on_tick: Callable[[WorldModel, list[core.RobotState]], None] | None = None,
+        on_tick: Callable[[WorldModel, list[Any]], None] | None = None,
         step_times: list[float] | None = None,
         step_clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.scenario = s = resolve_scenario(scenario, truth)
         self.n = n = s.robots.count
         self.dt = s.run.dt
-        phi_eps = float(s.estimator.phi_eps_max)
-        known = truth.phi_grid if s.run.algorithm == "clairvoyant" else None
-        self.params = [core.make_params(s, i, phi_eps, geometry=truth.geometry, known_field=known) for i in range(n)]
-        self.states = [core.initial_state(p) for p in self.params]
+        self.algorithm: Algorithm = algorithm_of(s)
+        params = params_of(s, self.algorithm)
+        known = truth.phi_grid if self.algorithm.needs_truth else None
+        self.configs = [
+            self.algorithm.configure(RobotSetup(i, s, truth.geometry, known_field=known), params) for i in range(n)
+        ]
+        self.states = [self.algorithm.initial(c) for c in self.configs]
+        self.neighbours: list[tuple[int, ...]] = [()] * n  # each robot's, from the last observation it stepped
         self.clocks = clocks or clock_models(s.clocks, n, s.run.seed)
-        self.world = WorldModel(s, truth)
+        self.world = WorldModel(s, truth, algorithm=self.algorithm, reader=self.configs[0])
         model = FaultModel(s.faults, s.run.seed)
         self.faults = [ReceiverFaults(model, j) for j in range(n)] if model.active else None
         self.running = [True] * n  # False while a robot's process is paused or crashed
@@ -158,7 +156,8 @@ class Lockstep:
     def schedule_timer(self, i: int, t: float, *, after_nothing: bool = False) -> None:
         """Robot i's next TDMA broadcast, by its clock; a previous timer of i is superseded."""
         self._timer_version[i] += 1
-        due = self.clocks[i].true_at(core.next_deadline(self.params[i], self.states[i], self.clocks[i].local(t)))
+        local = self.clocks[i].local(t)
+        due = self.clocks[i].true_at(self.algorithm.next_deadline(self.configs[i], self.states[i], local))
         if after_nothing:  # a noisy reading said "not yet": try again a little later, never at the same t
             due = max(due, t + 1e-4)
         self.push(max(due, t), TIMER, "timer", i, self._timer_version[i])
@@ -192,6 +191,7 @@ class Lockstep:
             trajectory=np.array(self.trajectory),
             tours=self.tours,
             final_states=self.states,
+            final_records=dict(self.world.latest),
             end_time=self.end_time,
             converged=self.converged,
             stats=self.stats,
@@ -203,7 +203,7 @@ class Lockstep:
         i = ev.robot
         if ev.payload != self._timer_version[i] or not self.running[i]:
             return
-        self.states[i], out = core.on_timer(self.params[i], self.states[i], self.clocks[i].local(ev.t))
+        self.states[i], out = self.algorithm.on_timer(self.configs[i], self.states[i], self.clocks[i].local(ev.t))
         for msg in out:
             self.send(ev.t, msg)
         self.schedule_timer(i, ev.t, after_nothing=not out)
@@ -219,7 +219,9 @@ class Lockstep:
                 continue
             self.stamps.world(f"/world/obs/{i}", obs, t)
             started = self.step_clock()
-            self.states[i], out = core.on_observation(self.params[i], self.states[i], obs, self.clocks[i].local(t))
+            local = self.clocks[i].local(t)
+            self.states[i], out = self.algorithm.on_observation(self.configs[i], self.states[i], obs, local)
+            self.neighbours[i] = neighbours_of(obs)
             if self.step_times is not None:
                 self.step_times.append(self.step_clock() - started)
             for msg in out:
@@ -244,8 +246,8 @@ class Lockstep:
             return
         self.push((tick + 1) * self.dt, TICK, "tick", payload=tick + 1)
 
-    def send(self, t: float, msg: core.Outgoing) -> None:
-        self.stamps.robot(_topic(msg), msg, t)
+    def send(self, t: float, msg: Record) -> None:
+        self.stamps.robot(f"/robot/{msg.robot}/{key_kind(self.algorithm, msg)}", msg, t)
         if isinstance(msg, TourEvent):
             self.tours[msg.robot] = list(msg.centres)
         self.push(t, DELIVER, "send", payload=msg)
@@ -260,9 +262,9 @@ class Lockstep:
             return
         if isinstance(msg, EventMsg):
             return
-        if isinstance(msg, RobotStateMsg):
+        kind = key_kind(self.algorithm, msg)
+        if kind == "state":
             world.on_state(msg)
-        kind = "flood" if isinstance(msg, FloodMsg) else "state"
         for j in range(self.n):
             if not self._listening(j, msg):
                 continue
@@ -285,12 +287,12 @@ class Lockstep:
             self.push(due, DELIVER, "release", j)
 
     def _listening(self, j: int, msg: Any) -> bool:
-        return self.running[j] and bool(self.world.alive[j]) and msg.robot in self.states[j].neighbours
+        return self.running[j] and bool(self.world.alive[j]) and msg.robot in self.neighbours[j]
 
-    def hand_over(self, j: int, msg: RobotStateMsg | FloodMsg) -> None:
+    def hand_over(self, j: int, msg: Record) -> None:
         if self._listening(j, msg):
-            self.states[j], verdict = core.on_message(self.params[j], self.states[j], msg)
-            self.stats[f"{'state' if isinstance(msg, RobotStateMsg) else 'flood'}:{verdict}"] += 1
+            self.states[j], (verdict,) = self.algorithm.on_messages(self.configs[j], self.states[j], (msg,))
+            self.stats[f"{key_kind(self.algorithm, msg)}:{verdict}"] += 1
 
     def on_process(self, ev: Event) -> None:
         """Pause, crash, resume and restart, as the launcher does them to processes."""
@@ -319,7 +321,8 @@ class Lockstep:
             if duration > 0:
                 self.push(t + duration, TIMER, "process", i, ("restart", 0.0))
         elif what == "restart":
-            self.states[i] = core.initial_state(self.params[i])
+            self.states[i] = self.algorithm.initial(self.configs[i])
+            self.neighbours[i] = ()
             self.running[i] = True
             world.revive_robot(i)
             self._process_fault("restart", i, t)

@@ -8,12 +8,16 @@ observation per live robot. Both the lockstep runner and the world process drive
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
+from agents.algorithm import Algorithm, RobotSetup
 from agents.core import PHASE_MODE
 from agents.geometry import Cell
-from protocol.records import ERROR_NAMES, CommandMsg, ErrorSet, Observation, RobotStateMsg, TruthMsg
+from agents.plugins import algorithm_of, params_of
+from protocol.config import replace_in
+from protocol.records import ERROR_NAMES, CommandMsg, ErrorSet, Observation, StateReport, TruthMsg
 from protocol.scenario import Scenario
 from world.sim.bound import theorem_bound
 from world.sim.topology import voronoi_cells, voronoi_neighbours
@@ -43,10 +47,34 @@ def initial_positions(scenario: Scenario, truth: Truth) -> np.ndarray:
     return np.array(out)
 
 
+def algorithm_reader(scenario: Scenario, truth: Truth, algorithm: Algorithm) -> Any:
+    """What the world reads a robot's state messages with: the algorithm's configuration of robot 0."""
+    known = truth.phi_grid if algorithm.needs_truth else None
+    if scenario.estimator.phi_eps_max == "auto":  # the robots are told the number (world.sim.resolve)
+        scenario = replace_in(scenario, **{"estimator.phi_eps_max": truth.optimal.phi_eps_max})
+    return algorithm.configure(
+        RobotSetup(0, scenario, truth.geometry, known_field=known), params_of(scenario, algorithm)
+    )
+
+
 class WorldModel:
-    def __init__(self, scenario: Scenario, truth: Truth, positions: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        truth: Truth,
+        positions: np.ndarray | None = None,
+        *,
+        algorithm: Algorithm | None = None,
+        reader: Any = None,
+    ) -> None:
+        """``algorithm`` (default: the scenario's) and ``reader`` (its ``algorithm_reader``) say how the world
+        reads the robots' state messages."""
         self.scenario = scenario
         self.truth = truth
+        self.algorithm = algorithm or algorithm_of(scenario)
+        self.reader = reader if reader is not None else algorithm_reader(scenario, truth, self.algorithm)
+        self.has_bound = "bound-17" in self.algorithm.properties  # the world keeps each Lambda_j only then
+        self.has_consensus = "consensus" in self.algorithm.properties
         self.region = truth.geometry.region
         self.basis = truth.geometry.basis
         n = scenario.robots.count
@@ -59,7 +87,7 @@ class WorldModel:
         self.tick = 0
         self.samples = [self._read_sensor(np.array([self.positions[i]]), i) for i in range(n)]
         self.obs_seq = np.zeros(n, dtype=int)
-        self.latest: dict[int, RobotStateMsg] = {}
+        self.latest: dict[int, StateReport] = {}
         # the world's own copy of each Lambda_j, integrated as the robots do, for the bound (17)
         self._lambdas = np.repeat(scenario.estimator.lambda0 * np.eye(self.basis.m)[None], n, axis=0)
         self._pending_paths: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (ids, points, weights)
@@ -99,7 +127,7 @@ class WorldModel:
         self.velocities[msg.robot] = msg.velocity
         self.command_time[msg.robot] = self.t if now is None else now
 
-    def on_state(self, msg: RobotStateMsg) -> None:
+    def on_state(self, msg: StateReport) -> None:
         i = msg.robot
         if not self.alive[i]:
             return
@@ -188,7 +216,7 @@ class WorldModel:
         w[:, :-1] += seg / 2
         w[:, 1:] += seg / 2
         moving = np.any(w > 0, axis=1)
-        if moving.any():
+        if moving.any() and self.has_bound:
             self._pending_paths.append((ids[moving], paths[moving], w[moving]))
         if sum(p[2].size for p in self._pending_paths) >= _PENDING_POINTS_MAX:  # bounded, however seldom read
             _ = self.lambdas
@@ -221,7 +249,8 @@ class WorldModel:
             states = [self.latest[i] for i in ids]
             ok = all(s.phase == "cover" for s in states)
             ok = ok and max(float(np.linalg.norm(s.position - s.centroid)) for s in states) < c.position_tol
-            ok = ok and _spread([s.a_hat for s in states]) < c.consensus_tol
+            if self.has_consensus:
+                ok = ok and _spread([self.algorithm.basis_parameters(s) for s in states]) < c.consensus_tol
         if not ok:
             self.converged_since = None
             return False
@@ -230,7 +259,8 @@ class WorldModel:
         return self.t - self.converged_since >= c.hold - 1e-9
 
     def sample(self, *, converged: bool = False, missed_ticks: int = 0, with_errors: bool = True) -> TruthMsg:
-        """The ground truth now: true and modelled cost, Lyapunov function, each robot's errors, bound (17)."""
+        """The ground truth now: true and modelled cost, Lyapunov function, each robot's errors, bound (17)
+        (the figures that read parameters in the paper's basis only for an algorithm that has them)."""
         truth, n = self.truth, self.n
         ids = np.flatnonzero(self.alive)
         pos = self.positions[ids]
@@ -243,20 +273,27 @@ class WorldModel:
         errors = {k: nan.copy() for k in ERROR_NAMES}
         a_opt = truth.optimal.a
         states = {i: self.latest[i] for i in ids if i in self.latest}
+        params = {i: self.algorithm.basis_parameters(s) for i, s in states.items()}
+        g = truth.geometry.grid
         for i, s in states.items():
             centroid_error[i] = float(np.linalg.norm(s.position - s.centroid))
-            param_error[i] = float(np.linalg.norm(s.a_hat - a_opt))
+            if params[i] is not None:
+                param_error[i] = float(np.linalg.norm(params[i] - a_opt))
             modes[i] = PHASE_MODE[s.phase]
-            if with_errors:
-                for k, v in reconstruction_errors(truth, s.a_hat).items():
+            phi_hat = self.algorithm.estimate(self.reader, s, g.xs, g.ys) if with_errors else None
+            if phi_hat is not None:
+                for k, v in reconstruction_errors(truth, phi_hat).items():
                     errors[k][i] = v
+        with_params = bool(states) and all(a is not None for a in params.values())
         gain = self.scenario.estimator.adaptation_gain
         lyapunov = math.nan
-        if len(states) == len(ids) and len(ids):
-            lyapunov = cost_model + 0.5 * sum(float(np.sum((s.a_hat - a_opt) ** 2)) for s in states.values()) / gain
-        min_eig = float(np.linalg.eigvalsh(self.lambdas[ids].sum(axis=0))[0]) if len(ids) else math.nan
+        if with_params and len(states) == len(ids) and len(ids):
+            lyapunov = cost_model + 0.5 * sum(float(np.sum((a - a_opt) ** 2)) for a in params.values()) / gain
+        min_eig = (
+            float(np.linalg.eigvalsh(self.lambdas[ids].sum(axis=0))[0]) if len(ids) and self.has_bound else math.nan
+        )
         bound = math.nan
-        if states:
+        if states and self.has_bound:
             e = self.scenario.estimator
             arr = lambda name: np.array([getattr(s, name) for s in states.values()])  # noqa: E731
             bound = theorem_bound(
@@ -276,7 +313,7 @@ class WorldModel:
             cost_model=cost_model,
             lyapunov=lyapunov,
             centroid_error=centroid_error,
-            consensus=_spread([s.a_hat for s in states.values()]) if states else math.nan,
+            consensus=_spread(list(params.values())) if with_params else math.nan,
             param_error=param_error,
             bound=bound,
             min_eig_sum=min_eig,

@@ -2,7 +2,8 @@
 
 - ``basis.per_side = "auto"`` becomes the size ``compute_truth`` chose (``world.sim.basis_fit``);
 - ``estimator.phi_eps_max = "auto"`` becomes the number (the robots know the bound);
-- each partition's ``members`` (whom it cuts off) is taken from the start positions' Voronoi graph.
+- each partition's ``members`` (whom it cuts off) is taken from the start positions' Voronoi graph;
+- the algorithm is found and its ``algorithm.params`` written out in full (``agents.plugins.checked``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
+from agents.plugins import checked
 from protocol.config import replace_in, scenario_from_dict, scenario_to_dict
 from protocol.scenario import PartitionConfig, Scenario
 from world.sim.basis_fit import basis_warning
@@ -69,7 +71,7 @@ def partition_members(part: PartitionConfig, positions: np.ndarray, adj: list[tu
 
 
 def resolve_scenario(scenario: Scenario, truth: Truth) -> Scenario:
-    s = scenario
+    s = checked(scenario)
     if s.basis.per_side == "auto":
         s = replace_in(s, **{"basis.per_side": truth.geometry.basis.nx})
     if s.estimator.phi_eps_max == "auto":

@@ -452,10 +452,11 @@ def _save_cache(path: Path, **arrays: np.ndarray) -> None:
 # ----------------------------------------------------------------------------- per-sample metrics
 
 
-def reconstruction_errors(truth: Truth, a_hat: np.ndarray) -> dict[str, float]:
-    """L-infinity and L2 of phi_hat - phi and of phi_hat - K^T a over Q, on the integration grid."""
+def reconstruction_errors(truth: Truth, phi_hat_grid: np.ndarray) -> dict[str, float]:
+    """L-infinity and L2 of phi_hat - phi and of phi_hat - K^T a over Q, from phi_hat on the integration
+    grid (Ny, Nx)."""
     g = truth.geometry.grid
-    phi_hat = truth.geometry.basis.on_grid(a_hat, g.gx, g.gy)[truth.inside]
+    phi_hat = phi_hat_grid[truth.inside]
     e_true = phi_hat - truth.phi_grid[truth.inside]
     e_opt = phi_hat - truth.model_grid[truth.inside]
     area = g.cell_area

@@ -15,7 +15,8 @@ import pytest
 from conftest import rac_in_process, small_scenario
 from virtual_time import run_virtual
 
-from agents import core
+from agents.algorithm import RobotSetup
+from agents.plugins import algorithm_of, params_of
 from agents.runtime import RobotAgent
 from protocol.clock import clock_models
 from protocol.config import scenario_to_toml
@@ -41,6 +42,7 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None, w
     hub = MemoryHub()
     keys = Keys("inproc")
     n = resolved.robots.count
+    algorithm = algorithm_of(resolved)
     clocks = clock_models(resolved.clocks, n, resolved.run.seed)
     path = tmp_path / "inproc.mcap"
     nodes = {}
@@ -49,7 +51,9 @@ def in_process(tmp_path, *overrides: str, stop_robots_at: float | None = None, w
         wall = loop.wall_ns
         nodes["agents"] = [
             RobotAgent(
-                core.make_params(resolved, i, float(resolved.estimator.phi_eps_max), geometry=truth.geometry),
+                algorithm,
+                algorithm.configure(RobotSetup(i, resolved, truth.geometry), params_of(resolved)),
+                i,
                 MemoryTransport(hub, clock_ns=wall),
                 keys,
                 limits=Limits.of(resolved),
