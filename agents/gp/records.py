@@ -58,6 +58,7 @@ class GPStateMsg(StateReport):
             raise WireError(f"state.samples: expected columns of one length up to {SAMPLES_MAX}, got {lengths}")
         if k:
             limits.points(s.points(), "state.samples")
-            limits.robots(s.origin, "state.samples.origin", unique=False)
+            for origin in set(s.origin):
+                limits.robot(origin, "state.samples.origin")
             if max(abs(v) for v in s.phi) > 1e6:
                 raise WireError("state.samples.phi: expected readings of at most 1e6 in size")

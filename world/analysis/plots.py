@@ -81,15 +81,15 @@ def _region(run: RunLog):
 
 
 def _robot_for_fig3(run: RunLog, robot: int | None) -> int:
-    a = run.final_a_hat()
-    have = [i for i in range(len(a)) if a.shape[1] and np.all(np.isfinite(a[i]))]
+    """The robot whose final estimate Fig. 3 shows: ``robot``, else the first whose last state has one."""
     if robot is not None:
-        if robot not in have:
-            raise Skip(f"robot {robot} has no state message with parameters in the log")
+        if not run.has_estimate(robot):
+            raise Skip(f"robot {robot} has no state message with an estimate of phi in the log")
         return robot
-    if not have:
-        raise Skip("no robot state message with parameters in the log")
-    return have[0]
+    have = next((i for i in range(run.n) if run.has_estimate(i)), None)
+    if have is None:
+        raise Skip("no robot state message with an estimate of phi in the log")
+    return have
 
 
 def plot_weighting(run: RunLog, path: Path, *, robot: int | None = None) -> Path:

@@ -83,7 +83,7 @@ def test_figures_without_their_data_are_skipped_with_the_reason(tmp_path):
     b.add("/world/status", StatusMsg(status="waiting", t=0.0), t=0.0)
     done = {p.name: p for p in plot_all(read_run(b.close()), tmp_path / "out")}
     assert set(done) == set(FIGURES)
-    assert done["fig3_weighting_functions"].skipped == "no robot state message with parameters in the log"
+    assert done["fig3_weighting_functions"].skipped == "no robot state message with an estimate of phi in the log"
     assert done["cost"].skipped == "no ground-truth samples (/world/truth)"
     assert done["modes"].skipped == "no robot state messages in the log"
     assert done["flood_latency"].skipped.startswith("no robot entered explore")
