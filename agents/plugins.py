@@ -87,19 +87,16 @@ def find(kind: str, *, key: str = "algorithm.kind") -> Algorithm:
 @functools.cache
 def _load_cached(name: str, value: str) -> Algorithm:
     ep = metadata.EntryPoint(name=name, value=value, group=GROUP)
+    where = f"plugin {name}"
     try:
         loaded = ep.load()
     except Exception as exc:  # noqa: BLE001 (a plugin's import may raise anything; it is reported in one line)
-        raise ConfigError(
-            "algorithm.kind", f"a plugin that imports ({name} = {value})", Described(f"{type(exc).__name__}: {exc}")
-        ) from None
+        raise ConfigError(where, f"{value} to import", Described(f"{type(exc).__name__}: {exc}")) from None
     if isinstance(loaded, type) and issubclass(loaded, Algorithm):
         try:
             loaded = loaded()
         except Exception as exc:  # noqa: BLE001
-            raise ConfigError(
-                "algorithm.kind", f"a plugin class made without arguments ({value})", Described(str(exc))
-            ) from None
+            raise ConfigError(where, f"{value} to be made without arguments", Described(str(exc))) from None
     return check_algorithm(loaded, name)
 
 
@@ -107,7 +104,8 @@ def _load(ep: metadata.EntryPoint, key: str) -> Algorithm:
     try:
         return _load_cached(ep.name, ep.value)
     except ConfigError as exc:
-        raise ConfigError(key, exc.expected, exc.got) from None
+        oneline = " ".join(str(exc).split())
+        raise ConfigError(key, "an installed plugin that works (docs/algorithms.md)", Described(oneline)) from None
 
 
 def _owner(ep: metadata.EntryPoint) -> str:

@@ -106,7 +106,7 @@ def _factor(u: np.ndarray, centres: np.ndarray, length: float) -> np.ndarray:
 
 def inducing_per_side(length: float, width: float, *, most: int) -> int:
     """Inducing points per side at most 3/4 of ``length`` apart over ``width``, and at most ``most``: so
-    spaced, they leave under 0.2% of phi's prior variance unexplained anywhere (at one length scale, 2.8%)."""
+    spaced, they leave under 0.3% of phi's prior variance unexplained anywhere (one length scale apart, 2.8%)."""
     return max(2, min(most, math.ceil(width / (0.75 * length)) + 1))
 
 

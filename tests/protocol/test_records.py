@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from agents.gp.records import GPStateMsg, RelayedSamples
 from protocol import foxglove
 from protocol.errors import WireError
 from protocol.keys import TOPICS, decode_topic, schema_name
@@ -24,6 +25,7 @@ from protocol.log_records import (
 )
 from protocol.records import (
     CommandMsg,
+    CoverageStateMsg,
     ErrorSet,
     FaultBatch,
     FaultDecision,
@@ -107,6 +109,27 @@ def _basis() -> BasisInfo:
     )
 
 
+def plugin_records() -> list:
+    """The state records of the algorithms that are not the paper's: the common one, and the GP's."""
+    common = dict(robot=2, seq=5, stamp=0.25, tick=5, position=(0.5, 0.25), mode=2, phase="cover", used=(1, 3))
+    samples = RelayedSamples(x=(0.1, 0.2), y=(0.3, 0.4), phi=(0.5, 0.25), origin=(2, 4), serial=(0, 7))
+    return [
+        CoverageStateMsg(**common, centroid=(0.4, 0.3)),
+        GPStateMsg(
+            **{**common, "mode": 1, "phase": "tour"},
+            centroid=(0.4, 0.3),
+            target=(0.9, 0.1),
+            weights=np.array([0.1, -2.0, 1 / 3]),
+            samples=samples,
+            held=12,
+            max_std=0.2,
+        ),  # fmt: skip
+        GPStateMsg(
+            **common, centroid=(0.4, 0.3), target=(0.4, 0.3), weights=np.zeros(3), samples=RelayedSamples(), held=0
+        ),  # fmt: skip
+    ]
+
+
 def every_record() -> list:
     obs = Observation(
         robot=1,
@@ -138,6 +161,7 @@ def every_record() -> list:
             modes=(1, 1, 1, 1, 1),
         ),
         RejectedEvent(robot=3, seq=4, stamp=2.0, key="rac/x/robot/1/state", reason="bad", count=1),
+        *plugin_records(),
         truth(),
         StatusMsg(
             status="done",

@@ -14,15 +14,20 @@ from hypothesis import given
 from hypothesis import strategies as st
 from test_records import every_record
 
+from agents.plugins import builtins, topics
 from protocol.errors import WireError
-from protocol.keys import TOPICS, schema_name
+from protocol.keys import schema_name, topics_for
 from protocol.recording import topic_schema
-from protocol.records import RobotEvent
+from protocol.records import CoverageStateMsg, RobotEvent
 from protocol.schema import json_schema
 from protocol.wire import decode, encode
 
 DRAFTS = (jsonschema.Draft7Validator, jsonschema.Draft202012Validator)
-KINDS = sorted({t.kind for t in TOPICS}, key=schema_name)
+RUN_TOPICS = [  # every built-in algorithm's topics (the plugins' state records among them), and the common state's
+    *(t for a in builtins().values() for t in topics(a)),
+    *topics_for(CoverageStateMsg, None)[:1],
+]
+KINDS = sorted({t.kind for t in RUN_TOPICS}, key=schema_name)
 
 
 def _walk(node):
@@ -270,7 +275,7 @@ def test_the_log_format_page_names_every_topic_schema_and_field():
     from pathlib import Path
 
     page = (Path(__file__).resolve().parents[2] / "docs" / "log-format.md").read_text()
-    for topic in TOPICS:
+    for topic in RUN_TOPICS:
         name = schema_name(topic.kind)
         assert f"`{name}`" in page, name
         shown = "/" + "/".join("<i>" if c == "{id}" else c for c in topic.pattern)
