@@ -28,6 +28,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from agents.plugins import topics_of
 from protocol.clock import clock_models
 from protocol.config import replace_in, scenario_to_json, scenario_to_toml
 from protocol.errors import ConfigError
@@ -216,7 +217,7 @@ def write_large_log(
     check_continuable(resolved, real_s, window_s)  # before the run, which may take minutes
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as stream:
-        writer = RunLogWriter(stream, limits=Limits.of(resolved))
+        writer = RunLogWriter(stream, limits=Limits.of(resolved), topics=topics_of(resolved))
         writer.metadata(
             "run",
             {

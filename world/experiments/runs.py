@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from agents.plugins import topics_of
 from protocol.config import scenario_to_json, scenario_to_toml
 from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink, RunLogWriter, Tee
 from protocol.wire import Limits
@@ -27,7 +28,7 @@ def lockstep_run(
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         stream = log_path.open("wb")
-        writer = RunLogWriter(stream, limits=Limits.of(resolved))
+        writer = RunLogWriter(stream, limits=Limits.of(resolved), topics=topics_of(resolved))
         writer.metadata(
             "run", {"run_id": log_path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS), "runtime": "lockstep"}
         )
