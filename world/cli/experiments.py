@@ -162,6 +162,7 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    from protocol.config import with_algorithm
     from protocol.wire import dumps
     from world.experiments.bench import bench_core, bench_inspect, bench_processes, bench_wire
 
@@ -187,14 +188,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return ExitStatus.OK
     scenario = load(args)
     if args.suite in ("core", "all"):
-        figures = bench_core(scenario)
-        if args.json:
-            print(dumps(figures))
-        else:
-            print_figures(
-                "core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)",
-                figures,
-            )
+        for kind in _bench_algorithms(args, scenario):
+            figures = bench_core(with_algorithm(scenario, kind))
+            if args.json:
+                print(dumps(figures))
+            else:
+                print_figures(
+                    f"core: one {kind} robot's control step in a full lockstep run, and what each robot sends a tick",
+                    figures,
+                )
+            sys.stdout.flush()
     if args.suite in ("wire", "all"):
         figures = bench_wire(scenario)
         if args.json:
@@ -219,6 +222,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 print_figures(f"processes: {row['robots']} robot processes at speed-up {row['speedup']}", row)
             sys.stdout.flush()
     return ExitStatus.OK
+
+
+def _bench_algorithms(args: argparse.Namespace, scenario) -> tuple[str, ...]:
+    """rac bench core --algorithms robust,gp: the algorithms to measure (default: the scenario's)."""
+    from agents.plugins import find
+    from protocol.errors import ConfigError
+
+    if not args.algorithms:
+        return (scenario.run.algorithm,)
+    names = tuple(dict.fromkeys(a.strip() for a in args.algorithms.split(",") if a.strip()))
+    if not names:
+        raise ConfigError("--algorithms", "a comma-separated list of algorithms, e.g. robust,gp", args.algorithms)
+    for name in names:
+        find(name, key="--algorithms")
+    return names
 
 
 def _bench_large_log(args: argparse.Namespace) -> int:
@@ -262,6 +280,9 @@ def add_bench_parser(sub) -> None:
         "check and plot on it)",
     )
     scenario_args(p)
+    p.add_argument(
+        "--algorithms", metavar="LIST", help="core: the algorithms to measure, e.g. robust,gp (default: the scenario's)"
+    )
     p.add_argument("--robots", default="10,25,50,100", help="team sizes for the processes benchmark")
     p.add_argument("--speedup", default="auto", help="speed-up of the processes benchmark: a number or auto")
     p.add_argument("--duration", type=float, help="simulated seconds per processes run (default: the scenario's)")

@@ -41,21 +41,32 @@ def reference_cholesky_ms(m: int = 225, repeats: int = 200) -> float:
     return 1e3 * statistics.median(times)
 
 
-def bench_core(scenario: Scenario) -> dict[str, float]:
-    """One robot's control step inside a full lockstep run, and the runner's speed."""
+def bench_core(scenario: Scenario) -> dict[str, Any]:
+    """One robot's control step inside a full lockstep run of the scenario's algorithm, the bytes each robot
+    sends per tick (by key: state, flood, cmd, event), and the runner's speed."""
+    from world.experiments.compare import RunCosts
+
     truth = compute_truth(scenario)
     before = reference_cholesky_ms()
     step_times: list[float] = []
+    costs = RunCosts()
     started = time.perf_counter()
-    result = run_lockstep(scenario, truth, step_times=step_times)
+    result = run_lockstep(scenario, truth, step_times=step_times, sink=costs)
     wall = time.perf_counter() - started
     after = reference_cholesky_ms()
     ms = 1e3 * np.array(step_times)
     ticks = len(result.trajectory)
     ref = (before + after) / 2
+    per = scenario.robots.count * ticks
+    sent = {f"{kind}_bytes_per_tick": costs.bytes[kind] / per for kind in ("state", "flood", "cmd", "event")}
     return {
+        "algorithm": scenario.run.algorithm,
         "robots": scenario.robots.count,
         "m": truth.geometry.basis.m,
+        "converged": result.converged,
+        "bytes_per_tick": sum(costs.bytes.values()) / per,
+        "neighbour_bytes_per_tick": (costs.bytes["state"] + costs.bytes["flood"]) / per,
+        **sent,
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
         "steps": len(ms),
         "step_median_ms": float(np.median(ms)),

@@ -144,3 +144,19 @@ def test_a_log_recorded_without_the_run_context_still_carries_its_scenario(tmp_p
     drawn = {p.name for p in (tmp_path / "plots").glob("*.png")}
     assert "fig4_trajectories.png" in drawn, drawn  # Q from the scenario
     assert "fig3_weighting_functions.png" not in drawn, drawn  # no phi grids, no basis for phi_hat
+
+
+@pytest.mark.parametrize("kind", ["gp"])
+def test_a_plugins_run_in_process_lands_where_its_lockstep_run_does(tmp_path, kind):
+    """The robot runtime drives a plugin unchanged: the same run in virtual time, every node in this process,
+    ends near the lockstep runner's (the GP's relays arrive in another order, so not bit for bit)."""
+    result, path, _, (scenario, truth) = in_process(tmp_path, f"algorithm.kind={kind}", "algorithm.params.explore_s=8")
+    assert result.outcome == "converged", result
+    lock = summary(run_lockstep(scenario, truth), truth)
+    assert result.cost == pytest.approx(lock["cost"], rel=0.02)  # measured: 1.4% apart, L2 10% (0.084, 0.076)
+    assert result.l2 <= 1.25 * lock["l2"] and abs(result.t - lock["end_time"]) < 2.0
+    run = read_run(path)
+    assert run.rejected == 0 and run.sequences.total_gaps == 0 and run.algorithm.name == kind
+    assert {v.name: v.status for v in run_checks(run) if v.status != "not applicable"} == {
+        name: "true" for name in run.algorithm.properties
+    }

@@ -25,7 +25,7 @@ from procs import Spawned, Watcher, alive, pids_of, router
 
 from protocol.config import load_scenario, scenario_from_dict
 from protocol.wire import Limits
-from world.analysis.checkers import run_checks
+from world.analysis.checkers import NOT_APPLICABLE, TRUE, run_checks
 from world.analysis.runlog import read_run
 from world.nodes.launcher import ROBOT_NICENESS
 from world.sim.lockstep import run_lockstep, summary
@@ -379,3 +379,49 @@ def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path)
     s, meta, _, messages = read(tmp_path / "term.mcap")  # indexed: the recorder finished the file
     assert s.statistics.message_count == len(messages) > 100
     assert "recorder" in meta
+
+
+# ----------------------------------------------------------------------------- a plugin as processes
+# The Gaussian-process baseline's small run: it converges, its log holds nothing rejected, its checkers hold
+# where they apply, and it lands where the lockstep runner's run of the same seed does.
+
+GP = [*REAL_RUN, "algorithm.kind=gp", "algorithm.params.explore_s=8"]
+
+
+@pytest.fixture(scope="module")
+def gp_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("gp-run")
+    spawned = Spawned()
+    args = ["-m", "world.cli", "run", "--logs", str(tmp), "--run-id", "gp"]
+    for override in GP:
+        args += ["-s", override]
+    try:
+        code = spawned.start(args, log=tmp / "launcher.log").wait(timeout=300)
+        pids = pids_of(tmp / "gp.d")
+    finally:
+        spawned.reap()
+    return code, pids, read_run(tmp / "gp.mcap"), (tmp / "launcher.log").read_text()
+
+
+def test_the_gp_runs_as_processes_converges_and_leaves_a_clean_log(gp_run):
+    code, pids, run, out = gp_run
+    assert code == 0 and "converged after" in out, out[-3000:]
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    assert run.rejected == 0 and run.sequences.total_gaps == 0 and run.damage.ok
+    assert run.channels["/robot/0/state"].schema == "rac.gp.State" and "/robot/0/flood" not in run.channels
+    verdicts = {v.name: v.status for v in run_checks(run)}
+    assert {n for n, s in verdicts.items() if s == TRUE} == set(run.algorithm.properties)
+    assert {n for n, s in verdicts.items() if s == NOT_APPLICABLE} == set(verdicts) - set(run.algorithm.properties)
+
+
+def test_fidelity_of_the_gp_with_the_lockstep_runner(gp_run):
+    """Same seed, no faults: the final true cost within 3% of the lockstep run's and L2 at most 30% above.
+    The relays reach a robot in another order and at other ticks than in lockstep, so its posterior takes
+    the samples in another order (the novelty test then keeps slightly different ones)."""
+    _, _, run, _ = gp_run
+    scenario = load_scenario(None, GP)
+    truth = compute_truth(scenario)
+    lock = summary(run_lockstep(scenario, truth), truth)
+    final = run.final_status.summary
+    assert final.cost == pytest.approx(lock["cost"], rel=0.03)
+    assert final.l2 <= 1.3 * lock["l2"]
