@@ -117,12 +117,30 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     if args.form == "scale":
         return cmd_study_scale(args)
+    if args.form == "algorithms":
+        return cmd_study_algorithms(args)
     from world.experiments.study import run_study
 
     out = output_folder(args.out, kind="study")
     result = run_study(out, seeds=args.seeds or list(range(12)), workers=args.workers, scheduler=args.scheduler)
     retried = f"; {result['retried']} run again after a worker died" if args.scheduler else ""
     print(f"{result['runs']} runs in {result['seconds'] / 60:.1f} min{retried}; wrote {out}/study.md and figures")
+    return ExitStatus.OK
+
+
+def cmd_study_algorithms(args: argparse.Namespace) -> int:
+    from protocol.errors import ConfigError, Described
+    from world.experiments.algorithms_study import run_study, stamp, write_page
+
+    chamber = Path(args.chamber).resolve() if args.chamber else None
+    if chamber is not None and not chamber.is_file():
+        raise ConfigError("--chamber", "the chamber's CSV of samples", Described(f"{chamber}: no such file"))
+    out = output_folder(args.out, kind="algorithms")
+    seeds = args.seeds or [0, 1, 2]
+    started = time.perf_counter()
+    cells, _ = run_study(seeds=seeds, workers=args.workers, chamber=chamber, overrides=args.overrides)
+    page = write_page(out, cells, stamp(sys.argv[1:]), seeds=seeds, chamber=chamber, overrides=args.overrides)
+    print(f"{sum(len(c.outcomes) for c in cells)} runs in {(time.perf_counter() - started) / 60:.1f} min; wrote {page}")
     return ExitStatus.OK
 
 
@@ -371,16 +389,22 @@ def add_experiment_parsers(sub) -> None:
     p = sub.add_parser(
         "study",
         help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
-        "or scale (how the algorithm's times grow with n)",
+        "scale (how the algorithm's times grow with n), or algorithms (the results page against the GP)",
     )
     p.add_argument(
-        "form", nargs="?", choices=("faults", "scale"), default="faults", help="which study (default faults)"
+        "form",
+        nargs="?",
+        choices=("faults", "scale", "algorithms"),
+        default="faults",
+        help="which study (default faults; algorithms: robust, l2, standard, clairvoyant and gp on four fields, "
+        "at 0, 20 and 40%% loss and with skew, as a results page)",
     )
     p.add_argument("--seeds", type=parse_seeds, default=None, help="default 0-11 (faults), 0,1 (scale)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     scheduler_arg(p)
     p.add_argument("--out", help="output folder (default logs/study-<time> or logs/scale-<time>)")
     p.add_argument("--robots", default="10,25,50,100", help="scale: team sizes n")
+    p.add_argument("--chamber", metavar="CSV", help="algorithms: the chamber's PAR map (par_empty_chamber_long.csv)")
     p.add_argument(
         "--variants",
         default="default,perimeter,zeta",
