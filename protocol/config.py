@@ -84,7 +84,7 @@ def _explain(tp: Any, value: Any) -> str:
                 return f"a value {_WORDS[name]} {bound}"
     if typing.get_origin(bare) in (typing.Union, types.UnionType) and isinstance(value, (int, float)):
         for member in typing.get_args(bare):  # a number refused by the numeric member's bounds
-            if _bounds(member)[0] is float and _bounds(member)[1]:
+            if _bounds(member)[0] in (float, int) and _bounds(member)[1]:
                 return (
                     _explain(member, value)
                     + " or "

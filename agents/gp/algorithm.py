@@ -1,13 +1,14 @@
-"""The decentralized Gaussian-process coverage baseline: each robot keeps a sparse GP posterior over phi from
-its own samples and those its Delaunay neighbours relay, and drives to the centroid of its Voronoi cell
-under the optimistic density mu + beta_t sigma (a UCB trade-off between the predicted centroid and where
-the posterior is unsure), with beta_t falling to 0 over ``explore_s`` seconds (docs/algorithms.md).
+"""The decentralized Gaussian-process coverage baseline (docs/algorithms.md): each robot keeps a sparse GP
+posterior over phi from its own samples and those its Delaunay neighbours relay. While it explores, it drives
+to the point of its Voronoi cell where mu + beta sigma is highest (a UCB trade-off: where the posterior is
+unsure, towards high phi between equally unsure points); once sigma is small everywhere in its cell, or its
+exploration time is up, it descends on the posterior mean to its cell's centroid, as Lloyd's algorithm does.
 
 A step: take in the samples that are new and informative (predictive variance above ``novelty`` of the
-prior's: the rest add little, and leaving them out bounds the traffic), update the posterior (one
-Cholesky factorisation of M x M), integrate the density over the cell on the integration grid (the mean
-at every point, the standard deviation on a coarser subgrid), command u = k (C - p) at most v_max, and
-send the common state fields, the posterior mean's weights and up to ``message_samples`` samples to relay.
+prior's: the rest add little, and leaving them out bounds the traffic), update the posterior (one M x M
+Cholesky factorisation), find the centroid under mu on the integration grid (and while exploring, sigma on
+a coarser subgrid), command u = k (target - p) at most v_max, and send the common state fields, the
+posterior mean's weights and up to ``message_samples`` samples to relay.
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+import msgspec
 import numpy as np
 
 from agents.algorithm import (
@@ -39,9 +41,7 @@ from protocol.scenario import Section, doc
 from protocol.wire import Record
 
 RHO_MIN = 1e-3  # the density's floor (phi > 0; a mean below it is an artefact of the prior)
-NOISE_FLOOR = (
-    0.05  # noise_std = auto: the sensor's noise, at least this: a nugget for what one length scale cannot resolve
-)
+NOISE_FLOOR = 0.05  # noise_std = auto: the sensor's noise, at least this (a nugget for what l cannot resolve)
 INDUCING_MOST = 30
 
 
@@ -57,10 +57,11 @@ class GPParams(Section):
     ) = 0.3
     prior_mean: doc(float, "prior mean of phi", ge=-10, le=10) = 0.5
     noise_std: doc(
-        float | Literal["auto"], f"sensor noise the posterior assumes; auto = sensor.noise_std, at least {NOISE_FLOOR}"
+        Annotated[float, msgspec.Meta(gt=0, le=10)] | Literal["auto"],
+        f"sensor noise the posterior assumes; auto = sensor.noise_std, at least {NOISE_FLOOR}",
     ) = "auto"
     inducing_per_side: doc(
-        int | Literal["auto"],
+        Annotated[int, msgspec.Meta(ge=2, le=INDUCING_MOST)] | Literal["auto"],
         f"inducing points per side, a regular grid over Q's box (2 to {INDUCING_MOST}); auto = spaced at most 3/4 "
         "of a length scale apart",
     ) = "auto"
@@ -116,7 +117,7 @@ class GPState:
     heard: Mapping[int, Heard] = field(default_factory=dict)
     neighbours: tuple[int, ...] = ()
     started: float | None = None  # its clock at its first step
-    phase: str = "tour"  # tour (mode explore) while beta_t > 0, then cover
+    phase: str = "tour"  # tour (mode explore) while it explores, then cover
 
 
 def _width(geometry: Geometry) -> float:
@@ -126,7 +127,7 @@ def _width(geometry: Geometry) -> float:
 
 class GaussianProcess(Algorithm):
     name = "gp"
-    summary = "decentralized sparse Gaussian-process coverage: UCB centroids, samples relayed to neighbours"
+    summary = "decentralized sparse Gaussian-process coverage: UCB exploration, then Lloyd descent on the mean"
     Params = GPParams
     state = GPStateMsg
     properties = GENERIC_PROPERTIES
@@ -138,8 +139,7 @@ class GaussianProcess(Algorithm):
         per_side = params.inducing_per_side
         if per_side == "auto":
             per_side = gp.inducing_per_side(length, width, most=INDUCING_MOST)
-        kernel = gp.grid_kernel(g.region.bounds, per_side=max(2, min(INDUCING_MOST, per_side)), length=length,
-                                variance=params.signal_std**2)  # fmt: skip
+        kernel = gp.grid_kernel(g.region.bounds, per_side=per_side, length=length, variance=params.signal_std**2)
         noise = max(s.sensor.noise_std, NOISE_FLOOR) if params.noise_std == "auto" else float(params.noise_std)
         grid = g.grid
         stride = max(1, round(length / 3 / grid.dx))
@@ -148,7 +148,7 @@ class GaussianProcess(Algorithm):
             geometry=g,
             kernel=kernel,
             mean=params.prior_mean,
-            noise=max(noise, 1e-4),
+            noise=noise,
             beta=params.beta,
             explore_s=params.explore_s,
             done_std=params.done_std,

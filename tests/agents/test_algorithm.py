@@ -78,6 +78,14 @@ def test_either_key_names_the_algorithm_and_they_may_not_disagree():
         ),
         (["algorithm.kind=gp", "algorithm.params.bta=1"], "algorithm.params.bta: expected one of the keys beta, "),
         (["algorithm.params.x=1"], "algorithm.params.x: expected no keys (this table takes none), got an unknown key"),
+        (
+            ["algorithm.kind=gp", "algorithm.params.inducing_per_side=31"],
+            "algorithm.params.inducing_per_side: expected a value at most 30 or one of 'auto', got 31",
+        ),
+        (
+            ["algorithm.kind=gp", "algorithm.params.noise_std=0"],
+            "algorithm.params.noise_std: expected a value above 0 or one of 'auto', got 0",
+        ),
         (["algorithm.params=3"], "algorithm.params: expected a table, got 3"),
     ],
 )

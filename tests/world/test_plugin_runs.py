@@ -141,3 +141,23 @@ def test_a_log_of_an_algorithm_not_installed_here_is_refused_in_one_line(gp_log,
         read_run(gp_log)
     done = rac_in_process("check", str(gp_log))
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_the_gp_learns_a_measured_field_that_is_not_in_this_repository(shared_data):
+    """The chamber's PAR map (../shared/data, skipped where it is absent): the GP ends near the k-means
+    optimum with an estimate better than the L-infinity-optimal reconstruction in the paper's basis."""
+    from protocol.config import load_scenario
+    from world.sim.lockstep import summary
+
+    csv = shared_data / "chamber_par_palmstudio" / "par_empty_chamber_long.csv"
+    s = small_scenario(
+        *GP_RUN,
+        "field.kind=samples",
+        f"field.path='{csv}'",
+        "field.columns=['x_cm','y_cm','par_umol_m2_s']",
+        "field.select=['condition=noFelt','dist_from_lamp_cm=21']",
+    )
+    truth = compute_truth(s)
+    result = summary(run_lockstep(s, truth), truth)
+    assert result["converged"] == 1.0 and result["cost_ratio"] < 1.05 and result["l2_over_optimal"] < 1.0, result
+    assert load_scenario(None).field.kind == "lamps"  # the project's own default does not read it

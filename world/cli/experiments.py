@@ -137,9 +137,9 @@ def cmd_study_algorithms(args: argparse.Namespace) -> int:
         raise ConfigError("--chamber", "the chamber's CSV of samples", Described(f"{chamber}: no such file"))
     out = output_folder(args.out, kind="algorithms")
     seeds = args.seeds or [0, 1, 2]
-    started = time.perf_counter()
+    started, info = time.perf_counter(), stamp(sys.argv[1:])  # the commit that runs, not the one at the end
     cells, _ = run_study(seeds=seeds, workers=args.workers, chamber=chamber, overrides=args.overrides)
-    page = write_page(out, cells, stamp(sys.argv[1:]), seeds=seeds, chamber=chamber, overrides=args.overrides)
+    page = write_page(out, cells, info, seeds=seeds, chamber=chamber, overrides=args.overrides)
     print(f"{sum(len(c.outcomes) for c in cells)} runs in {(time.perf_counter() - started) / 60:.1f} min; wrote {page}")
     return ExitStatus.OK
 
