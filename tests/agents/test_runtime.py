@@ -12,7 +12,12 @@ import numpy as np
 import pytest
 
 from agents import core
+from agents.algorithm import RobotSetup
+from agents.geometry import make_geometry
+from agents.gp import ALGORITHM as GP
+from agents.gp.records import GPStateMsg, RelayedSamples
 from agents.paper import ROBUST
+from agents.plugins import checked, params_of
 from agents.runtime import RobotAgent
 from protocol.config import load_scenario
 from protocol.faults import FaultModel
@@ -237,5 +242,44 @@ async def test_the_fault_layer_holds_late_copies_and_logs_its_decisions():
     await until(lambda: agent.counts["state:used"] == 1)
     assert time.monotonic() - sent >= 1.0 / 20 * 0.9  # 1 s of run time at speed-up 20
     await until(lambda: world.on(KEYS.faults(0)), timeout=5)
+    world.publish(KEYS.control("stop"), StopMsg(reason="test"))
+    await asyncio.wait_for(task, 5)
+
+
+def gp_agent_on(hub: MemoryHub) -> RobotAgent:
+    s = checked(load_scenario(None, [*OVERRIDES, "algorithm.kind=gp"]))
+    config = GP.configure(RobotSetup(0, s, make_geometry(s)), params_of(s))
+    return RobotAgent(GP, config, 0, MemoryTransport(hub), KEYS, limits=Limits.of(s))
+
+
+def gp_state(robot: int, seq: int, **changes) -> GPStateMsg:
+    fields = dict(
+        robot=robot, seq=seq, stamp=0.0, tick=seq, position=(0.8, 0.8), mode=1, phase="tour", used=(),
+        centroid=(0.8, 0.8), target=(0.8, 0.8), weights=np.zeros(3), held=1,
+        samples=RelayedSamples(x=(0.9,), y=(0.9,), phi=(0.7,), origin=(robot,), serial=(seq,)),
+    )  # fmt: skip
+    return GPStateMsg(**{**fields, **changes})
+
+
+async def test_the_runtime_drives_a_plugin_with_its_own_records_and_rejects_what_does_not_decode_as_them():
+    hub = MemoryHub()
+    agent = gp_agent_on(hub)
+    world, task = await started(hub, agent)
+    world.publish(KEYS.observation(0), observation(0, neighbours=(1,)))
+    await until(lambda: world.on(KEYS.robot(0, "cmd")))
+    sent = decode(GPStateMsg, world.on(KEYS.robot(0, "state"))[0].payload, agent.limits)
+    assert sent.phase == "tour" and sent.held == 1
+    subscribed = {expr for expr, _ in hub.subscriptions}
+    assert KEYS.robot(1, "state") in subscribed and KEYS.robot(1, "flood") not in subscribed  # no flood channel
+    world.publish(KEYS.robot(1, "state"), encode(state_of(1, 0)))  # the paper's record: not a GP state
+    world.publish(KEYS.robot(1, "state"), gp_state(1, 1, samples=RelayedSamples(x=(0.9,))))  # columns differ
+    world.publish(KEYS.robot(1, "state"), gp_state(1, 2))  # a good one
+    world.publish(KEYS.observation(0), observation(1, neighbours=(1,)))
+    await until(lambda: len(world.on(KEYS.robot(0, "event"))) >= 2 and len(world.on(KEYS.robot(0, "cmd"))) == 2)
+    reasons = [decode(RobotEvent, e.payload, agent.limits).reason for e in world.on(KEYS.robot(0, "event"))]
+    assert any("object contains unknown field `a_hat`" in r for r in reasons), reasons
+    assert any("state.samples: expected columns of one length" in r for r in reasons), reasons
+    assert agent.counts["state:used"] == 1 and sum(v for k, v in agent.counts.items() if k.startswith("rejected")) == 2
+    assert agent.state.heard[1].seq == 2 and agent.state.seen.has(1, 2)  # the good one's sample was taken
     world.publish(KEYS.control("stop"), StopMsg(reason="test"))
     await asyncio.wait_for(task, 5)
