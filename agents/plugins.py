@@ -148,8 +148,11 @@ def _check_record(cls: Any, where: str) -> None:
         raise ConfigError(where, "a protocol.wire.Record of its own", Described(repr(cls)))
     if not cls.SCHEMA:
         raise ConfigError(where, "a record with a SCHEMA name (e.g. 'mine.State')", Described(cls.__name__))
-    if cls.SCHEMA in RESERVED_SCHEMAS and cls is not _RESERVED_OWNER.get(cls.SCHEMA):
-        raise ConfigError(where, "a schema name of its own", cls.SCHEMA)
+    ours = cls.__module__.split(".")[0] in ("protocol", "agents")
+    if (cls.SCHEMA in RESERVED_SCHEMAS and cls is not _RESERVED_OWNER.get(cls.SCHEMA)) or (
+        cls.SCHEMA.startswith("rac.") and not ours
+    ):
+        raise ConfigError(where, "a schema name of its own (rac.* names are this package's)", cls.SCHEMA)
     try:
         json_schema(cls, cls.SCHEMA)
     except TypeError as exc:

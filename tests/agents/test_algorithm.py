@@ -146,6 +146,9 @@ class Borrowed(StateReport):
     SCHEMA: ClassVar[str] = "rac.Truth"
 
 
+Squatter = type("Squatter", (StateReport,), {"__module__": "someones_plugin", "SCHEMA": "rac.Mine"})
+
+
 def variant(**attributes):
     return type("Variant", (Fine,), attributes)()
 
@@ -158,7 +161,8 @@ def variant(**attributes):
         (variant(state=NoCentroid), "plugin fine: state: expected the fields of protocol.records.StateReport"),
         (variant(state=WrongType), "plugin fine: state: expected the fields of protocol.records.StateReport, typed"),
         (variant(state=Nullable), "plugin fine: state: expected a record whose JSON Schema Foxglove reads"),
-        (variant(state=Borrowed), "plugin fine: state: expected a schema name of its own, got 'rac.Truth'"),
+        (variant(state=Borrowed), "plugin fine: state: expected a schema name of its own (rac.* names are"),
+        (variant(state=Squatter), "plugin fine: state: expected a schema name of its own (rac.* names are"),
         (variant(state=StateReport), "plugin fine: state: expected a record with a SCHEMA name"),
         (variant(flood=ModeEvent), "plugin fine: flood: expected a protocol.wire.Record of its own"),
         (variant(flood=CommandMsg), "plugin fine: flood: expected a protocol.wire.Record of its own"),
