@@ -317,3 +317,20 @@ def test_a_section_with_doc_types_is_what_a_plugin_declares_its_parameters_with(
         rate: doc(float, "a rate", ge=0) = 0.5
 
     assert P().rate == 0.5 and plugins.check_algorithm(variant(Params=P), "fine").Params is P
+
+
+@pytest.mark.parametrize("command", ["config", "lockstep", "compare", "run", "bench"])
+def test_at_the_command_line_a_bad_kind_or_parameter_is_one_line_on_stderr_and_status_2(command):
+    from conftest import rac_in_process
+
+    args = ["core"] if command == "bench" else []
+    for bad in (["-s", "algorithm.kind=nope"], ["-s", "algorithm.kind=gp", "-s", "algorithm.params.beta=-1"]):
+        done = rac_in_process(command, *args, *bad)
+        assert done.returncode == 2 and done.stdout == "", (command, done.stdout)
+        (line,) = done.stderr.strip().splitlines()
+        assert line.startswith("rac: error: algorithm.")
+    done = rac_in_process("compare", "--algorithms", "robust,bogus")
+    assert done.returncode == 2 and done.stderr.strip().startswith("rac: error: --algorithms: expected one of robust")
+    done = rac_in_process("compare", "--algorithms", "gp:l2")
+    said = "rac: error: --algorithms: expected robust:<dead zone> with one of verbatim, safe, l2, leakage, off"
+    assert done.stderr.strip() == f"{said}, got 'gp:l2'"
