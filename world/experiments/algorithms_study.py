@@ -152,29 +152,38 @@ def winners(cells: list[Cell]) -> list[str]:
     """Per field and condition, which learner (clairvoyant aside: it is told phi) is best by each measure."""
     learners = [label for label in LABELS if label != "clairvoyant"]
     measures = (
-        ("lowest cost", "cost_ratio", min),
-        ("lowest L2", "l2_over_optimal", min),
-        ("fastest to converge", "converge_s", min),
-        ("least CPU per step", "step_cpu_ms", min),
-        ("fewest bytes per tick", "bytes_per_tick", min),
+        ("lowest cost", "cost_ratio"),
+        ("lowest L2", "l2_over_optimal"),
+        (f"fastest to converge within {GOOD_COST:g} of k-means", "converge_s"),
+        ("least CPU per step", "step_cpu_ms"),
+        ("fewest bytes per tick", "bytes_per_tick"),
     )
     lines = ["| field | condition | " + " | ".join(m[0] for m in measures) + " |", "|" + "---|" * (2 + len(measures))]
     tally: dict[tuple[str, str], int] = {}
     for cell in cells:
         figs = {label: figures_of(cell, label) for label in learners}
         row = []
-        for text, key, pick in measures:
+        for text, key in measures:
             have = {label: f[key] for label, f in figs.items() if f["runs"] and math.isfinite(f[key])}
-            best = pick(have, key=have.get) if have else None
+            if key == "converge_s":  # only where every run converged, and to a good configuration
+                have = {k: v for k, v in have.items() if _converged_well(figs[k])}
+            best = min(have, key=have.get) if have else None
             row.append("-" if best is None else best)
             if best is not None:
                 tally[(text, best)] = tally.get((text, best), 0) + 1
         lines.append(f"| {cell.field} | {cell.condition} | " + " | ".join(row) + " |")
     lines.append("")
-    for text, _, _ in measures:
+    for text, _ in measures:
         counts = sorted(((n, label) for (t, label), n in tally.items() if t == text), reverse=True)
         lines.append(f"- {text}: " + ", ".join(f"{label} in {n} of {len(cells)}" for n, label in counts) + ".")
     return lines
+
+
+GOOD_COST = 1.05  # a configuration within 5% of the weighted k-means optimum
+
+
+def _converged_well(f: dict[str, float]) -> bool:
+    return f["converged"] == f["runs"] > 0 and f["cost_ratio"] <= GOOD_COST
 
 
 def bar_figure(path: Path, cells: list[Cell], key: str, ylabel: str, *, log: bool = False) -> Path:
@@ -184,21 +193,25 @@ def bar_figure(path: Path, cells: list[Cell], key: str, ylabel: str, *, log: boo
     fig = Figure(figsize=(3.6 * len(names), 3.4), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(names)))
     width = 0.8 / len(labels)
+    top = 1.3 if key == "cost_ratio" else None  # the standard baseline's 1.6 would flatten the others
     for ax, name in zip(axes, names):
         row = [c for c in cells if c.field == name]
         for k, label in enumerate(labels):
-            values = [figures_of(c, label)[key] for c in row]
-            ax.bar(np.arange(len(row)) + (k - (len(labels) - 1) / 2) * width, values, width, label=label)
+            values = np.array([figures_of(c, label)[key] for c in row])
+            x = np.arange(len(row)) + (k - (len(labels) - 1) / 2) * width
+            ax.bar(x, values if top is None else np.minimum(values, top), width, label=label, color=f"C{k}")
+            for xi, v in zip(x, values):
+                if top is not None and v > top:  # a clipped bar says its value
+                    ax.text(xi, top * 0.995, f"{v:.2f}", rotation=90, ha="center", va="top", fontsize=6, color="white")
         ax.set_xticks(range(len(row)), [c.condition for c in row], fontsize=8)
         ax.set_title(name, fontsize=10)
         if log:
             ax.set_yscale("log")
+        else:
+            ax.set_ylim(0.95, top)
         ax.axhline(1.0, color="black", lw=0.6, ls=":")
     axes[0].set_ylabel(ylabel)
-    axes[-1].legend(fontsize=7)
-    if key == "cost_ratio":
-        for ax in axes:
-            ax.set_ylim(bottom=0.95)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=len(labels), fontsize=8)
     fig.savefig(path, dpi=110)
     return path
 
