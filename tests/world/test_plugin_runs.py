@@ -151,7 +151,8 @@ def test_the_gp_learns_a_measured_field_that_is_not_in_this_repository(shared_da
 
     csv = shared_data / "chamber_par_palmstudio" / "par_empty_chamber_long.csv"
     s = small_scenario(
-        *GP_RUN,
+        "algorithm.kind=gp",
+        "run.duration=40",
         "field.kind=samples",
         f"field.path='{csv}'",
         "field.columns=['x_cm','y_cm','par_umol_m2_s']",
@@ -159,5 +160,5 @@ def test_the_gp_learns_a_measured_field_that_is_not_in_this_repository(shared_da
     )
     truth = compute_truth(s)
     result = summary(run_lockstep(s, truth), truth)
-    assert result["converged"] == 1.0 and result["cost_ratio"] < 1.05 and result["l2_over_optimal"] < 1.0, result
+    assert result["converged"] == 1.0 and result["cost_ratio"] < 1.02 and result["l2_over_optimal"] < 0.6, result
     assert load_scenario(None).field.kind == "lamps"  # the project's own default does not read it

@@ -386,6 +386,10 @@ def add_experiment_parsers(sub) -> None:
     p.add_argument("--out", help="output folder (default logs/sweep-<time>)")
     p.set_defaults(func=cmd_sweep)
 
+    add_study_parser(sub)
+
+
+def add_study_parser(sub) -> None:
     p = sub.add_parser(
         "study",
         help="the documented studies: faults (loss, bursts, skew, drift, partition, crash), "
