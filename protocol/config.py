@@ -2,7 +2,7 @@
 
 msgspec converts the TOML tables to the scenario's structs, refusing unknown keys and wrong types; when
 it refuses, the error is said again in the scenario's own words: the key, what its type and bounds
-expect, and the value given. Checks that involve more than one key follow.
+expect, and the value given. Checks that involve more than one key are in ``protocol.scenario_checks``.
 
 >>> s = load_scenario(None, overrides=["robots.count=4"])
 >>> s.robots.count
@@ -23,7 +23,8 @@ import msgspec
 
 from protocol.errors import ConfigError, Described, WireError, one_line
 from protocol.files import open_regular
-from protocol.scenario import DRIFT_PPM_MAX, SIGMA_WIDTHS, Scenario, Section, Vec2
+from protocol.scenario import Scenario, Section
+from protocol.scenario_checks import validate_relations
 
 # ----------------------------------------------------------------------------- loading
 
@@ -65,7 +66,7 @@ def _type_name(tp: Any) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_type_name(args[0]).removeprefix('a ').removeprefix('an ')}s"
         return f"a list of {len(args)} " + "/".join(_type_name(a).split(" ", 1)[-1] for a in args)
-    if isinstance(tp, type) and issubclass(tp, Section):
+    if (isinstance(tp, type) and issubclass(tp, Section)) or origin is dict:
         return "a table"
     return str(tp)
 
@@ -85,7 +86,7 @@ def _explain(tp: Any, value: Any) -> str:
                 return f"a value {_WORDS[name]} {bound}"
     if typing.get_origin(bare) in (typing.Union, types.UnionType) and isinstance(value, (int, float)):
         for member in typing.get_args(bare):  # a number refused by the numeric member's bounds
-            if _bounds(member)[0] is float and _bounds(member)[1]:
+            if _bounds(member)[0] in (float, int) and _bounds(member)[1]:
                 return (
                     _explain(member, value)
                     + " or "
@@ -94,9 +95,9 @@ def _explain(tp: Any, value: Any) -> str:
     return _type_name(tp)
 
 
-def _leaf(path: list[str | int], table: Any) -> tuple[Any, Any, bool]:
-    """(the annotated type at ``path`` below Scenario, the value given there, whether it exists)."""
-    tp: Any = Scenario
+def _leaf(path: list[str | int], table: Any, root: type = Scenario) -> tuple[Any, Any, bool]:
+    """(the annotated type at ``path`` below ``root``, the value given there, whether it exists)."""
+    tp: Any = root
     value = table
     for part in path:
         bare, _, _ = _bounds(tp)
@@ -125,7 +126,10 @@ def _key(path: list[str | int]) -> str:
     return out
 
 
-def _config_error(exc: msgspec.ValidationError, table: dict[str, Any]) -> ConfigError:
+def _config_error(
+    exc: msgspec.ValidationError, table: dict[str, Any], root: type = Scenario, prefix: str = ""
+) -> ConfigError:
+    """msgspec's refusal of ``table`` as ``root``, said in the scenario's words; keys are named below ``prefix``."""
     message = str(exc)
     m = _PATH.search(message)
     path: list[str | int] = []
@@ -134,16 +138,16 @@ def _config_error(exc: msgspec.ValidationError, table: dict[str, Any]) -> Config
             path.append(part[0] if part[0] else int(part[1]))
         message = message[: m.start()]
     unknown = _UNKNOWN.match(message)
-    tp, value, _ = _leaf(path, table)
+    tp, value, _ = _leaf(path, table, root)
+    named = (lambda p: _key([prefix, *p])) if prefix else _key
     if unknown:
         bare, _, _ = _bounds(tp)
         keys = sorted(bare.__struct_fields__) if isinstance(bare, type) and issubclass(bare, Section) else []
-        return ConfigError(
-            _key([*path, unknown.group(1)]), "one of the keys " + ", ".join(keys), Described("an unknown key")
-        )
+        expected = "one of the keys " + ", ".join(keys) if keys else "no keys (this table takes none)"
+        return ConfigError(named([*path, unknown.group(1)]), expected, Described("an unknown key"))
     if m is None:  # not about one key: say what msgspec said
-        return ConfigError("scenario", "a valid scenario", Described(message))
-    return ConfigError(_key(path), _explain(tp, value), value)
+        return ConfigError(prefix or "scenario", f"a valid {'table' if prefix else 'scenario'}", Described(message))
+    return ConfigError(named(path), _explain(tp, value), value)
 
 
 def _check_finite(obj: Any, key: str) -> None:
@@ -158,166 +162,7 @@ def _check_finite(obj: Any, key: str) -> None:
             _check_finite(v, f"{key}[{i}]")
 
 
-def _polygon_is_convex_ccw(vertices: tuple[Vec2, ...]) -> bool:
-    n = len(vertices)
-    area2 = 0.0
-    for i in range(n):
-        (x0, y0), (x1, y1), (x2, y2) = vertices[i], vertices[(i + 1) % n], vertices[(i + 2) % n]
-        cross = (x1 - x0) * (y2 - y1) - (y1 - y0) * (x2 - x1)
-        if cross <= 0:
-            return False
-        area2 += x0 * y1 - x1 * y0
-    return area2 > 0
-
-
 SCENARIO_BYTES_MAX = 1 << 20  # a scenario file, and a served scenario on the wire
-COORDINATE_MAX = 1e6  # |x|, |y| of Q's vertices: squares of larger ones overflow in the geometry and the fields
-ASPECT_MAX = 1e4  # Q's bounding box: its long side at most this many times its short side
-FILL_MIN = 1e-4  # Q's area at least this share of its bounding box's (a sliver has no cells)
-AUTO_PER_SIDE_MAX = 40  # basis.per_side = auto picks at most this
-
-
-def resolve_estimates(s: Scenario) -> list[tuple[str, float, str]]:
-    """What resolving ``s`` takes at its largest, in bytes, and the key that sets it: the L-infinity LP's
-    dense basis matrix over its sample points (three copies as it is built), the field evaluated with every
-    lamp or bump at once on the largest grid, and Q's point-in-polygon test on it."""
-    xs, ys = zip(*s.region.vertices)
-    width, height = max(xs) - min(xs), max(ys) - min(ys)
-    aspect = max(width, height) / max(min(width, height), 1e-300)
-    per_side = AUTO_PER_SIDE_MAX if s.basis.per_side == "auto" else s.basis.per_side
-    m = per_side**2
-    t, res = s.truth, s.integration.resolution
-    edge_points = 4 * min(aspect, ASPECT_MAX) * max(t.lp_resolution, t.verify_resolution)
-    lp_points = (t.lp_resolution + 1) ** 2 + edge_points
-    largest = max((t.verify_resolution + 1) ** 2, res**2) + edge_points
-    sources = {"lamps": len(s.field.lamps), "mixture": len(s.field.components)}.get(s.field.kind, 1)
-    source_key = {"lamps": "field.lamps", "mixture": "field.components"}.get(s.field.kind, "truth.verify_resolution")
-    return [
-        ("the LP's basis matrix", 3 * 8 * lp_points * (m + 1), "truth.lp_resolution"),
-        ("the field on the verification grid", 24 * largest * sources, source_key),
-        ("Q's test on the verification grid", 16 * largest * len(s.region.vertices), "region.vertices"),
-    ]
-
-
-def check_budgets(s: Scenario) -> None:
-    """ConfigError, naming the key to change and the figure, if resolving ``s`` would take more memory than
-    ``truth.memory_budget_mb``."""
-    budget = s.truth.memory_budget_mb * 2**20
-    for what, size, key in resolve_estimates(s):
-        if size > budget:
-            raise ConfigError(
-                key,
-                f"a scenario whose resolve fits truth.memory_budget_mb = {s.truth.memory_budget_mb:g} MB",
-                Described(f"{what} alone needs about {size / 2**20:,.0f} MB (change {key}, or raise the budget)"),
-            )
-
-
-def _inside_convex(vertices: tuple[Vec2, ...], p: Vec2) -> bool:
-    """``p`` in the counter-clockwise convex polygon (its boundary included, to a millionth of its width)."""
-    xs, ys = zip(*vertices)
-    slack = 1e-6 * max(max(xs) - min(xs), max(ys) - min(ys))
-    for (x0, y0), (x1, y1) in zip(vertices, (*vertices[1:], vertices[0])):
-        length = math.hypot(x1 - x0, y1 - y0)
-        if length and ((x1 - x0) * (p[1] - y0) - (y1 - y0) * (p[0] - x0)) / length < -slack:
-            return False
-    return True
-
-
-def _check_region(vertices: tuple[Vec2, ...]) -> None:
-    xs, ys = zip(*vertices)
-    width, height = max(xs) - min(xs), max(ys) - min(ys)
-    if min(width, height) * ASPECT_MAX < max(width, height) or min(width, height) <= 0:
-        raise ConfigError(
-            "region.vertices", f"a region whose box is at most {ASPECT_MAX:g} times longer than wide",
-            Described(f"a box of {width:g} x {height:g}"),
-        )  # fmt: skip
-    area = 0.5 * sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(vertices, (*vertices[1:], vertices[0])))
-    if area < FILL_MIN * width * height:
-        raise ConfigError(
-            "region.vertices", f"a region filling at least {FILL_MIN:g} of its bounding box",
-            Described(f"an area of {area:g} in a box of {width * height:g}"),
-        )  # fmt: skip
-
-
-def validate_relations(s: Scenario) -> None:
-    """Checks that involve more than one key."""
-    for i, vertex in enumerate(s.region.vertices):
-        if any(abs(c) > COORDINATE_MAX for c in vertex):
-            raise ConfigError(f"region.vertices[{i}]", f"coordinates within +-{COORDINATE_MAX:g}", list(vertex))
-    if len(s.region.vertices) < 3 or not _polygon_is_convex_ccw(s.region.vertices):
-        raise ConfigError(
-            "region.vertices",
-            "a convex polygon of 3 or more vertices, counter-clockwise",
-            [list(v) for v in s.region.vertices],
-        )
-    _check_region(s.region.vertices)
-    if s.estimator.a_min >= s.estimator.a_max:
-        raise ConfigError("estimator.a_max", f"a value above estimator.a_min = {s.estimator.a_min}", s.estimator.a_max)
-    if isinstance(s.basis.per_side, int) and not 1 <= s.basis.per_side <= 60:
-        raise ConfigError("basis.per_side", "'auto' or an integer from 1 to 60", s.basis.per_side)
-    if isinstance(s.basis.sigma, float):
-        if s.basis.sigma <= 0:
-            raise ConfigError("basis.sigma", "'auto' or a positive number", s.basis.sigma)
-        xs, ys = zip(*s.region.vertices)
-        width = max(max(xs) - min(xs), max(ys) - min(ys))
-        low, high = (k * width for k in SIGMA_WIDTHS)
-        if not low <= s.basis.sigma <= high:
-            raise ConfigError(
-                "basis.sigma",
-                f"'auto' or a number from {low:g} to {high:g} "
-                f"({SIGMA_WIDTHS[0]:g} to {SIGMA_WIDTHS[1]:g} times Q's width)",
-                s.basis.sigma,
-            )
-    if isinstance(s.estimator.phi_eps_max, float) and s.estimator.phi_eps_max < 0:
-        raise ConfigError("estimator.phi_eps_max", "'auto' or a number at least 0", s.estimator.phi_eps_max)
-    if s.robots.initial == "positions" and len(s.robots.positions) != s.robots.count:
-        raise ConfigError("robots.positions", f"{s.robots.count} positions (robots.count)", len(s.robots.positions))
-    for i, p in enumerate(s.robots.positions if s.robots.initial == "positions" else ()):
-        if not _inside_convex(s.region.vertices, p):
-            raise ConfigError(f"robots.positions[{i}]", "a point inside region.vertices", list(p))
-    if s.field.kind in ("raster", "samples") and not s.field.path:
-        raise ConfigError("field.path", f"a file path when field.kind = {s.field.kind!r}", s.field.path)
-    if s.field.kind == "lamps" and not s.field.lamps:
-        raise ConfigError("field.lamps", "at least one lamp", [])
-    if s.field.kind == "mixture" and not s.field.components:
-        raise ConfigError("field.components", "at least one component", [])
-    if s.field.extent and (
-        len(s.field.extent) != 4
-        or s.field.extent[0] >= s.field.extent[1]
-        or s.field.extent[2] >= s.field.extent[3]
-        or max(abs(e) for e in s.field.extent) > 1e12
-    ):
-        raise ConfigError(
-            "field.extent", "empty or (xmin, xmax, ymin, ymax) with min < max, within +-1e12", s.field.extent
-        )
-    for i, item in enumerate(s.field.select):
-        if "=" not in item or not item.split("=", 1)[0]:
-            raise ConfigError(f"field.select[{i}]", "'column=value'", item)
-    n = s.robots.count
-    for name, values in (("clocks.offsets", s.clocks.offsets), ("clocks.drifts_ppm", s.clocks.drifts_ppm)):
-        if values and len(values) != n:
-            raise ConfigError(name, f"empty or {n} values (robots.count)", len(values))
-    for i, drift in enumerate(s.clocks.drifts_ppm):
-        if abs(drift) > DRIFT_PPM_MAX:
-            raise ConfigError(f"clocks.drifts_ppm[{i}]", f"a drift within +-{DRIFT_PPM_MAX:g} ppm", drift)
-    for key, items in (
-        ("clocks.steps", s.clocks.steps),
-        ("faults.partitions", s.faults.partitions),
-        ("faults.processes", s.faults.processes),
-    ):
-        for i, item in enumerate(items):
-            if getattr(item, "robot", 0) >= n:
-                raise ConfigError(f"{key}[{i}].robot", f"a robot id below robots.count = {n}", item.robot)
-    for i, part in enumerate(s.faults.partitions):
-        if part.end <= part.start:
-            raise ConfigError(f"faults.partitions[{i}].end", f"a time after its start ({part.start})", part.end)
-    if s.faults.loss != "none" and s.faults.loss_rate >= 1.0 and s.faults.loss == "gilbert":
-        raise ConfigError("faults.loss_rate", "below 1 for the gilbert model", s.faults.loss_rate)
-    if s.control.tdma_period < s.run.dt:  # a robot would broadcast more often than it steps (1e-12 s hung a run)
-        raise ConfigError("control.tdma_period", f"a period at least run.dt = {s.run.dt}", s.control.tdma_period)
-    if s.run.dt > s.run.duration:
-        raise ConfigError("run.dt", f"a tick no longer than run.duration = {s.run.duration}", s.run.dt)
-    check_budgets(s)
 
 
 def _set_path(table: dict[str, Any], dotted: str, value: Any) -> None:
@@ -349,10 +194,40 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+def _one_algorithm(table: dict[str, Any]) -> dict[str, Any]:
+    """``table`` with run.algorithm set from algorithm.kind when the latter is given (they may not disagree)."""
+    algorithm, run = table.get("algorithm"), table.get("run")
+    kind = algorithm.get("kind") if isinstance(algorithm, dict) else None
+    if not isinstance(kind, str) or not kind:
+        return table
+    if not isinstance(run, dict | None):
+        return table  # msgspec refuses it, naming the key
+    given = (run or {}).get("algorithm")
+    if given is not None and given != kind:
+        raise ConfigError(
+            "algorithm.kind", f"the algorithm run.algorithm names ({given!r}), or run.algorithm left out", kind
+        )
+    return {**table, "run": {**(run or {}), "algorithm": kind}}
+
+
+def section_from_dict(table: Any, cls: type, *, key: str) -> Any:
+    """A table of its own type ``cls`` (a Section), validated like the scenario's, its keys named below ``key``:
+    an algorithm's parameters (``agents.plugins``)."""
+    if not isinstance(table, dict):
+        raise ConfigError(key, "a table", table)
+    try:
+        section = msgspec.convert(table, cls)
+    except msgspec.ValidationError as exc:
+        raise _config_error(exc, table, cls, key) from None
+    _check_finite(section, key)
+    return section
+
+
 def scenario_from_dict(table: dict[str, Any]) -> Scenario:
     """A validated scenario from nested tables (TOML's types); ConfigError names what is wrong."""
     if not isinstance(table, dict):
         raise ConfigError("scenario", "a table", table)
+    table = _one_algorithm(table)
     try:
         scenario = msgspec.convert(table, Scenario)
     except msgspec.ValidationError as exc:
@@ -405,6 +280,20 @@ def load_scenario(path: str | Path | None, overrides: typing.Sequence[str] = ())
     for text in overrides:
         key, value = parse_override(text)
         _set_path(table, key, value)
+    return scenario_from_dict(table)
+
+
+def with_algorithm(scenario: Scenario, kind: str, params: dict[str, Any] | None = None) -> Scenario:
+    """The scenario run by another algorithm: ``kind`` in run.algorithm (and in algorithm.kind, if that was
+    given), with ``params``, else the scenario's own if it already ran ``kind``, else the algorithm's defaults."""
+    table = scenario_to_dict(scenario)
+    own = scenario.run.algorithm == kind
+    table["run"]["algorithm"] = kind
+    section = {"kind": kind if scenario.algorithm.kind else ""}
+    chosen = params if params is not None else (dict(scenario.algorithm.params) if own else {})
+    if chosen:
+        section["params"] = chosen
+    table["algorithm"] = section
     return scenario_from_dict(table)
 
 
@@ -475,22 +364,33 @@ def describe(cls: type) -> dict[str, str]:
     return {name: _bounds(tp)[2] for name, tp in _hints(cls).items() if name in cls.__struct_fields__}
 
 
-def scenario_to_toml(scenario: Scenario, *, with_docs: bool = True) -> str:
-    """The resolved scenario as TOML, each key with its one-line description."""
+def scenario_to_toml(scenario: Scenario, *, with_docs: bool = True, param_docs: dict[str, str] | None = None) -> str:
+    """The resolved scenario as TOML, each key with its one-line description (``param_docs``: those of the
+    algorithm's own parameters, which the scenario's types do not know)."""
     lines: list[str] = []
 
     def emit(obj: Section, prefix: str) -> None:
         docs = describe(type(obj))
-        scalars, tables = [], []
+        scalars, tables, free = [], [], []
         for name in obj.__struct_fields__:
             value = getattr(obj, name)
-            (tables if isinstance(value, Section) else scalars).append((name, value))
+            (tables if isinstance(value, Section) else free if isinstance(value, dict) else scalars).append(
+                (name, value)
+            )
         if prefix:
             lines.append(f"\n[{prefix}]")
         for name, value in scalars:
             if with_docs:
                 lines.append(f"# {docs[name]}")
             lines.append(f"{name} = {_toml_value(scenario_to_dict(value))}")
+        for name, value in free:  # a table of free keys: the algorithm's parameters
+            if with_docs:
+                lines.append(f"# {docs[name]}")
+            lines.append(f"[{prefix}.{name}]" if prefix else f"[{name}]")
+            for key, item in value.items():
+                if with_docs and param_docs and key in param_docs:
+                    lines.append(f"# {param_docs[key]}")
+                lines.append(f"{key} = {_toml_value(item)}")
         for name, value in tables:
             emit(value, f"{prefix}.{name}" if prefix else name)
 

@@ -142,6 +142,10 @@ class LogFile:
     footer: bool = False
 
 
+def _a(word: str) -> str:
+    return f"{'an' if word[:1] in 'aeiou' else 'a'} {word}"
+
+
 class _Malformed(ValueError):
     """A record's content does not parse."""
 
@@ -352,13 +356,13 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
         stop = pos + 9 + length
         if stop > size or length > MAX_RECORD:
             damage.error = (
-                f"the file ends inside a {name} record at byte {pos}: "
+                f"the file ends inside {_a(name)} record at byte {pos}: "
                 f"{max(0, size - pos - 9)} of its {length} bytes present"
             )
             return
         content = memoryview(handle.read(length))
         if len(content) < length:
-            damage.error = f"the file ends inside a {name} record at byte {pos}"
+            damage.error = f"the file ends inside {_a(name)} record at byte {pos}"
             return
         if op == _FOOTER:
             _footer(content, head, summary_crc, state)

@@ -24,12 +24,13 @@ pytestmark = pytest.mark.processes
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-PAGES = [README, *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "scenarios.md")]
+TUTORIAL = ROOT / "docs" / "tutorial-plugin.md"  # its commands need its package installed: tests/test_tutorial.py
+PAGES = [README, *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "scenarios.md" and p != TUTORIAL)]
 DEPLOYMENT = ROOT / "docs" / "deployment.md"
 PROMPT = re.compile(r"^(?:[\w-]+)?\$ ")  # "$ rac ..." and "host-a$ rac ..."
 ENV_PREFIX = re.compile(r"^(?:[A-Z_][A-Z0-9_]*=\S+ )+")  # "RAC_ZENOH_CLIENT_EXTRA=client.json rac ..."
 QUICK = ["-s", "run.duration=10", "-s", "network.speedup=4"]  # each command runs clean; nothing here is timed
-COMMANDS = ("rac ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
+COMMANDS = ("rac ", "python3 ", "python3.11 ", "pip ", "ssh ")  # what a command line of the README starts with
 
 
 def readme_commands(pages: list[Path] | None = None) -> list[str]:
@@ -41,12 +42,13 @@ def readme_commands(pages: list[Path] | None = None) -> list[str]:
 
 
 def page_commands(page: Path) -> list[str]:
-    out, block, pending = [], False, ""
+    out, pending = [], ""
+    fence = ""  # inside a code block: its opening line
     for line in page.read_text().splitlines():
         if line.startswith("```"):
-            block = not block
+            fence = "" if fence else line.strip()
             continue
-        if not block:
+        if not fence or fence == "```text":  # a text block is what a command printed
             continue
         line = pending + PROMPT.sub("", line.strip())
         pending = ""
@@ -62,7 +64,7 @@ def page_commands(page: Path) -> list[str]:
 def covered(command: str) -> str:
     """How this file runs a README command (the key of RUNNERS), or '' if it does not."""
     words = shlex.split(command)
-    if command.startswith(("python3.11 -m venv", "pip install")):
+    if command.startswith(("python3 -m venv", "python3.11 -m venv", "pip install")):
         return "setup"  # the quick start's and the test command's installs: .ci/run runs them on a fresh clone
     if words[:1] == ["ssh"]:
         return "hosts"
@@ -347,6 +349,7 @@ def test_the_readme_is_a_newcomers_page():
         "## What a run writes, and the log commands",
         "## Commands",
         "## The paper's comparison",
+        "## Your own algorithm",
         "## Documentation",
         "## Licence and citation",
     ]

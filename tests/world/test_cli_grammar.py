@@ -201,12 +201,16 @@ def test_exit_1_a_property_false_and_4_a_property_undecided(tmp_path, lockstep_l
     )
     done = rac_in_process("check", str(late), "--only", "flood-latency")
     assert done.returncode == 1 and "false" in done.stdout, done.stdout
-    standard = tmp_path / "standard.mcap"
+    early = tmp_path / "early.mcap"  # ended before any tour was planned
+    assert rac_in_process("lockstep", *_small("run.duration=1"), "--log", str(early)).returncode in (0, 3)
+    done = rac_in_process("check", str(early), "--only", "tours-cover-centres")
+    assert done.returncode == 4 and "unknown" in done.stdout, done.stdout
+    standard = tmp_path / "standard.mcap"  # a property its algorithm does not claim decides nothing
     assert rac_in_process(
         "lockstep", *_small("run.algorithm=standard", "run.duration=5"), "--log", str(standard)
     ).returncode in (0, 3)
     done = rac_in_process("check", str(standard), "--only", "tours-cover-centres")
-    assert done.returncode == 4 and "unknown" in done.stdout, done.stdout
+    assert done.returncode == 0 and "not applicable" in done.stdout, done.stdout
 
 
 @pytest.mark.processes

@@ -1,6 +1,7 @@
-"""Jepsen-style checkers: a verdict (true, false or unknown) for each property of a run, with
-counterexamples and statistics, from a ``RunLog`` of either runtime. Liveness is judged in the fault-free
-tail: a run that ends before its faults stop, or too soon after, gets "unknown" rather than a guess.
+"""Jepsen-style checkers: a verdict (true, false, unknown; not applicable where the run's algorithm does not
+claim it) for each property of a run, with counterexamples and statistics, from a ``RunLog`` of either
+runtime. Liveness is judged in the fault-free tail: a run that ends before its faults stop, or too soon
+after, gets "unknown" rather than a guess.
 Times are true seconds: an event's is its observation's tick times dt; a broadcast's is its stamp mapped
 back through the scenario's clock model for its sender (reading noise aside).
 """
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agents.algorithm import PROPERTIES
 from agents.geometry import make_geometry
 from protocol.faults import network_fault_end
 from protocol.flooding import Mode
@@ -22,7 +24,7 @@ from protocol.records import ModeEvent, TourEvent
 from world.analysis.runlog import RunLog
 from world.sim.bound import largest_param_error
 
-TRUE, FALSE, UNKNOWN = "true", "false", "unknown"
+TRUE, FALSE, UNKNOWN, NOT_APPLICABLE = "true", "false", "unknown", "not applicable"
 MIN_TAIL_S = 5.0  # a fault-free tail shorter than this cannot show liveness
 COST_RTOL = 1e-3  # relative increase of the true cost between samples tolerated (discretisation)
 LYAPUNOV_RTOL = 1e-5  # measured: at most 2.4e-6 per tick from Euler steps (tests/world/sim/test_lockstep.py)
@@ -93,8 +95,10 @@ def tour_centres(run: RunLog) -> set[int]:
     return {int(i) for i in np.flatnonzero(g.region.contains(g.basis.centres, tol=1e-9))}
 
 
-def _robust(run: RunLog) -> bool:
-    return run.scenario.run.algorithm == "robust"
+def _covers_from_start(run: RunLog) -> bool:
+    """Every robot's first state is in cover (an algorithm that does not explore first)."""
+    phases = [run.initial_phase(i) for i in range(run.n)]
+    return bool(phases) and all(p == "cover" for p in phases)
 
 
 # ----------------------------------------------------------------------------- the checks
@@ -103,37 +107,21 @@ def _robust(run: RunLog) -> bool:
 def check_reach_cover(run: RunLog) -> Verdict:
     prop = "every robot reaches cover"
     robots = _alive_at_end(run)
-    if not _robust(run):  # the baselines cover from the start
-        return Verdict("reach-cover", prop, TRUE, "baseline algorithm: every robot covers from t = 0")
+    if _covers_from_start(run):  # the baselines cover from the start
+        return Verdict("reach-cover", prop, TRUE, "every robot covers from t = 0 (its first state)")
     last = {e.event.robot: e.t for e in run.event_records if isinstance(e.event, ModeEvent) and e.event.mode == "cover"}
     modes = run.truth_series.modes
     missing = [i for i in robots if i not in last and not (len(modes) and modes[-1][i] == Mode.COVER)]
     stats = {"robots": len(robots), "latest_cover_s": max(last.values(), default=math.nan)}
     if not missing:
-        return Verdict(
-            "reach-cover",
-            prop,
-            TRUE,
-            f"all {len(robots)} live robots reached cover by t = {stats['latest_cover_s']:.2f} s",
-            stats=stats,
-        )
+        said = f"all {len(robots)} live robots reached cover by t = {stats['latest_cover_s']:.2f} s"
+        return Verdict("reach-cover", prop, TRUE, said, stats=stats)
+    examples = [{"robot": i} for i in missing]
     if _tail(run) < MIN_TAIL_S:
-        return Verdict(
-            "reach-cover",
-            prop,
-            UNKNOWN,
-            f"{len(missing)} robots not in cover, but the fault-free tail is only {max(0.0, _tail(run)):.1f} s",
-            [{"robot": i} for i in missing],
-            stats,
-        )
-    return Verdict(
-        "reach-cover",
-        prop,
-        FALSE,
-        f"{len(missing)} robots never reached cover in a {_tail(run):.1f} s fault-free tail",
-        [{"robot": i} for i in missing],
-        stats,
-    )
+        said = f"{len(missing)} robots not in cover, but the fault-free tail is only {max(0.0, _tail(run)):.1f} s"
+        return Verdict("reach-cover", prop, UNKNOWN, said, examples, stats)
+    said = f"{len(missing)} robots never reached cover in a {_tail(run):.1f} s fault-free tail"
+    return Verdict("reach-cover", prop, FALSE, said, examples, stats)
 
 
 def check_stopped_at_tour(run: RunLog) -> Verdict:
@@ -165,8 +153,6 @@ def check_stopped_at_tour(run: RunLog) -> Verdict:
 
 def check_tours_cover_centres(run: RunLog) -> Verdict:
     prop = "every basis centre lies in some robot's tour"
-    if not _robust(run):
-        return Verdict("tours-cover-centres", prop, UNKNOWN, "the baselines do not explore")
     toured: defaultdict[int, int] = defaultdict(int)
     for e in run.event_records:
         if isinstance(e.event, TourEvent):
@@ -182,14 +168,8 @@ def check_tours_cover_centres(run: RunLog) -> Verdict:
     if not toured:
         return Verdict("tours-cover-centres", prop, UNKNOWN, "no tour was planned", stats=stats)
     if missing:
-        return Verdict(
-            "tours-cover-centres",
-            prop,
-            FALSE,
-            f"{len(missing)} of {len(centres)} centres in no tour",
-            [{"centre": c} for c in missing],
-            stats,
-        )
+        said, examples = f"{len(missing)} of {len(centres)} centres in no tour", [{"centre": c} for c in missing]
+        return Verdict("tours-cover-centres", prop, FALSE, said, examples, stats)
     return Verdict("tours-cover-centres", prop, TRUE, f"all {len(centres)} centres toured", stats=stats)
 
 
@@ -282,8 +262,6 @@ def flood_latencies(run: RunLog) -> tuple[float | None, dict[int, float], int]:
 
 def check_flood_latency(run: RunLog) -> Verdict:
     prop = "every robot learns all-explore within n T of the last switch (flood latency against n T)"
-    if not _robust(run):
-        return Verdict("flood-latency", prop, UNKNOWN, "the baselines do not flood a mode change")
     last, lat, explored = flood_latencies(run)
     n_T = run.n * run.scenario.control.tdma_period
     limit = n_T + run.scenario.run.dt  # a robot notices at its next control step
@@ -330,13 +308,8 @@ def check_consensus(run: RunLog) -> Verdict:
         "mean_abs_a_minus_a_opt": float(finite.mean()) if finite.size else math.nan,
     }
     if spread <= tol:
-        return Verdict(
-            "consensus",
-            prop,
-            TRUE,
-            f"final spread {spread:.4f} <= {tol}; mean |a_i - a| {stats['mean_abs_a_minus_a_opt']:.3f}",
-            stats=stats,
-        )
+        said = f"final spread {spread:.4f} <= {tol}; mean |a_i - a| {stats['mean_abs_a_minus_a_opt']:.3f}"
+        return Verdict("consensus", prop, TRUE, said, stats=stats)
     if _tail(run) < MIN_TAIL_S:
         return Verdict(
             "consensus", prop, UNKNOWN, f"spread {spread:.4f} > {tol}, but the fault-free tail is short", stats=stats
@@ -455,14 +428,8 @@ def check_bound(run: RunLog) -> Verdict:
         else:
             note = ""
         return Verdict("bound-17", prop, TRUE, f"max |a_i - a| = {worst:.3f} <= {bound:.3f}{note}", stats=stats)
-    return Verdict(
-        "bound-17",
-        prop,
-        FALSE,
-        f"max |a_i - a| = {worst:.3f} > {bound:.3f}",
-        [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), errors) if e > bound],
-        stats,
-    )
+    examples = [{"robot": int(i), "error": float(e)} for i, e in zip(_alive_at_end(run), errors) if e > bound]
+    return Verdict("bound-17", prop, FALSE, f"max |a_i - a| = {worst:.3f} > {bound:.3f}", examples, stats)
 
 
 CHECKS: dict[str, Callable[[RunLog], Verdict]] = {
@@ -481,15 +448,45 @@ CHECKS: dict[str, Callable[[RunLog], Verdict]] = {
 }
 
 
+LIVENESS = ("reach-cover", "tours-cover-centres", "consensus", "centroids", "bound-17")  # what the end shows
+
+
+def cut_short(run: RunLog) -> str | None:
+    """Why the log does not show its run's end, or None: a cut file, or a run stopped before it ended."""
+    if run.damage.truncated:
+        return f"the log is cut at t = {run.end_time:.2f} s"
+    final = run.final_status
+    if final is None:
+        return "the log has no final status (the run was stopped, or its world died)"
+    if final.status == "failed" or final.reason == "stopped":
+        return f"the run was stopped at t = {final.t:.2f} s ({final.reason})"
+    return None
+
+
 def run_checks(run: RunLog, *, only: list[str] | None = None) -> list[Verdict]:
-    """Every property of a run (or the ones named)."""
-    if run.scenario is None:
+    """Every property of a run (or the ones named); one its algorithm does not claim is "not applicable".
+    A liveness property the log cannot show to its end (``cut_short``) is unknown, never false."""
+    if run.scenario is None or run.algorithm is None:
         raise ValueError("the checkers need the run's scenario")
-    return [CHECKS[name](run) for name in (only or list(CHECKS))]
+    claimed, why = run.algorithm.properties, cut_short(run)
+    verdicts = [
+        CHECKS[name](run) if name in claimed else not_applicable(name, run.algorithm.name)
+        for name in (only or list(CHECKS))
+    ]
+    return [
+        replace(v, status=UNKNOWN, detail=f"{v.detail}, but {why}") if why and v.name in LIVENESS and v.status == FALSE
+        else v
+        for v in verdicts
+    ]  # fmt: skip
+
+
+def not_applicable(name: str, algorithm: str) -> Verdict:
+    """The verdict on a property that ``algorithm`` does not claim (``Algorithm.properties``)."""
+    return Verdict(name, PROPERTIES[name], NOT_APPLICABLE, f"not a property of {algorithm}")
 
 
 def exit_status(verdicts: list[Verdict]) -> int:
-    """0 every property holds, 1 some property is false, 4 undecided (some unknown, none false). An
+    """0 every property that applies holds, 1 some property is false, 4 undecided (some unknown, none false). An
     observation (``kind``) says what was seen and decides nothing."""
     properties = [v for v in verdicts if v.kind == "property"]
     if any(v.status == FALSE for v in properties):

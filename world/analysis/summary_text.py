@@ -183,7 +183,7 @@ def _render_checkers(c: dict[str, Any]) -> list[str]:
         return [f"checkers: failed ({c['error']})"]
     if not c["verdicts"]:
         return ["checkers: none ran"]
-    mark = {"true": "ok", "false": "FAIL", "unknown": "?"}
+    mark = {"true": "ok", "false": "FAIL", "unknown": "?", "not applicable": "n/a"}
     lines = ["checkers"]
     for v in c["verdicts"]:
         cx = f" [{v['counterexample_count']} counterexamples]" if v["counterexample_count"] else ""
@@ -208,8 +208,10 @@ def render(summary: Summary, *, everything: bool = False) -> str:
             f"speed-up {s['speedup']:g}"
         )
         lines.append(f"  faults configured: {s['faults']}")
+    run_time = _num(r["run_time_s"], ".2f")
+    run_time = "unknown (no truth sample)" if run_time == "-" else f"{run_time} s (last truth sample)"
     lines.append(
-        f"duration: run time {_num(r['run_time_s'], '.2f')} s (last truth sample), log spans "
+        f"duration: run time {run_time}, log spans "
         f"{r['log_span_s']:.2f} s; outcome: {r['outcome'] or 'no final status'}"
     )
     lines.append(f"damage: {summary.damage['description']}")

@@ -53,19 +53,38 @@ def _report(args: argparse.Namespace) -> None:
 
 
 def cmd_core_wire(args: argparse.Namespace) -> int:
+    from protocol.config import with_algorithm
     from world.experiments.bench import bench_core, bench_wire
 
     scenario = load(args)
     check_report(args)
     suites = ("core", "wire") if args.suite == "all" else (args.suite,)
-    begin(args, f"benchmark {', '.join(suites)}")
+    kinds = _algorithms(args, scenario)
+    begin(args, f"benchmark {', '.join(suites)}" + (f" ({', '.join(kinds)})" if "core" in suites else ""))
     for suite in suites:
-        figures = (bench_core if suite == "core" else bench_wire)(scenario)
-        _say(args, {"suite": suite, **figures} if args.suite == "all" else figures, TITLES[suite])
+        for kind in kinds if suite == "core" else (scenario.run.algorithm,):
+            figures = (bench_core if suite == "core" else bench_wire)(with_algorithm(scenario, kind))
+            title = TITLES[suite] if len(kinds) == 1 or suite != "core" else f"{TITLES[suite]}: {kind}"
+            _say(args, {"suite": suite, **figures} if args.suite == "all" else figures, title)
     if args.suite == "all":
         _processes(args, scenario)
     _report(args)
     return ExitStatus.OK
+
+
+def _algorithms(args: argparse.Namespace, scenario) -> tuple[str, ...]:
+    """``--algorithms robust,gp``: the algorithms core measures (default: the scenario's), each one found."""
+    from agents.plugins import find
+    from protocol.errors import ConfigError
+
+    if not getattr(args, "algorithms", None):
+        return (scenario.run.algorithm,)
+    kinds = tuple(dict.fromkeys(a.strip() for a in args.algorithms.split(",") if a.strip()))
+    if not kinds:
+        raise ConfigError("--algorithms", "a comma-separated list of algorithms, e.g. robust,gp", args.algorithms)
+    for kind in kinds:
+        find(kind, key="--algorithms")
+    return kinds
 
 
 def cmd_processes(args: argparse.Namespace) -> int:
@@ -174,6 +193,10 @@ def add_bench_parser(sub) -> None:
         scenario_args(made[suite])
     for suite in ("core", "wire", "all"):
         made[suite].set_defaults(func=cmd_core_wire)
+    for suite in ("core", "all"):
+        made[suite].add_argument(
+            "--algorithms", metavar="LIST", help="core: the algorithms to measure, e.g. robust,gp (default: scenario's)"
+        )
     for suite in ("all", "processes"):
         _processes_args(made[suite])
     made["processes"].set_defaults(func=cmd_processes)

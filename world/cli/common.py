@@ -18,7 +18,18 @@ MAX_WORKERS = 256
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse, with a usage error said in one line: ``rac run: error: ...``, exit status 2."""
+    """argparse, with a usage error said in one line: ``rac run: error: ...``, exit status 2, by the parser
+    of the command it belongs to (an option the command does not take too: ``rac study faults: error:``)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.set_defaults(_parser=self)  # the innermost command's parser is the one left in the namespace
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> argparse.Namespace:  # type: ignore[override]
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            getattr(parsed, "_parser", self).error(f"unrecognized arguments: {' '.join(extras)}")
+        return parsed
 
     def error(self, message: str) -> NoReturn:
         from protocol.errors import one_line
@@ -248,11 +259,13 @@ def scheduler_of(args: argparse.Namespace):
 
 def load(args: argparse.Namespace):
     """The scenario of the command line, checked whole before any work: its keys, ranges and budgets
-    (``protocol.config``), and its field, built once (a field file is read and checked here)."""
+    (``protocol.config``), its algorithm found and its parameters checked (``agents.plugins``), and its
+    field, built once (a field file is read and checked here)."""
+    from agents.plugins import checked
     from protocol.config import load_scenario
     from world.sim.fields import check_field
 
-    scenario = load_scenario(args.scenario, args.overrides)
+    scenario = checked(load_scenario(args.scenario, args.overrides))
     check_field(scenario, base_dir=base_dir(args))
     return scenario
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 from protocol.lifecycle import ExitStatus
 from world.cli.common import (
@@ -47,25 +49,40 @@ def _seeds(seeds: list[int]) -> str:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from world.experiments.compare import claims, comparison_document, metrics_table, run_comparison, write_outputs
+    from world.experiments.compare import (
+        ALGORITHMS,
+        claims,
+        comparison_document,
+        costs_table,
+        metrics_table,
+        parse_algorithms,
+        run_comparison,
+        write_costs,
+        write_outputs,
+    )
     from world.experiments.estimators import estimator_table, write_estimators
     from world.sim.truth import compute_truth
 
     scenario = load(args)
-    estimators = args.estimators or ()
+    algorithms, variants = parse_algorithms(args.algorithms) if args.algorithms else (ALGORITHMS, ())
+    estimators = tuple(dict.fromkeys(variants + tuple(args.estimators or ())))
     out = output_folder(args.out, kind="compare")
     check_report(args)
-    runs = len(args.seeds) * (3 + len(estimators))
+    runs = len(args.seeds) * (len(algorithms) + len(estimators))
     begin(
-        args, f"compare the algorithms over {len(args.seeds)} seeds ({runs} lockstep runs) into {out}", folders=(out,)
-    )
+        args, f"compare {', '.join(algorithms + estimators)} over {len(args.seeds)} seeds ({runs} lockstep runs) "
+        f"into {out}", folders=(out,),
+    )  # fmt: skip
     started = time.perf_counter()
     truth = compute_truth(scenario)
     warn_at_start(scenario, truth)
-    truth, outcomes = run_comparison(scenario, args.seeds, workers=args.workers, estimators=estimators, truth=truth)
+    truth, outcomes = run_comparison(
+        scenario, args.seeds, workers=args.workers, algorithms=algorithms, estimators=estimators, truth=truth
+    )
     paths = write_outputs(out, scenario, truth, outcomes)
+    paths.update(write_costs(out, outcomes))
     found = claims(truth, outcomes)
-    lines = [metrics_table(truth, outcomes, scenario), ""]
+    lines = [metrics_table(truth, outcomes, scenario), "", costs_table(outcomes), ""]
     lines += [f"[{'ok' if c.holds else 'NO'}] {c.text}: {c.value}" for c in found]
     if estimators:
         paths.update(write_estimators(out, scenario, truth, outcomes, estimators))
@@ -73,7 +90,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     progress(f"{len(outcomes)} runs in {time.perf_counter() - started:.0f} s; wrote {_paths(paths)}")
     write_report(args, f"The paper's comparison: {scenario.run.name}, seeds {_seeds(args.seeds)}", "\n".join(lines))
     if args.json:
-        emit_json({**comparison_document(scenario, truth, outcomes), "paths": {k: str(p) for k, p in paths.items()}})
+        costs = [{"algorithm": o.label, "seed": o.seed, **o.costs} for o in outcomes]
+        document = comparison_document(scenario, truth, outcomes)
+        emit_json({**document, "costs": costs, "paths": {k: str(p) for k, p in paths.items()}})
     else:
         write_out("\n".join(lines) + "\n")
     return ExitStatus.OK if all(c.holds for c in found) else ExitStatus.FAILED
@@ -153,6 +172,28 @@ def cmd_study_faults(args: argparse.Namespace) -> int:
     return ExitStatus.OK
 
 
+def cmd_study_algorithms(args: argparse.Namespace) -> int:
+    from world.experiments.algorithms_study import run_study, stamp, study_cells, write_page
+
+    out = output_folder(args.out, kind="algorithms")
+    seeds = args.seeds or [0, 1, 2]
+    chamber = args.chamber.resolve() if args.chamber else None
+    begin(args, f"run the algorithms study ({study_cells(seeds, chamber)} lockstep runs) into {out}", folders=(out,))
+    started, info = time.perf_counter(), stamp(sys.argv[1:])  # the commit that runs, not the one at the end
+    cells, _ = run_study(
+        seeds=seeds, workers=args.workers, chamber=chamber, overrides=args.overrides, progress=progress
+    )
+    page = write_page(out, cells, info, seeds=seeds, chamber=chamber, overrides=args.overrides)
+    runs = sum(len(c.outcomes) for c in cells)
+    line = f"{runs} runs in {(time.perf_counter() - started) / 60:.1f} min; wrote {page}"
+    if args.json:
+        emit_json({"runs": runs, "page": str(page), "out": str(out)})
+        progress(line)
+    else:
+        write_out(line + "\n")
+    return ExitStatus.OK
+
+
 def cmd_study_scale(args: argparse.Namespace) -> int:
     from protocol.config import load_scenario
     from world.experiments.scale import SCALE_SCENARIO, run_scale, write_scale
@@ -179,6 +220,13 @@ def cmd_study_scale(args: argparse.Namespace) -> int:
     return ExitStatus.OK
 
 
+def _regular_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such file")
+    return path
+
+
 def _basis_sizes(text: str) -> list[int]:
     return sorted(set(id_list(1, 60, "basis sizes")(text)))
 
@@ -192,6 +240,12 @@ def add_experiment_parsers(sub) -> None:
     p.add_argument("--seeds", type=parse_seeds, default=[0, 1, 2, 3, 4], help="e.g. 0-4 (default)")
     p.add_argument("--workers", type=workers_arg, default=CORES, help="parallel runs (default: cores)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: logs/compare-<time>)")
+    p.add_argument(
+        "--algorithms",
+        metavar="LIST",
+        help="the algorithms to compare (default robust,standard,clairvoyant): names of built-in algorithms or "
+        "installed plugins (gp, ...), and robust dead-zone variants as robust:l2 or l2 (docs/algorithms.md)",
+    )
     p.add_argument(
         "--estimators",
         type=names(tuple(DEAD_ZONES), "estimator.dead_zone values"),
@@ -241,7 +295,7 @@ def _add_study_parser(sub) -> None:
     p = sub.add_parser(
         "study",
         help="the documented studies: faults (loss, bursts, skew, drift, partition, crash; the default), "
-        "or scale (how the algorithm's times grow with n)",
+        "scale (how the algorithm's times grow with n), or algorithms (robust against the GP baseline)",
     )
     forms = p.add_subparsers(dest="form", metavar="FORM")
     for parser in (p, command(forms, "faults", "the fault study (the default)", report=True)):
@@ -268,3 +322,16 @@ def _add_study_parser(sub) -> None:
     s.add_argument("--out", metavar="DIR", help="output folder (default logs/scale-<time>)")
     override_arg(s, "override a key of the study's scenario (repeatable)")
     s.set_defaults(func=cmd_study_scale)
+    a = command(
+        forms, "algorithms",
+        "robust, l2, standard, clairvoyant and gp on four fields, at 0, 20 and 40% loss and with skew: a results page",
+    )  # fmt: skip
+    a.add_argument("--seeds", type=parse_seeds, default=None, help="default 0,1,2")
+    a.add_argument("--workers", type=workers_arg, default=CORES)
+    a.add_argument(
+        "--chamber", type=_regular_file, metavar="CSV",
+        help="the chamber's PAR map (par_empty_chamber_long.csv): its field is added to the study",
+    )  # fmt: skip
+    a.add_argument("--out", metavar="DIR", help="output folder (default logs/algorithms-<time>)")
+    override_arg(a, "override a key of every run's scenario (repeatable)")
+    a.set_defaults(func=cmd_study_algorithms)

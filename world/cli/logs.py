@@ -13,10 +13,12 @@ STRICT_HELP = "decode every field of every record (a robot state's a_hat and an 
 
 
 def _checked_log(args: argparse.Namespace) -> Path:
-    """The LOG argument, opened far enough to know it is a rac log this version reads (else LogReadError)."""
+    """The LOG argument, opened far enough to know it is a rac log this version reads, of an algorithm
+    installed here (else LogReadError)."""
     from protocol.reading import probe_log
+    from world.analysis.collect import check_log_algorithm
 
-    probe_log(args.log)
+    check_log_algorithm(probe_log(args.log))
     return Path(args.log)
 
 
@@ -58,10 +60,11 @@ def cmd_check(args: argparse.Namespace) -> int:
         if missing:
             lines.append("  missing: " + "; ".join(missing))
         width = max(len(v.name) for v in verdicts)
+        status_width = max(7, *(len(v.status) for v in verdicts))
         for v in verdicts:
             seen = " (an observation: it decides nothing)" if v.kind == "observation" else ""
-            lines.append(f"  {v.status:<7} {v.name:<{width}}  {v.detail}{seen}")
-            lines += [f"          {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
+            lines.append(f"  {v.status:<{status_width}} {v.name:<{width}}  {v.detail}{seen}")
+            lines += [f"  {' ' * status_width} {' ' * width}  e.g. {example}" for example in v.counterexamples[:3]]
         write_out("\n".join(lines) + "\n")
     return exit_status(verdicts)
 

@@ -23,6 +23,7 @@ from world.cli.common import (
 
 
 def cmd_config(args: argparse.Namespace) -> int:
+    from agents.plugins import param_docs
     from protocol.config import scenario_to_dict, scenario_to_toml
 
     if args.reference:
@@ -36,7 +37,7 @@ def cmd_config(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(scenario_to_dict(scenario))
     else:
-        write_out(scenario_to_toml(scenario, with_docs=not args.bare))
+        write_out(scenario_to_toml(scenario, with_docs=not args.bare, param_docs=param_docs(scenario)))
     return ExitStatus.OK
 
 
@@ -79,7 +80,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     def on_tick(world, states) -> None:
         if world.t - last[0] >= 5.0 - 1e-9:
             last[0] = world.t
-            progress(f"t={world.t:6.2f}s  {' '.join(s.phase[:2] for s in states)}")
+            progress(f"t={world.t:6.2f}s  {' '.join(getattr(s, 'phase', '?')[:2] for s in states)}")
 
     if log is not None:
         from world.experiments.runs import lockstep_to_mcap

@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from agents.plugins import topics_of
 from protocol.config import scenario_to_json, scenario_to_toml
 from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink, RunLogWriter, Tee
 from protocol.wire import Limits
@@ -32,7 +33,7 @@ def lockstep_run(
     stream = writer = None
     if log_path is not None:
         stream = create_exclusive(log_path)
-        writer = RunLogWriter(stream, limits=Limits.of(resolved))
+        writer = RunLogWriter(stream, limits=Limits.of(resolved), topics=topics_of(resolved))
         writer.metadata(
             "run", {"run_id": log_path.stem, "recorder_start_unix_ns": str(LOCKSTEP_EPOCH_NS), "runtime": "lockstep"}
         )

@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.plugins import algorithm_of, checked
 from protocol.config import replace_in, scenario_to_toml
 from protocol.errors import ConfigError, Described, RuntimeFailure
 from protocol.keys import Keys
@@ -158,11 +159,12 @@ class Launcher:
         local_robots: tuple[int, ...] | None = None,
         live_port: int | None = None,
     ) -> None:
-        if scenario.run.algorithm == "clairvoyant":
+        scenario = checked(scenario)  # an unknown algorithm or a bad parameter: before anything starts
+        if algorithm_of(scenario).needs_truth:
             raise ConfigError(
                 "run.algorithm",
-                "robust or standard for multi-process runs (the clairvoyant baseline runs with rac compare)",
-                "clairvoyant",
+                "an algorithm a robot process can run (the clairvoyant baseline runs with rac compare)",
+                scenario.run.algorithm,
             )
         self.local_robots = check_local_robots(scenario, local_robots)
         self.live_port = None if live_port is None else check_live_port(live_port)
@@ -389,7 +391,7 @@ class Launcher:
             why = f"{failure.error}; " if failure is not None and failure.error else ""
             return failure, f"{why}{problem or 'no recorder summary'}; it covers {self._covers(covered, watched)}"
         if watched.final_seq is None:
-            return summary, "the world never sent its final status, so the log cannot hold it"
+            return summary, "the world never sent its final status (the run stopped before its end); the log is intact"
         seen = summary.sequences.last.get("/world/status")
         if seen != watched.final_seq or summary.sequences.gaps.get("/world/status"):
             return summary, (
@@ -442,7 +444,7 @@ def print_report(report: RunReport, out=None) -> None:
     w = report.world
     t = f"{report.simulated_s:.2f}" if report.simulated_s is not None else "no"
     prepared = (
-        f" (of which {report.prepare_s:.1f} s resolving the scenario: the LP, k-means and calibration on first use)"
+        f" (of which {report.prepare_s:.1f} s resolving: the LP and k-means on first use, an auto speed-up)"
         if report.prepare_s >= 1.0
         else ""
     )

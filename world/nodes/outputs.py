@@ -34,7 +34,8 @@ def check_folder(path: Path, what: str) -> None:
     try:  # a probe that leaves nothing behind: access() says yes to root where mkdir says no (/proc)
         os.rmdir(tempfile.mkdtemp(prefix=".rac-probe-", dir=probe))
     except OSError as exc:
-        raise ConfigError(what, "a folder this user can write", Described(f"{path}: {probe}: {_why(exc)}")) from None
+        where = f"{path}: {_why(exc)}" if probe == path else f"{path}: cannot make a folder in {probe}: {_why(exc)}"
+        raise ConfigError(what, "a folder this user can write", Described(where)) from None
 
 
 def check_new_file(path: Path, what: str) -> None:

@@ -269,3 +269,32 @@ def test_a_rise_of_the_true_cost_is_observed_and_decides_nothing(clean):
     properties = [v for v in verdicts if v.kind == "property"]
     assert exit_status(verdicts) == exit_status(properties)
     assert {v.kind for v in verdicts} == {"property", "observation"}
+
+
+def test_a_liveness_failure_is_unknown_when_the_log_does_not_show_the_run_end(clean):
+    def never_covers(topic, record):
+        return _no_cover_event(1)(topic, record)
+
+    planted = _last_truth_changed(clean, lambda t: _modes_with(t, 1, 1), never_covers)
+    assert {v.name: v.status for v in run_checks(planted)}["reach-cover"] == FALSE  # the run's end is in the log
+
+    def and_no_final_status(topic, record):
+        return None if topic == "/world/status" and record.status == "done" else never_covers(topic, record)
+
+    stopped = _last_truth_changed(clean, lambda t: _modes_with(t, 1, 1), and_no_final_status)
+    v = {v.name: v for v in run_checks(stopped)}["reach-cover"]
+    assert v.status == UNKNOWN and "no final status" in v.detail, v.detail
+    assert exit_status(list({v.name: v for v in run_checks(stopped)}.values())) == 4
+
+
+def test_rac_check_on_a_cut_log_says_unknown_not_false(lockstep_log, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(lockstep_log.read_bytes()[: lockstep_log.stat().st_size // 2])
+    done = rac_in_process("check", str(cut), "--json")
+    verdicts = {v["name"]: v for v in json.loads(done.stdout)["verdicts"]}
+    assert done.returncode == 4, done.stdout
+    assert not [v for v in verdicts.values() if v["status"] == FALSE], verdicts
+    said = [v["detail"] for v in verdicts.values() if v["status"] == UNKNOWN]
+    assert any("the log is cut at t = " in d for d in said), said
+    whole = rac_in_process("check", str(lockstep_log), "--json")
+    assert whole.returncode == 0, whole.stdout
