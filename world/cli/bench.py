@@ -29,6 +29,7 @@ TITLES = {
     "core": "core: one robot's control step in a full lockstep run (cell, integrals, dead zone, adaptation)",
     "wire": "wire: a robot's strict decodes and encodes of one tick's records, in a warm loop",
 }
+CORE_PLUGIN = "core: one {kind} robot's control step in a full lockstep run, and the bytes each robot sends a tick"
 
 
 def _speedup(text: str) -> float | str:
@@ -64,7 +65,7 @@ def cmd_core_wire(args: argparse.Namespace) -> int:
     for suite in suites:
         for kind in kinds if suite == "core" else (scenario.run.algorithm,):
             figures = (bench_core if suite == "core" else bench_wire)(with_algorithm(scenario, kind))
-            title = TITLES[suite] if len(kinds) == 1 or suite != "core" else f"{TITLES[suite]}: {kind}"
+            title = TITLES[suite] if suite != "core" or kind == "robust" else CORE_PLUGIN.format(kind=kind)
             _say(args, {"suite": suite, **figures} if args.suite == "all" else figures, title)
     if args.suite == "all":
         _processes(args, scenario)
