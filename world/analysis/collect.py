@@ -321,16 +321,17 @@ def readable_algorithm(scenario: Scenario):
         raise LogReadError(f"the log's algorithm cannot be read here: {exc}") from None
 
 
-def check_log_algorithm(log: LogFile) -> None:
-    """LogReadError if the scenario a probed log carries names an algorithm not installed here (a scenario
-    that does not parse is damage, said when the log is read)."""
+def check_log_algorithm(log: LogFile) -> Scenario | None:
+    """The scenario a probed log carries (None if it has none that parses: damage, said when the log is
+    read); LogReadError if it names an algorithm not installed here."""
     toml = log.metadata.get("scenario", {}).get("toml")
     try:
         scenario = scenario_from_dict(tomllib.loads(toml)) if toml is not None else None
     except (tomllib.TOMLDecodeError, ConfigError, RecursionError):
-        return
+        return None
     if scenario is not None:
         readable_algorithm(scenario)
+    return scenario
 
 
 @dataclass

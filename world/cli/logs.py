@@ -12,14 +12,13 @@ from world.cli.common import begin, command, emit_json, names, output_folder, wr
 STRICT_HELP = "decode every field of every record (a robot state's a_hat and an observation's samples too): slower"
 
 
-def _checked_log(args: argparse.Namespace) -> Path:
+def _checked_log(args: argparse.Namespace):
     """The LOG argument, opened far enough to know it is a rac log this version reads, of an algorithm
-    installed here (else LogReadError)."""
+    installed here (else LogReadError): its path, and the scenario it carries (None if none parses)."""
     from protocol.reading import probe_log
     from world.analysis.collect import check_log_algorithm
 
-    check_log_algorithm(probe_log(args.log))
-    return Path(args.log)
+    return Path(args.log), check_log_algorithm(probe_log(args.log))
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -27,7 +26,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from world.analysis.summary import summarize
     from world.analysis.summary_text import render
 
-    log = _checked_log(args)
+    log, _ = _checked_log(args)
     begin(args, f"summarise {log}")
     summary = summarize(read_run(log, strict=args.strict))
     if args.json:
@@ -41,7 +40,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     from world.analysis.checkers import exit_status, run_checks
     from world.analysis.runlog import read_run
 
-    log = _checked_log(args)
+    log, _ = _checked_log(args)
     begin(args, f"check {log}")
     run = read_run(log, strict=args.strict)
     verdicts = run_checks(run, only=list(args.only) if args.only else None)
@@ -70,16 +69,22 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
+    from protocol.errors import ConfigError
     from world.analysis.plots import plot_all
     from world.analysis.runlog import read_run
 
-    log = _checked_log(args)
+    log, scenario = _checked_log(args)
+    if args.robot is not None and scenario is not None and not 0 <= args.robot < scenario.robots.count:
+        raise ConfigError("--robot", f"a robot of the log's run, 0 to {scenario.robots.count - 1}", args.robot)
     out = output_folder(args.out or log.with_name(log.stem + "-plots"))
     begin(args, f"draw the figures of {log} into {out}", folders=(out,))
     run = read_run(log)
     if not run.damage.ok:
         print(f"note: {run.damage.describe()}", file=sys.stderr)
     figures = plot_all(run, out, robot=args.robot)
+    drawn = ExitStatus.OK if any(f.path is not None for f in figures) else ExitStatus.FAILED
+    if drawn != ExitStatus.OK:
+        print(f"rac plot: error: no figure could be drawn from {log}", file=sys.stderr)
     if args.json:
         emit_json(
             {
@@ -88,13 +93,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
                 "figures": [{"name": f.name, "path": f.path and str(f.path), "skipped": f.skipped} for f in figures],
             }
         )
-        return ExitStatus.OK
+        return drawn
     for figure in figures:
         if figure.path is not None:
             write_out(f"{figure.path}\n")
         else:
             print(f"skipped {figure.name}: {figure.skipped}", file=sys.stderr)
-    return ExitStatus.OK
+    return drawn
 
 
 def _robot(text: str) -> int:

@@ -64,6 +64,15 @@ def test_an_unwritable_out_is_one_error_line_and_status_2(alone, tmp_path, capsy
     assert alone.read_bytes() == before
 
 
+def test_a_robot_the_run_did_not_have_is_bad_input_before_any_figure(alone, tmp_path, capsys):
+    out = tmp_path / "none"
+    assert cli.main(["plot", str(alone), "--robot", "42", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rac: error: --robot: expected a robot of the log's run, 0 to ") and err.count("\n") == 1
+    assert not out.exists()
+    assert cli.main(["plot", str(alone), "--robot", "1", "--out", str(out)]) == 0
+
+
 def test_a_truncated_log_still_plots_and_says_so(alone, tmp_path, capsys):
     chunks = chunk_indexes(alone)
     path = copy_log(alone, tmp_path, "cut.mcap")
