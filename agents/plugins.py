@@ -7,13 +7,16 @@ A plugin is a distribution that declares, in its pyproject.toml,
 
 where ``ALGORITHM`` is an ``agents.algorithm.Algorithm`` (an instance, or a class made without arguments).
 ``algorithm.kind = "lloyd"`` then chooses it and ``algorithm.params`` is checked against its ``Params``.
-Only the entry point asked for is imported, so a broken plugin breaks only the runs that ask for it. Every
+Only the entry point asked for is imported, so a broken plugin breaks only the runs that ask for it, and a
+plugin that takes a built-in's name is ignored, with a warning. Every
 refusal is a ConfigError naming the key: one line and exit status 2 at the command line.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
+import sys
 import typing
 from importlib import metadata
 from typing import Any
@@ -30,6 +33,8 @@ from protocol.schema import json_schema
 from protocol.wire import Record
 
 GROUP = "rac.algorithms"
+RESERVED_PREFIXES = ("rac.", "foxglove.")  # the schemas a log's other channels carry
+OWN_RECORD_MODULES = ("protocol.records", "agents.gp.records")
 RESERVED_SCHEMAS = {"rac.RobotState", "rac.Flood", "rac.Command", "rac.Event", "rac.Observation", "rac.Truth"}
 
 
@@ -44,6 +49,7 @@ def builtins() -> dict[str, Algorithm]:
 
 
 BUILTIN_NAMES = ("robust", "standard", "clairvoyant", "gp")
+log = logging.getLogger(__name__)
 
 
 @functools.cache
@@ -72,8 +78,7 @@ def find(kind: str, *, key: str = "algorithm.kind") -> Algorithm:
     installed = entry_points()
     if kind in BUILTIN_NAMES:
         if kind in installed:
-            owners = ", ".join(_owner(ep) for ep in installed[kind])
-            raise ConfigError(key, f"a plugin name of its own ({kind!r} is built in)", Described(f"{owners} too"))
+            _warn_shadow(kind, ", ".join(_owner(ep) for ep in installed[kind]))
         return builtins()[kind]
     eps = installed.get(kind)
     if not eps:
@@ -85,17 +90,27 @@ def find(kind: str, *, key: str = "algorithm.kind") -> Algorithm:
 
 
 @functools.cache
+def _warn_shadow(kind: str, owners: str) -> None:
+    """Said once a process: a built-in's name is never taken by a plugin (the built-in is run)."""
+    log.warning("the plugin %s names itself %r, a built-in algorithm's name: it is ignored", owners, kind)
+
+
+@functools.cache
 def _load_cached(name: str, value: str) -> Algorithm:
     ep = metadata.EntryPoint(name=name, value=value, group=GROUP)
     where = f"plugin {name}"
     try:
         loaded = ep.load()
-    except Exception as exc:  # noqa: BLE001 (a plugin's import may raise anything; it is reported in one line)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 (a plugin's import may raise anything, SystemExit too: one line)
         raise ConfigError(where, f"{value} to import", Described(f"{type(exc).__name__}: {exc}")) from None
     if isinstance(loaded, type) and issubclass(loaded, Algorithm):
         try:
             loaded = loaded()
-        except Exception as exc:  # noqa: BLE001
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001
             raise ConfigError(where, f"{value} to be made without arguments", Described(str(exc))) from None
     return check_algorithm(loaded, name)
 
@@ -125,6 +140,9 @@ def check_algorithm(obj: Any, name: str) -> Algorithm:
         raise ConfigError(where, f"an algorithm whose name is its entry point's ({name!r})", obj.name)
     if not (isinstance(obj.Params, type) and issubclass(obj.Params, Section)):
         raise ConfigError(f"{where}: Params", "a protocol.scenario.Section", Described(repr(obj.Params)))
+    if not (isinstance(obj.properties, frozenset | set) and all(isinstance(p, str) for p in obj.properties)):
+        raise ConfigError(f"{where}: properties", "a frozenset of property names", Described(repr(obj.properties)))
+    _check_params(obj.Params, where)
     unknown = sorted(set(obj.properties) - set(PROPERTIES))
     if unknown:
         raise ConfigError(f"{where}: properties", "names among " + ", ".join(PROPERTIES), Described(", ".join(unknown)))
@@ -143,16 +161,31 @@ def check_algorithm(obj: Any, name: str) -> Algorithm:
     return obj
 
 
+def _check_params(params: type, where: str) -> None:
+    """Every parameter has a TOML value: a scenario cannot say None, and ``rac config`` cannot write it."""
+    for f in msgspec.structs.fields(params):
+        tp = typing.get_args(f.type)[0] if typing.get_origin(f.type) is typing.Annotated else f.type
+        if f.default is None or tp is type(None) or type(None) in typing.get_args(tp):
+            raise ConfigError(f"{where}: Params.{f.name}", "a parameter with a TOML value (never None)", f.default)
+
+
+def _ours(cls: type) -> bool:
+    """A record this package defines: in one of its record modules, under its own name there."""
+    module = sys.modules.get(cls.__module__)
+    return cls.__module__ in OWN_RECORD_MODULES and getattr(module, cls.__qualname__, None) is cls
+
+
 def _check_record(cls: Any, where: str) -> None:
     if not (isinstance(cls, type) and issubclass(cls, Record)) or cls in (CommandMsg,) or issubclass(cls, EventMsg):
         raise ConfigError(where, "a protocol.wire.Record of its own", Described(repr(cls)))
     if not cls.SCHEMA:
         raise ConfigError(where, "a record with a SCHEMA name (e.g. 'mine.State')", Described(cls.__name__))
-    ours = cls.__module__.split(".")[0] in ("protocol", "agents")
     if (cls.SCHEMA in RESERVED_SCHEMAS and cls is not _RESERVED_OWNER.get(cls.SCHEMA)) or (
-        cls.SCHEMA.startswith("rac.") and not ours
+        cls.SCHEMA.startswith(RESERVED_PREFIXES) and not _ours(cls)
     ):
-        raise ConfigError(where, "a schema name of its own (rac.* names are this package's)", cls.SCHEMA)
+        raise ConfigError(
+            where, "a schema name of its own (rac.* and foxglove.* names are this package's and Foxglove's)", cls.SCHEMA
+        )
     try:
         json_schema(cls, cls.SCHEMA)
     except TypeError as exc:

@@ -223,10 +223,26 @@ def section_from_dict(table: Any, cls: type, *, key: str) -> Any:
     return section
 
 
+NESTING_MAX = 64  # tables and arrays within one another: far more than any scenario or parameter table needs
+
+
+def _check_nesting(table: dict[str, Any]) -> None:
+    """ConfigError for tables or arrays nested deeper than NESTING_MAX (a dotted key 2000 parts long makes
+    2000 tables in a 4 KB file), found without recursion."""
+    stack: list[tuple[Any, int]] = [(table, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > NESTING_MAX:
+            raise ConfigError("scenario", f"tables and arrays nested at most {NESTING_MAX} deep", Described("deeper"))
+        children = node.values() if isinstance(node, dict) else node
+        stack += [(child, depth + 1) for child in children if isinstance(child, dict | list)]
+
+
 def scenario_from_dict(table: dict[str, Any]) -> Scenario:
     """A validated scenario from nested tables (TOML's types); ConfigError names what is wrong."""
     if not isinstance(table, dict):
         raise ConfigError("scenario", "a table", table)
+    _check_nesting(table)
     table = _one_algorithm(table)
     try:
         scenario = msgspec.convert(table, Scenario)

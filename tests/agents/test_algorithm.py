@@ -147,10 +147,19 @@ class Borrowed(StateReport):
 
 
 Squatter = type("Squatter", (StateReport,), {"__module__": "someones_plugin", "SCHEMA": "rac.Mine"})
+Sneak = type("Sneak", (StateReport,), {"__module__": "agents.x", "SCHEMA": "rac.CoverageState"})  # not ours
+Grid = type("Grid", (StateReport,), {"SCHEMA": "foxglove.Grid"})  # the schema of /viz/phi_hat
+
+
+class NoneParams(Section):
+    seed: doc(int | None, "a seed, or none") = None
 
 
 def variant(**attributes):
     return type("Variant", (Fine,), attributes)()
+
+
+OWN_NAME = "plugin fine: state: expected a schema name of its own (rac.* and foxglove.* names are"
 
 
 @pytest.mark.parametrize(
@@ -161,8 +170,13 @@ def variant(**attributes):
         (variant(state=NoCentroid), "plugin fine: state: expected the fields of protocol.records.StateReport"),
         (variant(state=WrongType), "plugin fine: state: expected the fields of protocol.records.StateReport, typed"),
         (variant(state=Nullable), "plugin fine: state: expected a record whose JSON Schema Foxglove reads"),
-        (variant(state=Borrowed), "plugin fine: state: expected a schema name of its own (rac.* names are"),
-        (variant(state=Squatter), "plugin fine: state: expected a schema name of its own (rac.* names are"),
+        (variant(state=Borrowed), OWN_NAME),
+        (variant(state=Squatter), OWN_NAME),
+        (variant(state=Sneak), OWN_NAME),
+        (variant(state=Grid), OWN_NAME),
+        (variant(properties=["reach-cover"]), "plugin fine: properties: expected a frozenset of property names"),
+        (variant(properties=None), "plugin fine: properties: expected a frozenset of property names"),
+        (variant(Params=NoneParams), "plugin fine: Params.seed: expected a parameter with a TOML value (never None)"),
         (variant(state=StateReport), "plugin fine: state: expected a record with a SCHEMA name"),
         (variant(flood=ModeEvent), "plugin fine: flood: expected a protocol.wire.Record of its own"),
         (variant(flood=CommandMsg), "plugin fine: flood: expected a protocol.wire.Record of its own"),
@@ -299,7 +313,7 @@ def test_a_broken_plugin_is_one_line_and_breaks_only_the_runs_that_ask_for_it(si
     assert scenario().run.algorithm == "robust"  # the others still run
 
 
-def test_a_name_two_plugins_claim_or_a_built_ins_name_is_refused(site):
+def test_a_name_two_plugins_claim_is_refused_and_a_built_ins_name_is_ignored_with_a_warning(site, caplog):
     for dist, module in (("twin_a", "twin_module_a"), ("twin_b", "twin_module_b")):
         install(site, dist, module, f"twin = {module}:ALGORITHM", PLUGIN.format(name="twin", made="Thing()"))
     install(site, "shadow", "shadow_module", "gp = shadow_module:ALGORITHM", PLUGIN.format(name="gp", made="Thing()"))
@@ -308,8 +322,10 @@ def test_a_name_two_plugins_claim_or_a_built_ins_name_is_refused(site):
         ConfigError, match="^algorithm.kind: expected one installed plugin of that name, got twin_module"
     ):
         plugins.find("twin")
-    with pytest.raises(ConfigError, match=r"^algorithm.kind: expected a plugin name of its own \('gp' is built in\)"):
-        plugins.find("gp")
+    assert plugins.find("gp") is plugins.builtins()["gp"]  # installing a package cannot take a built-in away
+    assert (
+        "shadow_module:ALGORITHM (shadow) names itself 'gp', a built-in algorithm's name: it is ignored" in caplog.text
+    )
 
 
 def test_a_section_with_doc_types_is_what_a_plugin_declares_its_parameters_with():

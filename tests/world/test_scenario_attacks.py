@@ -104,3 +104,19 @@ def test_what_the_checks_accept_runs_and_ends_by_itself(first, second):
     assert "Traceback" not in done.stderr and done.returncode in (0, 1, 3), (overrides, done.stderr[-800:])
     if done.returncode == 1:
         assert done.stderr.strip().splitlines()[-1].startswith("rac: error:"), (overrides, done.stderr[-800:])
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "algorithm.params." + ".".join(f"k{i}" for i in range(2000)) + " = 1\n",  # 2000 tables in a 16 KB file
+        "[algorithm.params]\nx = " + "[" * 70 + "]" * 70 + "\n",
+    ],
+    ids=["dotted-key-2000-deep", "arrays-70-deep"],
+)
+def test_tables_nested_past_the_limit_are_one_line_and_status_2(tmp_path, text):
+    path = tmp_path / "deep.toml"
+    path.write_text(text)
+    done = rac_in_process("config", str(path))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "nested at most" in done.stderr, done.stderr
