@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(f"robot{args.robot}")
     from agents.algorithm import RobotSetup
     from agents.geometry import make_geometry
+    from agents.guard import AlgorithmFailure, guard
     from agents.plugins import algorithm_of, params_of
     from agents.runtime import RobotAgent
     from protocol.clock import clock_models
@@ -85,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                 "an algorithm that does not need the true field (a robot cannot see it)",
                 algorithm.name,
             )
-        config = algorithm.configure(RobotSetup(args.robot, scenario, make_geometry(scenario)), params_of(scenario))
+        config = guard(algorithm).configure(
+            RobotSetup(args.robot, scenario, make_geometry(scenario)), params_of(scenario)
+        )
         clock = clock_models(scenario.clocks, scenario.robots.count, scenario.run.seed)[args.robot]
         agent = RobotAgent(
             algorithm,
@@ -98,7 +101,16 @@ def main(argv: list[str] | None = None) -> int:
             parent_pid=args.parent_pid,
             faults=FaultModel(scenario.faults, scenario.run.seed),
         )
-        asyncio.run(agent.run())
+        try:
+            asyncio.run(agent.run())
+        except BaseExceptionGroup as group:  # a task of the agent failed: its algorithm, said in one line
+            failure = group.subgroup(AlgorithmFailure)
+            if failure is None:
+                raise
+            raise failure.exceptions[0] from None
+    except AlgorithmFailure as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return ExitStatus.FAILED
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return ExitStatus.USAGE

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from agents.algorithm import Algorithm, key_kind, neighbours_of
+from agents.guard import guard
 from protocol.clock import ClockModel, RunClock
 from protocol.errors import WireError
 from protocol.faults import FaultModel, ReceiverFaults
@@ -61,7 +62,7 @@ class RobotAgent:
         parent_pid: int | None = None,
         faults: FaultModel | None = None,
     ) -> None:
-        self.algorithm = algorithm
+        self.algorithm = guard(algorithm)
         self.config = config  # the algorithm's constants of this robot
         self.robot = robot
         self.records = {"state": algorithm.state} | ({"flood": algorithm.flood} if algorithm.flood else {})
@@ -73,7 +74,7 @@ class RobotAgent:
         self.wall = wall
         self.parent_pid = parent_pid
         self.limits = limits
-        self.state = algorithm.initial(config)
+        self.state = self.algorithm.initial(config, robot)
         self.clock: RunClock | None = None
         self.subscriptions: dict[int, list[Buffer]] = {}
         self.counts: Counter = Counter()
@@ -164,7 +165,7 @@ class RobotAgent:
         assert self.clock is not None
         while True:
             local = self.local_now()
-            deadline = self.algorithm.next_deadline(self.config, self.state, local)
+            deadline = self.algorithm.next_deadline(self.config, self.state, local, self.robot)
             await asyncio.sleep(self.clock.wall_delay(self.clock_model.true_at(deadline)))
             # an observation that came before the broadcast is stepped first, with what came before it: the
             # buffers are drained before the inbox is looked at, so nothing later slips in between
@@ -172,7 +173,7 @@ class RobotAgent:
             if self._inbox is not None:
                 self._handle_all(self._inbox.take_ready())
             self._take_in_neighbours()
-            self.state, out = self.algorithm.on_timer(self.config, self.state, self.local_now())
+            self.state, out = self.algorithm.on_timer(self.config, self.state, self.local_now(), self.robot)
             self._publish(out)
             if not out:  # a noisy clock read "not yet": look again shortly rather than spin
                 await asyncio.sleep(0.0005)
@@ -278,7 +279,7 @@ class RobotAgent:
         current = [msg for msg in msgs if msg.robot in self.subscriptions]
         if len(current) < len(msgs):  # it stopped being a neighbour while held back
             self.counts["dropped:no longer a neighbour"] += len(msgs) - len(current)
-        self.state, verdicts = self.algorithm.on_messages(self.config, self.state, current)
+        self.state, verdicts = self.algorithm.on_messages(self.config, self.state, current, self.robot)
         for msg, verdict in zip(current, verdicts):
             self.counts[f"{key_kind(self.algorithm, msg)}:{verdict}"] += 1
 
@@ -311,7 +312,7 @@ class RobotAgent:
             return
         cpu = time.process_time()
         steps = np.asarray(self._step_cpu) * 1e3
-        self.state, seq = self.algorithm.event_seq(self.state)
+        self.state, seq = self.algorithm.event_seq(self.state, self.robot)
         peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         report = RuntimeEvent(
             robot=self.robot,
@@ -386,7 +387,7 @@ class RobotAgent:
         if n == 1 or n % 100 == 0:
             log.warning("robot %d rejected a message on %s: %s (%d so far)", self.robot, key[:200], reason[:300], n)
             if self.clock is not None:
-                self.state, seq = self.algorithm.event_seq(self.state)
+                self.state, seq = self.algorithm.event_seq(self.state, self.robot)
                 now = self.local_now()
                 self._publish(
                     [RejectedEvent(robot=self.robot, seq=seq, stamp=now, key=key[:400], reason=reason[:400], count=n)]

@@ -24,6 +24,7 @@ seconds; events and observations carry their tick, and tick * dt is the true (wo
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -35,7 +36,7 @@ import numpy as np
 from agents.algorithm import Algorithm
 from agents.basis import GaussianBasis
 from protocol.clock import clock_models
-from protocol.errors import ConfigError, LogReadError, WireError
+from protocol.errors import LogReadError, WireError
 from protocol.log_records import (
     BasisInfo,
     RecorderSummary,
@@ -56,6 +57,8 @@ if TYPE_CHECKING:
     import pandas as pd
 
 from world.analysis.tables import CommandTable, FaultTable, FloodTable, StateTable, Trajectories, TruthSeries
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "MODE_NAMES",
@@ -108,6 +111,7 @@ class RunLog:
     def __init__(self, source: RunLogBuilder | str | Path, *, strict: bool = False) -> None:
         b = source if isinstance(source, RunLogBuilder) else _read(source, check_crcs=True, strict=strict)
         self.path = b.file.path
+        self._plugin_failed: set[str] = set()
         self.file_bytes = b.file.file_bytes
         self.damage: Damage = b.file.damage
         self.metadata = b.file.metadata
@@ -269,10 +273,22 @@ class RunLog:
         algorithm without parameters in the paper's basis)."""
         out = np.full((self.n, self.m), np.nan)
         for i, state in enumerate(self.final_states):
-            a = None if state is None or self.algorithm is None else self.algorithm.basis_parameters(state)
-            if a is not None and a.size == self.m:
+            a = None if state is None or self.algorithm is None else self._of_plugin("basis_parameters", state)
+            if isinstance(a, np.ndarray) and a.size == self.m:
                 out[i] = a
         return out
+
+    def _of_plugin(self, method: str, *args):
+        """What the log's algorithm says of a record, or None if it fails at it (a warning says so once)."""
+        from agents.guard import AlgorithmFailure, guard
+
+        try:
+            return getattr(guard(self.algorithm), method)(*args)
+        except AlgorithmFailure as exc:
+            if method not in self._plugin_failed:
+                self._plugin_failed.add(method)
+                log.warning("%s: %s", self.path, exc)
+            return None
 
     def phi_hat(self, robot: int) -> np.ndarray | None:
         """Robot ``robot``'s last estimate phi_hat on the integration grid, (Ny, Nx): K^T a_hat, or what its
@@ -280,13 +296,14 @@ class RunLog:
         state = self.final_states[robot] if 0 <= robot < self.n else None
         if state is None or self.algorithm is None:
             return None
-        a = self.algorithm.basis_parameters(state)
-        if a is not None:
+        a = self._of_plugin("basis_parameters", state)
+        if isinstance(a, np.ndarray):
             return self.evaluate_basis(a)
         if self.basis is None or self._reader is None:
             return None
         xs, ys = np.asarray(self.basis.grid_x), np.asarray(self.basis.grid_y)
-        return self.algorithm.estimate(self._reader, state, xs, ys)
+        grid = self._of_plugin("estimate", self._reader, state, xs, ys)
+        return grid if isinstance(grid, np.ndarray) and grid.shape == (ys.size, xs.size) else None
 
     def has_estimate(self, robot: int) -> bool:
         """Whether robot ``robot``'s last state describes an estimate of phi."""
@@ -305,7 +322,7 @@ class RunLog:
             return self.algorithm.configure(
                 RobotSetup(0, self.scenario, make_geometry(self.scenario)), params_of(self.scenario)
             )
-        except (ConfigError, ValueError):
+        except Exception:  # noqa: BLE001 (a plugin's bug: the log is read without its estimates)
             return None
 
     @property

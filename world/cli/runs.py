@@ -42,7 +42,8 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from world.nodes.launcher import Launcher, print_report, report_json
+    from world.nodes.launcher import Launcher
+    from world.nodes.run_report import print_report, report_json
 
     launcher = Launcher(
         load(args),

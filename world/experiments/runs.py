@@ -3,6 +3,7 @@ summaries) and, if asked, to an MCAP file in the same format as a multi-process 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from world.nodes.outputs import check_new_file, create_exclusive
 from world.sim.lockstep import RunResult, run_lockstep
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth, run_context
+
+log = logging.getLogger(__name__)
 
 
 def check_log_path(path: Path) -> None:
@@ -42,7 +45,12 @@ def lockstep_run(
         )
         sink = Tee(builder, writer)
     try:
-        result = run_lockstep(scenario, truth, sink=sink, on_tick=on_tick)
+        try:
+            result = run_lockstep(scenario, truth, sink=sink, on_tick=on_tick)
+        except BaseException:
+            if writer is not None:  # what the run wrote before it failed stays readable
+                _finish_anyway(writer, log_path)
+            raise
         if writer is not None:
             writer.metadata("stop", {"received_unix_ns": str(LOCKSTEP_EPOCH_NS + round(result.end_time * 1e9))})
             writer.finish(path=str(log_path))
@@ -50,6 +58,13 @@ def lockstep_run(
         if stream is not None:
             stream.close()
     return result, builder.finish()
+
+
+def _finish_anyway(writer: RunLogWriter, log_path: Path) -> None:
+    try:
+        writer.finish(path=str(log_path))
+    except Exception as exc:  # noqa: BLE001 (the run's own failure is what is said)
+        log.warning("%s: could not be finished (%s)", log_path, exc)
 
 
 def lockstep_to_mcap(scenario, truth: Truth, path: Path, *, on_tick: Callable | None = None) -> RunResult:

@@ -21,7 +21,6 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.plugins import algorithm_of, checked
@@ -33,7 +32,6 @@ from protocol.log_end import last_log_time, recorder_summary
 from protocol.log_records import RecorderSummary
 from protocol.records import (
     StopMsg,
-    WorldSummary,
 )
 from protocol.scenario import Scenario
 from protocol.transport import wall_ns
@@ -42,9 +40,10 @@ from protocol.zenoh_transport import ZenohTransport, check_endpoint, free_loopba
 from world.nodes.monitor import RunMonitor, Watched
 from world.nodes.outputs import check_run_outputs, claim_run, create_exclusive
 from world.nodes.process_faults import ProcessFaultScheduler
-from world.nodes.processes import Child, ProcessGroup, Usage
+from world.nodes.processes import Child, ProcessGroup
+from world.nodes.run_report import RunReport, error_line
 from world.nodes.speedup import calibration_cache, choose_speedup, measure_costs
-from world.nodes.steal import WORTH_SAYING, read_cpu_times, steal_share, steal_while_busy
+from world.nodes.steal import read_cpu_times, steal_share, steal_while_busy
 from world.sim.cache import cache_dir
 from world.sim.calibrate import host_probe_ms
 from world.sim.resolve import resolve_scenario, start_warning
@@ -125,25 +124,6 @@ def check_local_robots(scenario: Scenario, local: tuple[int, ...] | None) -> tup
     if remote:
         raise ConfigError("faults.processes", "robots this launcher starts (it signals them by pid)", remote)
     return tuple(local)
-
-
-@dataclass
-class RunReport:
-    run_id: str
-    outcome: str = "not started"
-    exit_code: int = ExitStatus.FAILED
-    log_path: Path | None = None
-    log_problem: str | None = None  # why the log does not hold the whole run (None: it does)
-    world: WorldSummary | None = None
-    simulated_s: float | None = None  # how far the run got: the world's final status, else its last truth sample
-    recorder: RecorderSummary | None = None
-    wall_s: float = 0.0
-    prepare_s: float = 0.0  # of wall_s: resolving the scenario (the LP, k-means and calibration, on first use)
-    startup_s: float | None = None  # from the launch to the clock's start (prepare_s included)
-    speedup: float | None = None  # the run's speed-up (the chosen one, for "auto")
-    steal_share: float | None = None  # CPU time the hypervisor gave to other guests, monitor's start to run's end
-    children: dict[str, int | None] = field(default_factory=dict)  # name -> exit status
-    usage: dict[str, Usage] = field(default_factory=dict)  # name -> its last sample
 
 
 class Launcher:
@@ -370,14 +350,28 @@ class Launcher:
         report.recorder, report.log_problem = self._check_log(watched, monitor)
         if report.log_problem is not None:
             self.progress(f"log: {report.log_problem}")
+        report.failed = self._failed_robots()
+        for name, said in report.failed.items():
+            self.progress(f"{name} failed: {said}")
         if interrupted:
             report.exit_code = ExitStatus.INTERRUPTED
+        elif report.failed:
+            report.exit_code = ExitStatus.FAILED
         elif report.log_problem is None and report.outcome == "converged":
             report.exit_code = ExitStatus.OK
         elif report.log_problem is None and report.outcome == "time limit":
             report.exit_code = ExitStatus.NOT_CONVERGED
         else:
             report.exit_code = ExitStatus.FAILED
+
+    def _failed_robots(self) -> dict[str, str]:
+        """Robots whose process ended by its own error (its algorithm raised, say), with the line it said:
+        the run failed, whatever the others reached. A robot the fault layer crashed was killed, not failed."""
+        failed = {}
+        for name, code in self.report.children.items():
+            if name.startswith("robot") and code in (ExitStatus.FAILED, ExitStatus.USAGE):
+                failed[name] = error_line(self.run_dir / f"{name}.log") or f"exit status {code}"
+        return failed
 
     def _check_log(self, watched: Watched, monitor: RunMonitor | None) -> tuple[RecorderSummary | None, str | None]:
         """The recorder's summary, and why the log does not hold the whole run (None when it does)."""
@@ -423,64 +417,3 @@ def preparation_note(prepare_s: float, kmeans: KMeans) -> str:
             "truth.kmeans_budget_s cut them, and 0 finishes them"
         )
     return f" ({'; '.join(parts)})" if parts else ""
-
-
-def report_json(report: RunReport) -> dict:
-    """The report as plain JSON types (``rac run --json``)."""
-    from dataclasses import asdict
-
-    from protocol.wire import to_builtins
-
-    out = {k: v for k, v in asdict(report).items() if k not in ("world", "recorder", "log_path")}
-    out |= {"log": None if report.log_path is None else str(report.log_path)}
-    out |= {"world": to_builtins(report.world), "recorder": to_builtins(report.recorder)}
-    return to_builtins(out)
-
-
-def print_report(report: RunReport, out=None) -> None:
-    import sys
-
-    out = out or sys.stdout
-    w = report.world
-    t = f"{report.simulated_s:.2f}" if report.simulated_s is not None else "no"
-    prepared = (
-        f" (of which {report.prepare_s:.1f} s resolving: the LP and k-means on first use, an auto speed-up)"
-        if report.prepare_s >= 1.0
-        else ""
-    )
-    print(
-        f"\nrun {report.run_id}: {report.outcome} after {t} simulated s, {report.wall_s:.1f} s wall{prepared}", file=out
-    )
-    if w is not None:
-        for key, label in (
-            ("cost_ratio", "cost / k-means optimum"),
-            ("l2", "L2(phi_hat - phi)"),
-            ("max_centroid_error", "max |p_i - C_hat_i|"),
-            ("consensus", "consensus spread"),
-            ("missed_ticks", "world ticks missed"),
-            ("alive", "robots alive at the end"),
-        ):
-            value = getattr(w, key)
-            if value is not None:
-                print(f"  {label:<24} {value:.4f}" if isinstance(value, float) else f"  {label:<24} {value}", file=out)
-    robots = [u for name, u in report.usage.items() if name.startswith("robot")]
-    if robots and report.wall_s > 0:
-        cpu = sum(u.cpu_s for u in robots) / len(robots)
-        peak = max(u.peak_rss_mb for u in robots)
-        print(f"  {'per robot process':<24} {cpu:.1f} CPU s on average, peak RSS {peak:.0f} MB", file=out)
-    if report.steal_share is not None and report.steal_share >= WORTH_SAYING:
-        print(
-            f"  {'host CPU steal':<24} {report.steal_share:.0%} of the CPU time wanted here went to other guests "
-            "of the hypervisor",
-            file=out,
-        )
-    r = report.recorder
-    if r is not None:
-        print(
-            f"  {'recorded':<24} {r.messages} messages, {r.sequences.total_gaps} sequence gaps, {r.rejected} rejected",
-            file=out,
-        )
-    if report.log_problem is not None:
-        print(f"  {'log':<24} INCOMPLETE: {report.log_problem}", file=out)
-    if report.log_path is not None:
-        print(f"  log: {report.log_path}", file=out)

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.algorithm import Algorithm, RobotSetup, key_kind, neighbours_of
+from agents.algorithm import RobotSetup, key_kind, neighbours_of
+from agents.guard import guard
 from agents.plugins import algorithm_of, params_of
 from protocol.clock import ClockModel, clock_models
 from protocol.faults import FaultModel, ReceiverFaults
@@ -118,13 +119,13 @@ class Lockstep:
         self.scenario = s = resolve_scenario(scenario, truth)
         self.n = n = s.robots.count
         self.dt = s.run.dt
-        self.algorithm: Algorithm = algorithm_of(s)
+        self.algorithm = guard(algorithm_of(s))
         params = params_of(s, self.algorithm)
         known = truth.phi_grid if self.algorithm.needs_truth else None
         self.configs = [
             self.algorithm.configure(RobotSetup(i, s, truth.geometry, known_field=known), params) for i in range(n)
         ]
-        self.states = [self.algorithm.initial(c) for c in self.configs]
+        self.states = [self.algorithm.initial(c, i) for i, c in enumerate(self.configs)]
         self.neighbours: list[tuple[int, ...]] = [()] * n  # each robot's, from the last observation it stepped
         self.clocks = clocks or clock_models(s.clocks, n, s.run.seed)
         self.world = WorldModel(s, truth, algorithm=self.algorithm, reader=self.configs[0])
@@ -157,7 +158,7 @@ class Lockstep:
         """Robot i's next TDMA broadcast, by its clock; a previous timer of i is superseded."""
         self._timer_version[i] += 1
         local = self.clocks[i].local(t)
-        due = self.clocks[i].true_at(self.algorithm.next_deadline(self.configs[i], self.states[i], local))
+        due = self.clocks[i].true_at(self.algorithm.next_deadline(self.configs[i], self.states[i], local, i))
         if after_nothing:  # a noisy reading said "not yet": try again a little later, never at the same t
             due = max(due, t + 1e-4)
         self.push(max(due, t), TIMER, "timer", i, self._timer_version[i])
@@ -203,7 +204,7 @@ class Lockstep:
         i = ev.robot
         if ev.payload != self._timer_version[i] or not self.running[i]:
             return
-        self.states[i], out = self.algorithm.on_timer(self.configs[i], self.states[i], self.clocks[i].local(ev.t))
+        self.states[i], out = self.algorithm.on_timer(self.configs[i], self.states[i], self.clocks[i].local(ev.t), i)
         for msg in out:
             self.send(ev.t, msg)
         self.schedule_timer(i, ev.t, after_nothing=not out)
@@ -291,7 +292,7 @@ class Lockstep:
 
     def hand_over(self, j: int, msg: Record) -> None:
         if self._listening(j, msg):
-            self.states[j], (verdict,) = self.algorithm.on_messages(self.configs[j], self.states[j], (msg,))
+            self.states[j], (verdict,) = self.algorithm.on_messages(self.configs[j], self.states[j], (msg,), j)
             self.stats[f"{key_kind(self.algorithm, msg)}:{verdict}"] += 1
 
     def on_process(self, ev: Event) -> None:
@@ -321,7 +322,7 @@ class Lockstep:
             if duration > 0:
                 self.push(t + duration, TIMER, "process", i, ("restart", 0.0))
         elif what == "restart":
-            self.states[i] = self.algorithm.initial(self.configs[i])
+            self.states[i] = self.algorithm.initial(self.configs[i], i)
             self.neighbours[i] = ()
             self.running[i] = True
             world.revive_robot(i)

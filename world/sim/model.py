@@ -15,6 +15,7 @@ import numpy as np
 from agents.algorithm import Algorithm, RobotSetup
 from agents.core import PHASE_MODE
 from agents.geometry import Cell
+from agents.guard import guard
 from agents.plugins import algorithm_of, params_of
 from protocol.config import replace_in
 from protocol.records import ERROR_NAMES, CommandMsg, ErrorSet, Observation, StateReport, TruthMsg
@@ -101,7 +102,7 @@ class WorldModel:
         reads the robots' state messages."""
         self.scenario = scenario
         self.truth = truth
-        self.algorithm = algorithm or algorithm_of(scenario)
+        self.algorithm = guard(algorithm or algorithm_of(scenario))
         self.reader = reader if reader is not None else algorithm_reader(scenario, truth, self.algorithm)
         self.has_bound = "bound-17" in self.algorithm.properties  # the world keeps each Lambda_j only then
         self.has_consensus = "consensus" in self.algorithm.properties

@@ -10,7 +10,8 @@ import pytest
 from conftest import small_scenario
 
 from world.nodes import launcher
-from world.nodes.launcher import Launcher, RunReport, preparation_note, print_report
+from world.nodes.launcher import Launcher, preparation_note
+from world.nodes.run_report import RunReport, print_report
 from world.nodes.speedup import Costs, choose_speedup
 from world.nodes.steal import CpuTimes
 from world.sim.truth import KMeans
