@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     from agents.algorithm import RobotSetup
     from agents.geometry import make_geometry
     from agents.guard import AlgorithmFailure, guard
-    from agents.plugins import algorithm_of, params_of
+    from agents.plugins import params_of
     from agents.runtime import RobotAgent
     from protocol.clock import clock_models
     from protocol.config import decode_scenario, load_scenario
@@ -76,16 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             scenario = decode_scenario(reply)
         if not 0 <= args.robot < scenario.robots.count:
             raise ConfigError("--robot", f"an id in [0, {scenario.robots.count})", args.robot)
-        eps = scenario.estimator.phi_eps_max
-        if not isinstance(eps, float):
-            raise ConfigError("estimator.phi_eps_max", "a number (the world resolves 'auto')", eps)
-        algorithm = algorithm_of(scenario)
-        if algorithm.needs_truth:
-            raise ConfigError(
-                "run.algorithm",
-                "an algorithm that does not need the true field (a robot cannot see it)",
-                algorithm.name,
-            )
+        algorithm = _robot_algorithm(scenario)
         config = guard(algorithm).configure(
             RobotSetup(args.robot, scenario, make_geometry(scenario)), params_of(scenario)
         )
@@ -101,13 +92,7 @@ def main(argv: list[str] | None = None) -> int:
             parent_pid=args.parent_pid,
             faults=FaultModel(scenario.faults, scenario.run.seed),
         )
-        try:
-            asyncio.run(agent.run())
-        except BaseExceptionGroup as group:  # a task of the agent failed: its algorithm, said in one line
-            failure = group.subgroup(AlgorithmFailure)
-            if failure is None:
-                raise
-            raise failure.exceptions[0] from None
+        _run(agent)
     except AlgorithmFailure as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return ExitStatus.FAILED
@@ -120,6 +105,34 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         transport.close()
     return ExitStatus.OK
+
+
+def _robot_algorithm(scenario):
+    """The scenario's algorithm, as a robot process can run it (ConfigError, else)."""
+    from agents.plugins import algorithm_of
+    from protocol.errors import ConfigError
+
+    eps = scenario.estimator.phi_eps_max
+    if not isinstance(eps, float):
+        raise ConfigError("estimator.phi_eps_max", "a number (the world resolves 'auto')", eps)
+    algorithm = algorithm_of(scenario)
+    if algorithm.needs_truth:
+        what = "an algorithm that does not need the true field (a robot cannot see it)"
+        raise ConfigError("run.algorithm", what, algorithm.name)
+    return algorithm
+
+
+def _run(agent) -> None:
+    """The agent until it stops; its algorithm's failure in one of its tasks raised as itself."""
+    from agents.guard import AlgorithmFailure
+
+    try:
+        asyncio.run(agent.run())
+    except BaseExceptionGroup as group:
+        failure = group.subgroup(AlgorithmFailure)
+        if failure is None:
+            raise
+        raise failure.exceptions[0] from None
 
 
 if __name__ == "__main__":

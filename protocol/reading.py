@@ -142,10 +142,6 @@ class LogFile:
     footer: bool = False
 
 
-def _a(word: str) -> str:
-    return f"{'an' if word[:1] in 'aeiou' else 'a'} {word}"
-
-
 class _Malformed(ValueError):
     """A record's content does not parse."""
 
@@ -353,16 +349,17 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
             return
         op, length = _OP_LEN.unpack(head)
         name = _RECORD_NAMES.get(op, f"unknown (opcode {op:#x})")
+        name = f"{'an' if name[:1] in 'aeiou' else 'a'} {name}"
         stop = pos + 9 + length
         if stop > size or length > MAX_RECORD:
             damage.error = (
-                f"the file ends inside {_a(name)} record at byte {pos}: "
+                f"the file ends inside {name} record at byte {pos}: "
                 f"{max(0, size - pos - 9)} of its {length} bytes present"
             )
             return
         content = memoryview(handle.read(length))
         if len(content) < length:
-            damage.error = f"the file ends inside {_a(name)} record at byte {pos}"
+            damage.error = f"the file ends inside {name} record at byte {pos}"
             return
         if op == _FOOTER:
             _footer(content, head, summary_crc, state)

@@ -385,7 +385,9 @@ def test_sigterm_to_the_launcher_stops_everything_and_finishes_the_log(tmp_path)
 # The Gaussian-process baseline's small run: it converges, its log holds nothing rejected, its checkers hold
 # where they apply, and it lands where the lockstep runner's run of the same seed does.
 
-GP = [*REAL_RUN, "algorithm.kind=gp", "algorithm.params.explore_s=8"]
+GP = [*REAL_RUN, "algorithm.kind=gp", "algorithm.params.explore_s=8", "network.speedup=1"]
+# Real time, not twice it: at 2 the suite's load made the world miss 68 of 290 ticks, and the robots learned
+# from other paths (cost 1.035 of lockstep's, the same in two suite runs); run alone, 1.00 +- 0.01.
 
 
 @pytest.fixture(scope="module")
