@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(f"robot{args.robot}")
     from agents.algorithm import RobotSetup
     from agents.geometry import make_geometry
-    from agents.guard import AlgorithmFailure, guard
+    from agents.guard import STEP_HANG_S, AlgorithmFailure, guard
     from agents.plugins import params_of
     from agents.runtime import RobotAgent
     from protocol.clock import clock_models
@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             clock_model=clock,
             parent_pid=args.parent_pid,
             faults=FaultModel(scenario.faults, scenario.run.seed),
+            step_limit_s=STEP_HANG_S,
         )
         _run(agent)
     except AlgorithmFailure as exc:

@@ -4,38 +4,89 @@ checked against the interface's rules (``agents.algorithm``), in both runtimes a
 A method that raises (anything, ``SystemExit`` too), or a step that returns what the interface does not
 allow, is an ``AlgorithmFailure``: one line naming the algorithm, the method, the robot and what went
 wrong. The runtimes end the run with it (status 1) and finish its log with what it holds. With ``-v`` the
-plugin's traceback is logged too.
+plugin's traceback is logged too. In a robot's process a call that does not return within
+``STEP_HANG_S`` ends the process the same way (``StepWatch``).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
+import threading
 from collections.abc import Sequence
 from typing import Any
 
 from agents.algorithm import Algorithm
 from protocol.errors import RuntimeFailure, one_line
+from protocol.lifecycle import ExitStatus
 from protocol.records import CommandMsg, Observation
 from protocol.wire import Record
 
 log = logging.getLogger(__name__)
+STEP_HANG_S = 10.0  # wall seconds one call of a robot process's algorithm may take (a step takes milliseconds)
 
 
 class AlgorithmFailure(RuntimeFailure):
     """An algorithm broke a rule of the interface, or raised, during a run."""
 
 
-class Guarded:
-    """``algorithm`` with its calls guarded; its attributes (name, state, flood, ...) read through."""
+class StepWatch:
+    """A thread that ends its robot's process when one call of the algorithm has not returned within
+    ``limit_s``: a hung step would otherwise keep the process's liveliness token (Zenoh's threads hold it),
+    and the world would count the robot alive. Time is counted in the thread's own wake-ups, so a process
+    stopped by SIGSTOP (a pause fault) is not taken for a hung one when it resumes."""
 
-    def __init__(self, algorithm: Algorithm) -> None:
+    def __init__(self, robot: int, algorithm: str, limit_s: float, period_s: float = 0.25) -> None:
+        self.robot, self.algorithm, self.limit_s, self.period_s = robot, algorithm, limit_s, period_s
+        self._call: tuple[int, str] | None = None  # (number, method) of the call under way
+        self._calls = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="step-watch", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def begin(self, method: str) -> None:
+        self._calls += 1
+        self._call = (self._calls, method)
+
+    def end(self) -> None:
+        self._call = None
+
+    def _watch(self) -> None:
+        seen, waited = None, 0.0
+        while not self._stop.wait(self.period_s):
+            call = self._call
+            seen, waited = (call, waited + self.period_s) if call is not None and call == seen else (call, 0.0)
+            if call is not None and waited >= self.limit_s:
+                sys.stderr.write(
+                    f"robot {self.robot}: error: algorithm {self.algorithm}: {call[1]} of robot {self.robot} has "
+                    f"not returned in {self.limit_s:g} s\n"
+                )
+                sys.stderr.flush()
+                os._exit(ExitStatus.FAILED)  # the loop is stuck in the call: nothing else can end the process
+
+
+class Guarded:
+    """``algorithm`` with its calls guarded; its attributes (name, state, flood, ...) read through. With a
+    ``StepWatch``, a call that does not return ends the process (a robot's)."""
+
+    def __init__(self, algorithm: Algorithm, watch: StepWatch | None = None) -> None:
         self.inner = algorithm
+        self.watch = watch
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
     def _call(self, method: str, robot: int | None, *args: Any) -> Any:
+        watch = self.watch
+        if watch is not None:
+            watch.begin(method)
         try:
             return getattr(self.inner, method)(*args)
         except KeyboardInterrupt:
@@ -46,6 +97,9 @@ class Guarded:
             raise AlgorithmFailure(
                 f"{self._who(method, robot)} raised {type(exc).__name__}{': ' + said if said else ''}"
             ) from None
+        finally:
+            if watch is not None:
+                watch.end()
 
     def _who(self, method: str, robot: int | None) -> str:
         return f"algorithm {self.inner.name}: {method}" + (f" of robot {robot}" if robot is not None else "")
@@ -113,8 +167,10 @@ class Guarded:
         return self._call("basis_parameters", getattr(record, "robot", None), record)
 
 
-def guard(algorithm: Algorithm | Guarded) -> Guarded:
-    return algorithm if isinstance(algorithm, Guarded) else Guarded(algorithm)
+def guard(algorithm: Algorithm | Guarded, watch: StepWatch | None = None) -> Guarded:
+    if isinstance(algorithm, Guarded):
+        return algorithm if watch is None else Guarded(algorithm.inner, watch)
+    return Guarded(algorithm, watch)
 
 
 def _kind(value: Any) -> str:

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from agents.algorithm import Algorithm, key_kind, neighbours_of
-from agents.guard import guard
+from agents.guard import StepWatch, guard
 from protocol.clock import ClockModel, RunClock
 from protocol.errors import WireError
 from protocol.faults import FaultModel, ReceiverFaults
@@ -61,8 +61,10 @@ class RobotAgent:
         wall: Callable[[], int] = wall_ns,
         parent_pid: int | None = None,
         faults: FaultModel | None = None,
+        step_limit_s: float | None = None,
     ) -> None:
-        self.algorithm = guard(algorithm)
+        self.watch = StepWatch(robot, algorithm.name, step_limit_s) if step_limit_s else None
+        self.algorithm = guard(algorithm, self.watch)
         self.config = config  # the algorithm's constants of this robot
         self.robot = robot
         self.records = {"state": algorithm.state} | ({"flood": algorithm.flood} if algorithm.flood else {})
@@ -121,6 +123,8 @@ class RobotAgent:
             self.transport.advertise(key)
         handles.append(self.transport.serve(self._publish_keys["state"], lambda: self._last_state))
         handles.append(self.transport.declare_token(self.keys.alive("robot", i)))
+        if self.watch is not None:
+            self.watch.start()
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._inbox_loop(inbox))
@@ -132,6 +136,8 @@ class RobotAgent:
         except* _Stopped:
             pass
         finally:
+            if self.watch is not None:
+                self.watch.stop()
             for subs in self.subscriptions.values():
                 for h in subs:
                     h.close()

@@ -50,6 +50,7 @@ ACTS = {
         "out = [m for m in out if not isinstance(m, CommandMsg)]",
         "on_observation of robot 1 sent 0 commands and 1 RobotStateMsg records, expected one of each",
     ),
+    "hangs": ("__import__('time').sleep(60)", "on_observation of robot 1 has not returned in 10 s"),
     "nan-velocity": (
         "out = [replace(m, velocity=Point2(math.nan, 0.0)) if isinstance(m, CommandMsg) else m for m in out]",
         "on_observation of robot 1 raised WireError: CommandMsg.velocity: expected finite numbers",
@@ -74,7 +75,7 @@ def hostile(tmp_path, monkeypatch, request):
     plugins.forget()
 
 
-@pytest.mark.parametrize("hostile", list(ACTS), indirect=True)
+@pytest.mark.parametrize("hostile", [a for a in ACTS if a != "hangs"], indirect=True)  # lockstep has no watch
 def test_a_plugin_breaking_a_rule_mid_run_is_one_line_and_the_log_before_it_is_kept(hostile, tmp_path):
     log = tmp_path / "hostile.mcap"
     overrides = [x for o in [*SMALL, "algorithm.kind=hostile", "run.duration=5"] for x in ("-s", o)]
@@ -136,9 +137,10 @@ def test_a_control_step_is_held_to_one_command_and_one_state_and_the_timer_to_no
 
 
 @pytest.mark.processes
-@pytest.mark.parametrize("hostile", ["raises"], indirect=True)
-def test_a_robot_process_whose_plugin_raises_fails_the_run_naming_it(hostile, tmp_path):
-    """Its process says the one line and exits 1; the run, however far the others got, exits 1 and names it."""
+@pytest.mark.parametrize("hostile", ["raises", "hangs"], indirect=True)
+def test_a_robot_process_whose_plugin_raises_or_hangs_fails_the_run_naming_it(hostile, tmp_path):
+    """Its process says the one line and exits 1 (a hung step: once the watch's 10 s have passed); the run,
+    however far the others got, exits 1 and names it."""
     import os
 
     from conftest import REAL_RUN
@@ -146,7 +148,7 @@ def test_a_robot_process_whose_plugin_raises_fails_the_run_naming_it(hostile, tm
 
     site = next(p for p in map(Path, sys.path) if (p / "hostile-0.1.dist-info").is_dir())
     args = ["-m", "world.cli", "run", "--logs", str(tmp_path), "--run-id", "hostile"]
-    for override in [*REAL_RUN, "algorithm.kind=hostile", "run.duration=10"]:
+    for override in [*REAL_RUN, "algorithm.kind=hostile", "run.duration=40", "run.stop_on_convergence=false"]:
         args += ["-s", override]
     spawned = Spawned()
     env = {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
@@ -157,7 +159,7 @@ def test_a_robot_process_whose_plugin_raises_fails_the_run_naming_it(hostile, tm
         spawned.reap()
     out = (tmp_path / "launcher.log").read_text()
     assert code == 1, out[-3000:]
-    said = "robot 1: error: algorithm hostile: on_observation of robot 1 raised ValueError: boom"
+    said = f"robot 1: error: algorithm hostile: {ACTS[hostile][1]}"
     assert "robot1 FAILED" in out and said in out, out[-3000:]
     assert said in (tmp_path / "hostile.d" / "robot1.log").read_text()
     assert not [name for name, pid in pids.items() if alive(pid)]
