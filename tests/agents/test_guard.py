@@ -50,6 +50,10 @@ ACTS = {
         "out = [m for m in out if not isinstance(m, CommandMsg)]",
         "on_observation of robot 1 sent 0 commands and 1 RobotStateMsg records, expected one of each",
     ),
+    "huge-velocity": (  # finite, but what every process's receiver refuses: lockstep refuses it too
+        "out = [replace(m, velocity=Point2(1e300, 0.0)) if isinstance(m, CommandMsg) else m for m in out]",
+        "robot 1 sent command.velocity: expected components of at most 1e6",
+    ),
     "hangs": ("__import__('time').sleep(60)", "on_observation of robot 1 has not returned in 10 s"),
     "nan-velocity": (
         "out = [replace(m, velocity=Point2(math.nan, 0.0)) if isinstance(m, CommandMsg) else m for m in out]",

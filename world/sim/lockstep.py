@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 
 from agents.algorithm import RobotSetup, key_kind, neighbours_of
-from agents.guard import guard
+from agents.guard import AlgorithmFailure, guard
 from agents.plugins import algorithm_of, params_of
 from protocol.clock import ClockModel, clock_models
+from protocol.errors import WireError
 from protocol.faults import FaultModel, ReceiverFaults
 from protocol.lifecycle import lease_for
 from protocol.recording import LOCKSTEP_EPOCH_NS, LogSink
@@ -41,7 +42,7 @@ from protocol.records import (
     WorldSummary,
 )
 from protocol.scenario import Scenario
-from protocol.wire import Record
+from protocol.wire import Limits, Record
 from world.sim.model import WorldModel
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import Truth
@@ -120,6 +121,7 @@ class Lockstep:
         self.n = n = s.robots.count
         self.dt = s.run.dt
         self.algorithm = guard(algorithm_of(s))
+        self.limits = Limits.of(s)
         params = params_of(s, self.algorithm)
         known = truth.phi_grid if self.algorithm.needs_truth else None
         self.configs = [
@@ -248,6 +250,10 @@ class Lockstep:
         self.push((tick + 1) * self.dt, TICK, "tick", payload=tick + 1)
 
     def send(self, t: float, msg: Record) -> None:
+        try:  # what a process's receivers would refuse is refused here too: the runtimes stay alike
+            msg.check(self.limits)
+        except (WireError, ValueError) as exc:
+            raise AlgorithmFailure(f"algorithm {self.algorithm.name}: robot {msg.robot} sent {exc}") from None
         self.stamps.robot(f"/robot/{msg.robot}/{key_kind(self.algorithm, msg)}", msg, t)
         if isinstance(msg, TourEvent):
             self.tours[msg.robot] = list(msg.centres)
