@@ -7,6 +7,7 @@ no network but the build's own."""
 from __future__ import annotations
 
 import json
+import shutil
 import site
 import subprocess
 import sys
@@ -28,10 +29,16 @@ def run(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProc
     return done
 
 
+SKIP = (".git", ".venv", "venv", "logs", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis")
+
+
 @pytest.fixture(scope="module")
 def dist(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("dist")
-    run(sys.executable, "-m", "build", "--sdist", "--wheel", "--outdir", str(out), str(ROOT), cwd=out, timeout=900)
+    """The sdist and the wheel, built from a copy of the checkout: a build writes build/ and *.egg-info
+    beside its sources, and a test writes nothing into the checkout."""
+    out, source = tmp_path_factory.mktemp("dist"), tmp_path_factory.mktemp("source") / "project"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*SKIP))
+    run(sys.executable, "-m", "build", "--sdist", "--wheel", "--outdir", str(out), str(source), cwd=out, timeout=900)
     return out
 
 
