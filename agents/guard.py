@@ -18,10 +18,12 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from agents.algorithm import Algorithm
 from protocol.errors import RuntimeFailure, one_line
 from protocol.lifecycle import ExitStatus
-from protocol.records import CommandMsg, Observation
+from protocol.records import CommandMsg, EventMsg, Observation
 from protocol.wire import Record
 
 log = logging.getLogger(__name__)
@@ -79,6 +81,7 @@ class Guarded:
     def __init__(self, algorithm: Algorithm, watch: StepWatch | None = None) -> None:
         self.inner = algorithm
         self.watch = watch
+        self.basis_size: int | None = None  # m, once a world knows it: basis_parameters must give (m,)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
@@ -110,9 +113,10 @@ class Guarded:
             raise AlgorithmFailure(f"{self._who(method, robot)} returned {_kind(got)}, expected (state, [records])")
         state, out = got
         out = list(out)
+        own = tuple(t for t in (CommandMsg, EventMsg, self.inner.state, getattr(self.inner, "flood", None)) if t)
         for msg in out:
-            if not isinstance(msg, Record):
-                raise AlgorithmFailure(f"{self._who(method, robot)} sent {_kind(msg)}, expected records")
+            if not isinstance(msg, own):
+                raise AlgorithmFailure(f"{self._who(method, robot)} sent {_kind(msg)}, none of its records")
             if getattr(msg, "robot", robot) != robot:
                 raise AlgorithmFailure(f"{self._who(method, robot)} sent a record as robot {msg.robot}")
         commands = [m for m in out if isinstance(m, CommandMsg)]
@@ -161,10 +165,21 @@ class Guarded:
         return self._call("event_seq", robot, state)
 
     def estimate(self, config: Any, record: Any, xs: Any, ys: Any) -> Any:
-        return self._call("estimate", getattr(record, "robot", None), config, record, xs, ys)
+        robot = getattr(record, "robot", None)
+        grid = self._call("estimate", robot, config, record, xs, ys)
+        if grid is not None and not (isinstance(grid, np.ndarray) and grid.shape == (len(ys), len(xs))):
+            raise AlgorithmFailure(
+                f"{self._who('estimate', robot)} gave {_kind(grid)}, expected ({len(ys)}, {len(xs)})"
+            )
+        return grid
 
     def basis_parameters(self, record: Any) -> Any:
-        return self._call("basis_parameters", getattr(record, "robot", None), record)
+        robot = getattr(record, "robot", None)
+        a = self._call("basis_parameters", robot, record)
+        want = (self.basis_size,) if self.basis_size is not None else None
+        if a is not None and not (isinstance(a, np.ndarray) and a.ndim == 1 and (want is None or a.shape == want)):
+            raise AlgorithmFailure(f"{self._who('basis_parameters', robot)} gave {_kind(a)}, expected (m,) = {want}")
+        return a
 
 
 def guard(algorithm: Algorithm | Guarded, watch: StepWatch | None = None) -> Guarded:
@@ -174,5 +189,7 @@ def guard(algorithm: Algorithm | Guarded, watch: StepWatch | None = None) -> Gua
 
 
 def _kind(value: Any) -> str:
-    text = repr(value)
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    text = " ".join(repr(value).split())
     return f"{type(value).__name__} {text[:60]}{'...' if len(text) > 60 else ''}"

@@ -168,3 +168,26 @@ def test_a_robot_process_whose_plugin_raises_or_hangs_fails_the_run_naming_it(ho
     assert said in (tmp_path / "hostile.d" / "robot1.log").read_text()
     assert not [name for name, pid in pids.items() if alive(pid)]
     assert read_run(tmp_path / "hostile.mcap").damage.ok
+
+
+def test_an_estimate_or_parameters_of_the_wrong_shape_are_refused_naming_what_was_expected():
+    class Shapes:
+        name, state = "shapes", STANDARD.state
+
+        def estimate(self, config, record, xs, ys):
+            return np.zeros((3, 3))
+
+        def basis_parameters(self, record):
+            return np.zeros(2)
+
+    g = guard(Shapes())
+    with pytest.raises(
+        AlgorithmFailure, match=r"^algorithm shapes: estimate gave an array of shape \(3, 3\), expected"
+    ):
+        g.estimate(None, None, np.zeros(5), np.zeros(4))
+    assert g.basis_parameters(None).shape == (2,)  # until a world says what m is
+    g.basis_size = 36
+    with pytest.raises(
+        AlgorithmFailure, match=r"basis_parameters gave an array of shape \(2,\), expected \(m,\) = \(36,\)"
+    ):
+        g.basis_parameters(None)

@@ -103,6 +103,7 @@ class WorldModel:
         self.scenario = scenario
         self.truth = truth
         self.algorithm = guard(algorithm or algorithm_of(scenario))
+        self.algorithm.basis_size = truth.optimal.a.size
         self.reader = reader if reader is not None else algorithm_reader(scenario, truth, self.algorithm)
         self.has_bound = "bound-17" in self.algorithm.properties  # the world keeps each Lambda_j only then
         self.has_consensus = "consensus" in self.algorithm.properties
