@@ -140,7 +140,9 @@ def real_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("real-run")
     spawned = Spawned()
     args = ["-m", "world.cli", "run", "--logs", str(tmp), "--run-id", "clean"]
-    for override in REAL_RUN:
+    # in real time: at twice it, the suite's own load at its start made the world miss 74 of 535 ticks in
+    # one CI run of three, and the robots settled elsewhere (cost 1.16 of lockstep's)
+    for override in [*REAL_RUN, "network.speedup=1"]:
         args += ["-s", override]
     try:
         proc = spawned.start(args, log=tmp / "launcher.log")
