@@ -82,6 +82,8 @@ class Guarded:
         self.inner = algorithm
         self.watch = watch
         self.basis_size: int | None = None  # m, once a world knows it: basis_parameters must give (m,)
+        kinds = (CommandMsg, EventMsg, algorithm.state, getattr(algorithm, "flood", None))
+        self._sendable = tuple(t for t in kinds if t)  # what its steps may send
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
@@ -113,9 +115,8 @@ class Guarded:
             raise AlgorithmFailure(f"{self._who(method, robot)} returned {_kind(got)}, expected (state, [records])")
         state, out = got
         out = list(out)
-        own = tuple(t for t in (CommandMsg, EventMsg, self.inner.state, getattr(self.inner, "flood", None)) if t)
         for msg in out:
-            if not isinstance(msg, own):
+            if not isinstance(msg, self._sendable):
                 raise AlgorithmFailure(f"{self._who(method, robot)} sent {_kind(msg)}, none of its records")
             if getattr(msg, "robot", robot) != robot:
                 raise AlgorithmFailure(f"{self._who(method, robot)} sent a record as robot {msg.robot}")

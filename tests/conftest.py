@@ -90,6 +90,16 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=lambda item: 0 if is_realtime(item) else 1 if item.get_closest_marker("slow") else 2)
 
 
+class Capture:
+    """A log sink that keeps every record (topic, record, stamps), to replay them into a RunLog later."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[str, object, dict]] = []
+
+    def add(self, topic: str, record: object, **stamps: int) -> None:
+        self.records.append((topic, record, stamps))
+
+
 def small_scenario(*overrides: str) -> Scenario:
     """Four robots, a 6 x 6 basis and a coarse grid: a whole robust run takes a few seconds."""
     return load_scenario(None, [*SMALL, *overrides])

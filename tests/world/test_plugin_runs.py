@@ -6,12 +6,11 @@ line."""
 from __future__ import annotations
 
 import json
-from typing import Any
 
 import jsonschema
 import numpy as np
 import pytest
-from conftest import rac_in_process, small_scenario
+from conftest import Capture, rac_in_process, small_scenario
 from mcap.reader import make_reader
 from msgspec.structs import replace
 
@@ -75,14 +74,6 @@ def test_rac_inspect_and_rac_plot_read_it(gp_log, tmp_path):
     run = read_run(gp_log)
     assert run.algorithm.name == "gp" and run.phi_hat(0).shape == run.grid("phi").shape
     assert np.isnan(run.final_a_hat()).all()  # it has no parameters in the paper's basis
-
-
-class Capture:
-    def __init__(self) -> None:
-        self.records: list[tuple[str, Any, dict]] = []
-
-    def add(self, topic: str, record: Any, **stamps: int) -> None:
-        self.records.append((topic, record, stamps))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from conftest import rac_in_process, small_scenario
+from conftest import Capture, rac_in_process, small_scenario
 from log_edits import rewrite_log
 from msgspec.structs import replace
 
@@ -21,16 +21,6 @@ from world.analysis.runlog import RunLog, RunLogBuilder, read_run
 from world.sim.lockstep import run_lockstep
 from world.sim.resolve import resolve_scenario
 from world.sim.truth import compute_truth, run_context
-
-
-class Capture:
-    """A log sink that keeps every record, to replay them later."""
-
-    def __init__(self) -> None:
-        self.records: list[tuple[str, Any, dict]] = []
-
-    def add(self, topic: str, record: Any, **stamps: int) -> None:
-        self.records.append((topic, record, stamps))
 
 
 @pytest.fixture(scope="module")
