@@ -3,6 +3,10 @@
 Solved with Google OR-Tools' routing solver (first solution by cheapest arc, then greedy local
 descent to a local optimum). It is deterministic for a given input, which the lockstep runner's
 bit-identical replay needs, and needs no time limit at the ~25 points a robot owns.
+
+The arc costs go to the solver as a matrix, not a Python callback: a callback runs Python inside the
+solve, where a signal's KeyboardInterrupt is swallowed by the binding (the solve then goes on with zero
+costs, a different tour, and Ctrl-C is lost). With the matrix the interrupt comes after the solve.
 """
 
 from __future__ import annotations
@@ -26,14 +30,9 @@ def plan_tour(start: np.ndarray, points: np.ndarray) -> np.ndarray:
     end = k + 1  # a free end depot: arriving there costs nothing, so the path is open
     cost = np.zeros((k + 2, k + 2), dtype=np.int64)
     cost[: k + 1, : k + 1] = dist
-    cost = cost.tolist()
     manager = pywrapcp.RoutingIndexManager(k + 2, 1, [0], [end])
     routing = pywrapcp.RoutingModel(manager)
-
-    def arc(i: int, j: int) -> int:
-        return cost[manager.IndexToNode(i)][manager.IndexToNode(j)]
-
-    routing.SetArcCostEvaluatorOfAllVehicles(routing.RegisterTransitCallback(arc))
+    routing.SetArcCostEvaluatorOfAllVehicles(routing.RegisterTransitMatrix(cost.tolist()))
     search = pywrapcp.DefaultRoutingSearchParameters()
     search.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
     search.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT

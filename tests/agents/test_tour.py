@@ -33,3 +33,22 @@ def test_large_tours_visit_everything_once_deterministically_and_beat_nearest_ne
         left.remove(nxt)
         here = pts[nxt]
     assert path_length(start, pts[order]) <= path_length(start, pts[greedy]) + 1e-9
+
+
+def test_an_interrupt_during_the_solve_is_raised_not_lost():
+    """Ctrl-C in the middle of a solve raises KeyboardInterrupt (with a Python arc-cost callback, the
+    binding swallowed it inside the solve and returned a different tour)."""
+    import os
+    import signal
+    import threading
+
+    pts = np.random.default_rng(3).uniform(0, 1, (300, 2))  # a solve of about a second
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            plan_tour(np.zeros(2), pts)
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGINT, previous)

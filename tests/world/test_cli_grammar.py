@@ -235,6 +235,39 @@ def test_exit_130_interrupted(tmp_path):
     assert "rac: interrupted" in (tmp_path / "out.log").read_text()
 
 
+def test_an_interrupt_while_rac_loads_its_commands_is_exit_130_in_one_line(monkeypatch, capsys):
+    import world.cli
+    from protocol.lifecycle import ExitStatus
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(world.cli, "build_parser", interrupted)  # Ctrl-C while the commands' modules load
+    assert world.cli.main(["lockstep"]) == world.cli.INTERRUPTED == ExitStatus.INTERRUPTED
+    assert capsys.readouterr().err == "rac: interrupted\n"
+
+
+def test_an_interrupt_that_went_through_a_nested_pyrun_call_still_exits_130(tmp_path):
+    """CPython remembers a KeyboardInterrupt that left a nested ``PyRun_*`` call (scipy's import makes one)
+    and, unless the flag is reset, a ``python -m`` process ends by SIGINT (-2) though ``rac`` caught it."""
+    import subprocess
+    import sys
+
+    (tmp_path / "interrupted_rac.py").write_text(
+        "import ctypes, sys\n"
+        "import world.cli\n"
+        "def interrupted():\n"
+        "    ctypes.pythonapi.PyRun_SimpleString(b'raise KeyboardInterrupt')  # the flag is set\n"
+        "    raise KeyboardInterrupt\n"
+        "world.cli.build_parser = interrupted\n"
+        "sys.exit(world.cli.main(['lockstep']))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-m", "interrupted_rac"], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 130 and done.stderr.splitlines()[-1] == "rac: interrupted", done
+
+
 @pytest.mark.processes
 def test_lockstep_json_is_one_document_through_a_pipe():
     """``rac lockstep --json | python -c 'import json, sys; json.load(sys.stdin)'`` exits 0."""

@@ -14,7 +14,6 @@ import argparse
 import os
 import sys
 
-from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
 from world.cli.common import DryRun, Parser, global_options
 
 NODES = {
@@ -24,6 +23,7 @@ NODES = {
     "router": ("world.nodes.router", "the Zenoh router of a host"),
     "live": ("world.nodes.live", "a run's live Foxglove WebSocket view"),
 }
+INTERRUPTED = 130  # ExitStatus.INTERRUPTED, before protocol.lifecycle (and asyncio) is loaded
 GLOBAL_FLAGS = ("-v", "--verbose", "-q", "--quiet")
 
 EPILOG = """\
@@ -70,6 +70,8 @@ def _node(argv: list[str]) -> tuple[str, list[str]] | None:
     if rest and rest[0] in NODES:
         given = argv[: len(argv) - len(rest)]
         if given:  # the process reads the level from its environment (protocol.lifecycle.configure_logging)
+            from protocol.lifecycle import configure_logging
+
             configure_logging(
                 "rac", verbose="-v" in given or "--verbose" in given, quiet="-q" in given or "--quiet" in given
             )
@@ -78,13 +80,35 @@ def _node(argv: list[str]) -> tuple[str, list[str]] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    try:
+        return _main(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:  # at any point, its loading and parsing too: one line, not a traceback
+        _forget_unhandled_interrupt()
+        print("rac: interrupted", file=sys.stderr)
+        return INTERRUPTED
+
+
+def _forget_unhandled_interrupt() -> None:
+    """An interrupt that went through a nested ``PyRun_*`` call (scipy's import makes one) sets CPython's
+    "unhandled KeyboardInterrupt" flag, and catching it later does not clear it: the interpreter then ends
+    itself by SIGINT (status -2) instead of with our 130. Any successful ``PyRun_*`` call resets the flag."""
+    try:
+        import ctypes
+
+        ctypes.pythonapi.PyRun_SimpleString(b"pass")
+    except (ImportError, AttributeError, OSError):  # not CPython: it has no such flag either
+        pass
+
+
+def _main(argv: list[str]) -> int:
     node = _node(argv)
     if node is not None:  # become that process: ``rac router --listen ...`` is ``python -m ...``
         module, rest = node
         os.execv(sys.executable, [sys.executable, "-m", module, *rest])
-    pin_blas()
     from protocol.errors import RacError, RuntimeFailure, one_line
+    from protocol.lifecycle import ExitStatus, configure_logging, pin_blas
+
+    pin_blas()
 
     try:
         args = build_parser().parse_args(argv)
@@ -102,6 +126,3 @@ def main(argv: list[str] | None = None) -> int:
     except RacError as exc:  # ConfigError, FieldDataError, LogReadError, WireError
         print(f"rac: error: {one_line(str(exc))}", file=sys.stderr)
         return ExitStatus.FAILED if getattr(args, "working", False) else ExitStatus.USAGE
-    except KeyboardInterrupt:
-        print("rac: interrupted", file=sys.stderr)
-        return ExitStatus.INTERRUPTED

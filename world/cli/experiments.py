@@ -232,7 +232,7 @@ def _basis_sizes(text: str) -> list[int]:
 
 
 def add_experiment_parsers(sub) -> None:
-    from world.experiments.estimators import DEAD_ZONES
+    from agents.estimator import DEAD_ZONES
 
     p = command(
         sub, "compare", "the paper's comparison: robust, standard, clairvoyant over seeds", scenario=True, report=True

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import socket
 import struct
 import time
@@ -18,6 +19,7 @@ from conftest import REAL_RUN
 from foxglove_reader import datatypes
 from mcap.reader import make_reader
 from procs import Spawned
+from websockets.exceptions import ConnectionClosed
 
 from protocol import foxglove
 from protocol.keys import topic_of
@@ -31,7 +33,6 @@ pytestmark = pytest.mark.realtime
 LAYOUT = Path(__file__).resolve().parents[3] / "world" / "foxglove" / "layout.json"
 LIMITS = Limits(n=4, m=36)
 SUBPROTOCOL = "foxglove.sdk.v1"
-VIZ_WALL_S = 1.0  # network.viz_interval = 2 simulated s at speed-up 2
 ADVERTISE_LAG_NS = 1_000_000_000  # a topic's first message reaches the live client within this (wall)
 
 
@@ -75,6 +76,14 @@ class FoxgloveClient:
             subs.append({"id": sub, "channelId": self.channels[topic]["id"]})
         await self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
+    async def until_closed(self, timeout: float) -> None:
+        async with asyncio.timeout(timeout):
+            try:
+                while True:
+                    await self._control(await self.ws.recv())
+            except ConnectionClosed:
+                return
+
     async def next_message(self, timeout: float) -> tuple[str, int, bytes]:
         async with asyncio.timeout(timeout):
             while True:
@@ -83,7 +92,7 @@ class FoxgloveClient:
                     return got
 
 
-async def _watch(port: int) -> dict:
+async def _watch(port: int, stop_run) -> dict:
     from websockets.asyncio.client import connect
 
     url = f"ws://127.0.0.1:{port}"
@@ -102,16 +111,17 @@ async def _watch(port: int) -> dict:
             await late.until_advertised({"/viz/scene"}, timeout=10)
             subscribed_ns = time.time_ns()
             await late.subscribe(["/viz/scene"])
-            topic, log_time, payload = await late.next_message(timeout=VIZ_WALL_S / 2)
-            waited_s = (time.time_ns() - subscribed_ns) / 1e9
+            topic, log_time, payload = await late.next_message(timeout=30)
             late_scene = decode(foxglove.SceneUpdate, payload, LIMITS)
         await first.until_advertised({"/viz/phi", "/viz/phi_hat"}, timeout=30)
+        stop_run()
+        await first.until_closed(timeout=60)  # every channel the run advertised, to the run's end
         return {
             "watched_until_ns": time.time_ns(),
             "channels": first.channels,
             "server": first.server_info,
             "decoded": decoded,
-            "late": (topic, log_time, subscribed_ns, waited_s, late_scene),
+            "late": (topic, log_time, subscribed_ns, late_scene),
         }
 
 
@@ -119,23 +129,32 @@ def test_a_foxglove_client_watches_the_run_live_and_a_late_one_gets_the_latest_s
     port = _free_port()
     spawned = Spawned()
     args = ["-m", "world.cli", "run", "--logs", str(tmp_path), "--run-id", "live", "--live", str(port)]
-    for override in [*REAL_RUN, "network.viz_interval=2.0"]:
+    # a run that cannot end while it is watched (one that converged in 15 s of a loaded CI host's wall time
+    # closed the connection under the client): the test ends it, and a stopped run's log is intact
+    for override in [*REAL_RUN, "network.viz_interval=2.0", "run.duration=600", "run.stop_on_convergence=false"]:
         args += ["-s", override]
     try:
         launcher = spawned.start(args, log=tmp_path / "launcher.log")
         wait_for_output(launcher, tmp_path / "live.d" / "live.log", "live view on ws://", timeout=60)
-        seen = asyncio.run(_watch(port))
-        # converged, or (a loaded host missing ticks) its time limit: what is watched is the same either way
-        assert launcher.wait(timeout=300) in (0, 3), (tmp_path / "launcher.log").read_text()
+
+        def stop_run() -> None:
+            assert launcher.poll() is None, _tail(tmp_path)
+            launcher.send_signal(signal.SIGINT)
+
+        try:
+            seen = asyncio.run(_watch(port, stop_run))
+        except (ConnectionClosed, TimeoutError) as exc:
+            pytest.fail(f"the live view: {type(exc).__name__} {exc}\n{_tail(tmp_path)}")
+        assert launcher.wait(timeout=120) == 130, _tail(tmp_path)
     finally:
         spawned.reap()
     assert seen["server"]["name"] == "rac live"
     scene, truth = seen["decoded"]["/viz/scene"], seen["decoded"]["/world/truth"]
     assert isinstance(scene, foxglove.SceneUpdate) and len(scene.entities) > 0
     assert isinstance(truth, TruthMsg) and truth.cost > 0
-    topic, log_time, subscribed_ns, waited_s, _ = seen["late"]
-    assert topic == "/viz/scene" and log_time < subscribed_ns  # a scene from before it joined ...
-    assert waited_s < VIZ_WALL_S / 2  # ... at once, not at the next scene
+    topic, log_time, subscribed_ns, _ = seen["late"]
+    # a scene from before it joined: the latest, replayed to it (a client is sent only what comes after)
+    assert topic == "/viz/scene" and log_time < subscribed_ns
     # the same channels and schemas as the log
     with (tmp_path / "live.mcap").open("rb") as f:
         summary = make_reader(f).get_summary()
@@ -160,6 +179,14 @@ def test_a_foxglove_client_watches_the_run_live_and_a_late_one_gets_the_latest_s
     assert {t for t, ns in first_seen.items() if ns < before} <= set(seen["channels"])
     out = (tmp_path / "live.d" / "live.log").read_text()
     assert "messages forwarded" in out and "0 rejected" in out
+
+
+def _tail(tmp_path: Path) -> str:
+    return "\n".join(
+        f"{name}: ...{path.read_text()[-2000:]}"
+        for name, path in (("live", tmp_path / "live.d" / "live.log"), ("launcher", tmp_path / "launcher.log"))
+        if path.exists()
+    )
 
 
 def first_log_times(path: Path, topics: set[str]) -> dict[str, int]:
