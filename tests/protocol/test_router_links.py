@@ -124,17 +124,26 @@ def hub(pki):
     session.close()
 
 
-def _spoke(pki, link: str, *, ca: Authority | None = None, signer: Authority | None = None, password: str = "s3cret"):
+def _spoke(
+    pki,
+    link: str,
+    *,
+    ca: Authority | None = None,
+    signer: Authority | None = None,
+    password: str = "s3cret",
+    link_timeout_s: float = 1.0,  # what a refusal waits; a link that comes up returns at once
+):
     _, lab, _, users = pki
     cert, key = (signer or lab).issue("spoke", ["127.0.0.3"])
     extra = tls_extra((ca or lab).path, cert, key, user="rac", password=password, users=users)
-    return open_router(f"tcp/127.0.0.1:{_free('127.0.0.1')}", link_connect=(link,), link_timeout_s=1.0, extra=extra)
+    listen = f"tcp/127.0.0.1:{_free('127.0.0.1')}"
+    return open_router(listen, link_connect=(link,), link_timeout_s=link_timeout_s, extra=extra)
 
 
 @pytest.mark.processes  # Zenoh routers with TLS links, in this process
 def test_a_router_with_the_right_certificate_and_password_links(pki, hub):
     _, link = hub
-    spoke = _spoke(pki, link)
+    spoke = _spoke(pki, link, link_timeout_s=20.0)  # a TLS handshake on a loaded host may take over 1 s
     try:
         assert len(spoke.info.routers_zid()) == 1
     finally:

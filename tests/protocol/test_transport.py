@@ -136,7 +136,7 @@ def test_serve_query_and_fetch(pair):
 
     assert fetch_when_served(b, "rac/r1/scenario", "rac/r1/alive/world", 10.0) == b"hello"
     got = Collector()
-    b.fetch("rac/r1/scenario", got)
+    b.fetch("rac/r1/scenario", got, timeout=10.0)  # the answer comes at once; a loaded host may take longer
     env = got.wait(1)[0]
     assert (env.payload, env.seq, env.stamp_ns) == (b"hello", 4, 99)
     handle.close()

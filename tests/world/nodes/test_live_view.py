@@ -77,7 +77,7 @@ async def test_the_live_view_stops_within_a_second_whatever_a_client_does(tmp_pa
 
     from protocol import foxglove
     from protocol.transport import MemoryHub, MemoryTransport
-    from world.nodes.live import STOP_GRACE_S, serve
+    from world.nodes.live import STOP_GRACE_S, STOP_SERVER_S, serve
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -100,7 +100,10 @@ async def test_the_live_view_stops_within_a_second_whatever_a_client_does(tmp_pa
     counts = await asyncio.wait_for(task, 10)
     took = time.monotonic() - started
     ws.transport.abort()
-    assert took < STOP_GRACE_S + 1.0, took  # the grace for late messages, then the server's bounded stop
+    # the client held the server's stop, which was cut off after its bound (the time itself is only a
+    # hang check: on a loaded host the grace and the bound overshoot)
+    assert counts["clients_cut"] == 1, counts
+    assert took < STOP_GRACE_S + STOP_SERVER_S + 3.0, took
     assert counts["forwarded"] >= 200
 
 

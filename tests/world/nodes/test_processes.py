@@ -190,7 +190,7 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
             "clocks.offset_max=0.02",
             "clocks.drift_ppm_max=100",
             "run.duration=40",
-            "faults.processes=[{kind='crash',robot=1,at=5.0,duration=2.0},{kind='pause',robot=2,at=3.0,duration=2.5}]",
+            "faults.processes=[{kind='crash',robot=1,at=5.0,duration=2.0},{kind='pause',robot=2,at=3.0,duration=5.0}]",
         )
         code = proc.wait(timeout=300)
         pids = pids_of(tmp_path / "faulty.d")
@@ -207,15 +207,17 @@ def test_loss_skew_a_pause_and_a_crash_restart_are_survived_and_checked(tmp_path
     assert [(p.kind, p.robot) for p in run.process_faults] == [
         ("pause", 2),
         ("crash", 1),
-        ("resume", 2),
         ("restart", 1),
+        ("resume", 2),
     ]
+    paused, resumed = (p.t for p in run.process_faults if p.robot == 2)
     messages = [line.message for line in run.world_log]
     assert any("robot 1's process is gone" in m for m in messages)
     assert any("robot 1's process is back" in m for m in messages)
     gone = next(m for m in messages if "robot 2's process is gone" in m)
-    # SIGSTOP at 3 s for 2.5 s: noticed once the 1 s lease (and Zenoh's keep-alive round) ran out, before it resumed
-    assert 3.0 < float(gone.split("t = ")[1].split(" s")[0]) < 5.5
+    # SIGSTOP for 5 s (2.5 wall s, past the 1 s lease and Zenoh's keep-alive round): noticed while it was
+    # stopped, at the times the launcher logged (not the scenario's: a loaded host signals late)
+    assert paused < float(gone.split("t = ")[1].split(" s")[0]) < resumed
     assert any("robot 2's process is back" in m for m in messages)
     assert run.truth_series.alive[-1].all()
     verdicts = {v.name: v for v in run_checks(run)}
@@ -233,9 +235,10 @@ def test_a_killed_robot_leaves_a_run_that_finishes_and_the_others_re_cover(tmp_p
             watch = Watcher(endpoint, "kill", LIMITS)
             try:
                 watch.wait_for(watch.keys.world("truth"), lambda t: t.t >= 6.0, timeout=120)
-                os.kill(pids_of(tmp_path / "kill.d")["robot2"], signal.SIGKILL)
+                victim = pids_of(tmp_path / "kill.d")["robot2"]
+                killed_unix_ns = time.time_ns()
+                os.kill(victim, signal.SIGKILL)
                 dropped = watch.wait_for(watch.keys.world("truth"), lambda t: not t.alive[2], timeout=30)
-                assert dropped.t < 9.0  # liveliness noticed it within the lease
             finally:
                 watch.close()
             code = launcher.wait(timeout=240)
@@ -243,6 +246,11 @@ def test_a_killed_robot_leaves_a_run_that_finishes_and_the_others_re_cover(tmp_p
         spawned.reap()
     assert code == 3  # the time limit: stop_on_convergence is off
     run = read_run(tmp_path / "kill.mcap")
+    # liveliness noticed it within the 1 s lease and Zenoh's keep-alive round (1.5 wall s), counted from the
+    # run's own clock at the kill (the test's watcher saw t = 6 s, later on a loaded host)
+    speedup = float(next(o for o in RUN if o.startswith("network.speedup=")).split("=")[1])
+    killed_t = (killed_unix_ns - run.start_unix_ns) * speedup / 1e9
+    assert killed_t < dropped.t < killed_t + 1.5 * speedup + 0.5, (killed_t, dropped.t)
     assert run.last_truth.alive.tolist() == [True, True, False, True]
     errors = [e for i, e in enumerate(run.last_truth.centroid_error) if i != 2]
     assert max(errors) < 0.01  # the three survivors sit at their centroids of the re-partitioned Q
@@ -293,16 +301,18 @@ def _endpoint_from(log: Path, timeout: float) -> str:
     raise TimeoutError(f"the launcher never named its router:\n{log.read_text()[-2000:]}")
 
 
-def _kill_during_run(tmp_path: Path, run_id: str, victim: str) -> tuple[int, float, str]:
+def _kill_during_run(tmp_path: Path, run_id: str, victim: str) -> tuple[int, float, str, int]:
     """Start a run with its own router, SIGKILL ``victim`` at t = 3 s; (launcher status, seconds from the kill
-    to the launcher's exit, its output)."""
+    to the launcher's exit, its output, the Unix time of the kill in ns)."""
     spawned = Spawned()
     try:
         launcher = rac_run(spawned, tmp_path, run_id, "run.duration=120", "run.stop_on_convergence=false")
         watch = Watcher(_endpoint_from(tmp_path / f"{run_id}.launcher.log", 120), run_id, LIMITS)
         try:
             watch.wait_for(watch.keys.world("truth"), lambda t: t.t >= 3.0, timeout=120)
-            os.kill(pids_of(tmp_path / f"{run_id}.d")[victim], signal.SIGKILL)
+            victim_pid = pids_of(tmp_path / f"{run_id}.d")[victim]
+            killed_unix_ns = time.time_ns()
+            os.kill(victim_pid, signal.SIGKILL)
             killed = time.monotonic()
         finally:
             watch.close()
@@ -312,26 +322,28 @@ def _kill_during_run(tmp_path: Path, run_id: str, victim: str) -> tuple[int, flo
     finally:
         spawned.reap()
     assert not [name for name, pid in pids.items() if alive(pid)]
-    return code, took, (tmp_path / f"{run_id}.launcher.log").read_text()
+    return code, took, (tmp_path / f"{run_id}.launcher.log").read_text(), killed_unix_ns
 
 
 @pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_a_sigkilled_recorder_stops_the_run_and_says_how_far_the_log_goes(tmp_path):
-    code, took, out = _kill_during_run(tmp_path, "rec", "recorder")
+    code, took, out, killed_unix_ns = _kill_during_run(tmp_path, "rec", "recorder")
     assert code == 1 and took < 10, out[-3000:]
     assert "the recorder (pid" in out and "exited with status -9" in out
     assert "INCOMPLETE" in out and "never finished it; it covers the run up to t = " in out
     covered = float(out.split("covers the run up to t = ")[1].split(" s")[0])
     speedup = float(next(o for o in RUN if o.startswith("network.speedup=")).split("=")[1])
-    # killed just after t = 3 s; flushed every wall second: at most that much (speedup x 1 s simulated) is lost
-    assert 3.0 - speedup * 1.0 - 0.3 <= covered <= 3.6
     run = read_run(tmp_path / "rec.mcap")  # what it wrote reads back
     assert run.damage.truncated and run.last_truth is not None
+    # the run's own clock at the kill (the test's watcher saw t = 3 s, later on a loaded host); flushed every
+    # wall second: at most that much (speedup x 1 s simulated) is lost, and nothing from after the kill is there
+    killed_t = (killed_unix_ns - run.start_unix_ns) * speedup / 1e9
+    assert killed_t - speedup * 1.0 - 0.3 <= covered <= killed_t + 0.3, (covered, killed_t)
 
 
 @pytest.mark.realtime("lifecycle")  # its assertions hold whether or not the run keeps time
 def test_a_router_death_is_noticed_and_the_teardown_is_quick(tmp_path):
-    code, took, out = _kill_during_run(tmp_path, "rtr", "router")
+    code, took, out, _ = _kill_during_run(tmp_path, "rtr", "router")
     assert code == 1, out[-3000:]
     assert "the router (pid" in out
     assert took < 5.0, f"teardown took {took:.1f} s"
