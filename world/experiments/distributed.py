@@ -81,11 +81,27 @@ def probe_scheduler(address: str, timeout: float) -> None:
         raise RuntimeFailure(f"no Dask scheduler at {address} ({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
+def local_cluster(workers: int) -> Any:
+    """A Dask LocalCluster of ``workers`` single-threaded worker processes on 127.0.0.1, no dashboard. Its
+    scheduler's HTTP server (health, metrics) takes a free loopback port: Dask's own default, 8787, may be
+    another cluster's on the same machine (Dask then warns and moves, a test's warnings-as-errors fail)."""
+    from distributed import LocalCluster
+
+    return LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        host="127.0.0.1",
+        processes=True,
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+    )
+
+
 @contextmanager
 def dask_client(scheduler: Scheduler | str) -> Iterator[Any]:
     """A client of the scheduler; for ``local[:N]``, of a cluster of N single-threaded worker processes on
     127.0.0.1 (no dashboard), made for the sweep and closed after it."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     scheduler = Scheduler(scheduler) if isinstance(scheduler, str) else scheduler
     address = check_scheduler(scheduler.address)
@@ -93,9 +109,7 @@ def dask_client(scheduler: Scheduler | str) -> Iterator[Any]:
     try:
         if address.startswith("local"):
             workers = int(address[6:]) if ":" in address else max(1, os.cpu_count() or 1)
-            cluster = LocalCluster(
-                n_workers=workers, threads_per_worker=1, host="127.0.0.1", dashboard_address=None, processes=True
-            )
+            cluster = local_cluster(workers)
             address = cluster.scheduler_address
         else:
             probe_scheduler(address, scheduler.connect_timeout_s)

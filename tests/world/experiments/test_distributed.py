@@ -15,7 +15,7 @@ from conftest import rac_in_process, small_scenario
 from protocol.errors import ConfigError, RuntimeFailure
 from protocol.wire import dumps
 from protocol.zenoh_transport import free_loopback_endpoint
-from world.experiments.distributed import Scheduler, check_scheduler, dask_client
+from world.experiments.distributed import Scheduler, check_scheduler, dask_client, local_cluster
 from world.experiments.sweeps import Axis, points_at_once, run_sweep
 
 AXES = [Axis("faults.loss_rate", (0.0, 0.1, 0.2, 0.3))]
@@ -28,13 +28,43 @@ def _same_outcome(row: dict) -> str:
 
 
 @pytest.mark.processes
+def test_a_local_cluster_listens_on_loopback_only_and_not_on_dasks_default_port():
+    """With Dask's default HTTP port (8787) taken, as by another cluster on the machine, a local cluster
+    starts without a warning, and every socket this process listens on is a loopback one."""
+    import socket
+    import warnings
+
+    import psutil
+
+    holder = socket.socket()
+    try:
+        try:
+            holder.bind(("127.0.0.1", 8787))
+            holder.listen()
+        except OSError:
+            pass  # taken already: the case itself
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            with local_cluster(1) as cluster:
+                listening = [
+                    c.laddr
+                    for c in psutil.Process().net_connections(kind="inet")
+                    if c.status == psutil.CONN_LISTEN and c.laddr.port != 8787
+                ]
+                assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+    finally:
+        holder.close()
+    assert listening and all(addr.ip in ("127.0.0.1", "::1") for addr in listening), listening
+
+
+@pytest.mark.processes
 def test_24_lockstep_points_on_dask_equal_the_local_backend_despite_a_killed_worker():
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     scenario = small_scenario("run.duration=2.0", "faults.loss=bernoulli")
     local = run_sweep(scenario, AXES, SEEDS, workers=2, show_progress=False)
     with (
-        LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster,
+        local_cluster(2) as cluster,
         Client(cluster) as client,
     ):
         killed: list[int] = []
