@@ -79,6 +79,7 @@ class RunMonitor:
         self.limits = Limits.of(scenario)
         self.watched = Watched()
         self.latest: TruthMsg | None = None
+        self._said: TruthMsg | None = None  # the truth of the last progress line
         self.recorder_summary: RecorderSummary | None = None  # the recorder's last word, when it said one
         self._inbox: AsyncInbox | None = None
         self.clock_started: float | None = None  # time.monotonic() when the world said it is running
@@ -125,7 +126,7 @@ class RunMonitor:
                         return self.watched
                     if self.latest is not None and now - last_print >= PROGRESS_S and env is not None:
                         last_print = now
-                        self.progress(self.line(self.latest))
+                        self._say(self.latest)
         except TimeoutError:
             self.watched.outcome = f"no end after {limit:.0f} s wall"
         return self.watched
@@ -193,10 +194,14 @@ class RunMonitor:
             elif status.status in ("done", "failed"):
                 self.watched.final, self.watched.final_seq = status, env.seq
                 self.watched.outcome = status.reason or status.status
-                if self.latest is not None:
-                    self.progress(self.line(self.latest))
+                if self.latest is not None and self.latest is not self._said:
+                    self._say(self.latest)  # where the run ended, unless the last line said it
                 return True
         return False
+
+    def _say(self, truth: TruthMsg) -> None:
+        self._said = truth
+        self.progress(self.line(truth))
 
     def line(self, truth: TruthMsg) -> str:
         """One progress line: simulated time, robots per mode, cost against k-means, L2, spread."""
