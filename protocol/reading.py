@@ -394,7 +394,7 @@ def _walk(handle: BinaryIO, size: int, state: _Pass, data_crc: _Crc) -> None:
                 summary_crc = _Crc()
                 state.in_summary = True
         except (_Malformed, struct.error) as exc:
-            damage.error = f"unreadable {name} record at byte {pos}: {exc}"
+            damage.error = f"cannot read {name} record at byte {pos}: {exc}"
             return
         if summary_crc is None:
             data_crc.update(head)

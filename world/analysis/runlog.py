@@ -274,16 +274,23 @@ class RunLog:
         out = np.full((self.n, self.m), np.nan)
         for i, state in enumerate(self.final_states):
             a = None if state is None or self.algorithm is None else self._of_plugin("basis_parameters", state)
-            if isinstance(a, np.ndarray) and a.size == self.m:
+            if a is not None and a.size == self.m:
                 out[i] = a
         return out
 
+    @cached_property
+    def _guarded(self):
+        from agents.guard import guard
+
+        return guard(self.algorithm)
+
     def _of_plugin(self, method: str, *args):
-        """What the log's algorithm says of a record, or None if it fails at it (a warning says so once)."""
-        from agents.guard import AlgorithmFailure, guard
+        """What the log's algorithm says of a record, checked by the guard (an array of the interface's
+        shape, or None), or None if it fails at it (a warning says so once)."""
+        from agents.guard import AlgorithmFailure
 
         try:
-            return getattr(guard(self.algorithm), method)(*args)
+            return getattr(self._guarded, method)(*args)
         except AlgorithmFailure as exc:
             if method not in self._plugin_failed:
                 self._plugin_failed.add(method)
@@ -297,13 +304,12 @@ class RunLog:
         if state is None or self.algorithm is None:
             return None
         a = self._of_plugin("basis_parameters", state)
-        if isinstance(a, np.ndarray):
+        if a is not None:
             return self.evaluate_basis(a)
         if self.basis is None or self._reader is None:
             return None
         xs, ys = np.asarray(self.basis.grid_x), np.asarray(self.basis.grid_y)
-        grid = self._of_plugin("estimate", self._reader, state, xs, ys)
-        return grid if isinstance(grid, np.ndarray) and grid.shape == (ys.size, xs.size) else None
+        return self._of_plugin("estimate", self._reader, state, xs, ys)
 
     def has_estimate(self, robot: int) -> bool:
         """Whether robot ``robot``'s last state describes an estimate of phi."""
